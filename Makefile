@@ -1,0 +1,36 @@
+# ctflow: `make demo` runs the default workflow end to end; `make test` runs the tests.
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+CTFLOW  = $(VENV)/bin/ctflow
+# Debian packages that some tests use: pymeshlab's OpenGL runtime, CalculiX, Chromium
+DEB_PACKAGES ?= libgl1 libopengl0 libglib2.0-0 calculix-ccx chromium chromium-driver
+
+.PHONY: install system-packages demo test bench lint clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $@
+
+install: $(VENV)/.installed system-packages
+
+system-packages:
+	@bash .ci/system-packages.sh $(DEB_PACKAGES)
+
+demo: install
+	$(CTFLOW) run workflows/hand.toml
+
+test: install
+	$(PY) -m pytest -q
+
+bench: install
+	$(PY) -m pip install -q -e ".[dev,bench]"
+	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+lint: install
+	$(VENV)/bin/ruff check ctflow tasks tests benchmarks
+
+clean:
+	rm -rf $(VENV) .ctflow workflows/.ctflow .pytest_cache

@@ -1,0 +1,270 @@
+"""The ``ctflow`` command line: the only place that prints and exits.
+
+Every user error is one line on stderr and exit code 2; a failed stage exits
+with 1. Set ``CTFLOW_DEBUG=1`` to see tracebacks of internal errors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from .errors import CtflowError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_enable=False, no_args_is_help=True,
+                  help="ctflow: X-ray CT data to finite-element models, as a cached dask workflow.")
+
+WorkflowArg = Annotated[Path, typer.Argument(help="the workflow file (workflow.toml)")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="STAGE.KEY=VALUE (TOML value); may repeat")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")]
+
+
+def _err(line: str) -> None:
+    sys.stderr.write(f"ctflow: {line}\n")
+    sys.stderr.flush()
+
+
+def _load(path: Path, sets: list[str] | None):
+    from .config import parse_override
+    from .workflow import Workflow
+
+    overrides: dict[str, Any] = {}
+    for text in sets or []:
+        k, v = parse_override(text)
+        overrides[k] = v
+    return Workflow.load(path, overrides)
+
+
+def _print_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=None, sort_keys=False) + "\n")
+    sys.stdout.flush()
+
+
+class _Progress:
+    """Stage and chunk progress on stderr: a live bar on a terminal, lines otherwise."""
+
+    def __init__(self, names: list[str]):
+        from rich.console import Console
+
+        self.console = Console(stderr=True)
+        self.live = self.console.is_terminal
+        self.bars: dict[str, Any] = {}
+        self.names = names
+        self.progress = None
+        if self.live:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.progress = Progress(TextColumn("{task.description:<24}"), BarColumn(), MofNCompleteColumn(),
+                                     TextColumn("{task.fields[state]}"), TimeElapsedColumn(),
+                                     console=self.console, transient=False)
+
+    def __enter__(self):
+        if self.progress is not None:
+            self.progress.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.progress is not None:
+            self.progress.stop()
+
+    def _bar(self, stage: str):
+        if stage not in self.bars and self.progress is not None:
+            self.bars[stage] = self.progress.add_task(stage, total=None, state="running")
+        return self.bars.get(stage)
+
+    def __call__(self, event: str, info: dict[str, Any]) -> None:
+        if event == "dashboard":
+            self.console.print(f"dask dashboard: {info['url']}")
+            return
+        stage = info.get("stage", "?")
+        if event == "progress":
+            bar = self._bar(stage)
+            if bar is not None:
+                self.progress.update(bar, total=info["total"], completed=info["done"],
+                                     state=f"running ({info.get('label', 'chunks')})")
+            return
+        text = event + (f" in {info.get('seconds', 0):.2f} s" if event == "computed" else "")
+        if info.get("error"):
+            text += f": {info['error']}"
+        if self.progress is not None:
+            bar = self._bar(stage)
+            total = self.progress.tasks[bar].total or 1
+            self.progress.update(bar, total=total, completed=total, state=text)
+        else:
+            self.console.print(f"{stage:<16} {text}", highlight=False, soft_wrap=True)
+
+
+@app.command()
+def run(
+    workflow: WorkflowArg,
+    set_: SetOpt = None,
+    only: Annotated[list[str] | None, typer.Option("--only", help="run this stage and its upstream")] = None,
+    force: Annotated[list[str] | None, typer.Option("--force", help="recompute this stage and its downstream")] = None,
+    scheduler: Annotated[str | None, typer.Option(help="local | threads | sync | tcp://HOST:PORT")] = None,
+    dashboard: Annotated[bool, typer.Option("--dashboard", help="print the dask dashboard URL; keep the cluster up until Ctrl-C")] = False,
+    json_: JsonOpt = False,
+) -> None:
+    """Compute every stage that is not cached."""
+    wf = _load(workflow, set_)
+
+    def keep_open(client) -> None:
+        _err(f"run finished; dask dashboard at {client.dashboard_link}; press Ctrl-C to stop")
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+
+    with _Progress(wf.stages) as progress:
+        result = wf.run(scheduler, only=only or (), force=force or (), dashboard=dashboard,
+                        on_event=progress, keep_open=keep_open if dashboard else None)
+    if json_:
+        _print_json(result.to_json())
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"{result.workflow}: {result.seconds:.2f} s, store {result.store}")
+        for col in ("stage", "task", "status", "seconds", "key"):
+            table.add_column(col)
+        for name, s in result.stages.items():
+            table.add_row(name, s.task, s.status + (f" ({s.error})" if s.error else ""), f"{s.seconds:.2f}", s.key[:12])
+        Console().print(table)
+    if not result.ok:
+        for name in result.failed:
+            s = result.stages[name]
+            _err(f"stage {name} ({s.task}) {s.status}: {s.error}")
+        raise typer.Exit(1)
+
+
+@app.command()
+def status(workflow: WorkflowArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Say which stages are cached, stale or missing."""
+    wf = _load(workflow, set_)
+    states = wf.status()
+    if json_:
+        _print_json({"workflow": wf.name, "store": str(wf.store.root), "stages": states})
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{wf.name}: store {wf.store.root}")
+    for col in ("stage", "task", "status", "key"):
+        table.add_column(col)
+    for name, s in states.items():
+        table.add_row(name, s["task"], s["status"], s["key"][:12])
+    Console().print(table)
+
+
+@app.command()
+def explain(workflow: WorkflowArg, stage: str, set_: SetOpt = None) -> None:
+    """Say why a stage is not cached: which parameter, input or code version differs."""
+    wf = _load(workflow, set_)
+    for line in wf.explain(stage):
+        print(line)
+
+
+@app.command()
+def show(workflow: WorkflowArg, stage: str, set_: SetOpt = None, json_: JsonOpt = False) -> None:
+    """Print a stage's metadata (meta.json)."""
+    wf = _load(workflow, set_)
+    meta = wf.meta(stage)
+    if json_:
+        _print_json(meta)
+        return
+    from rich.console import Console
+    from rich.pretty import Pretty
+
+    shown = {k: v for k, v in meta.items() if k not in ("checksums", "key_parts")}
+    shown["files"] = len(meta.get("checksums", {}))
+    Console().print(Pretty(shown, expand_all=False))
+
+
+@app.command()
+def graph(workflow: WorkflowArg, out: Annotated[Path, typer.Option("-o", "--output", help=".dot, .svg or .png")],
+          set_: SetOpt = None) -> None:
+    """Draw the stage graph, coloured by cache state."""
+    from .render import draw
+
+    wf = _load(workflow, set_)
+    draw(wf.config, wf.status(), out)
+    print(out)
+
+
+@app.command()
+def export(workflow: WorkflowArg, stage: str, out: Annotated[Path, typer.Option("-o", "--output")],
+           set_: SetOpt = None) -> None:
+    """Write a stage's artifact in the format that the output's extension names."""
+    wf = _load(workflow, set_)
+    for p in wf.export(stage, out):
+        print(p)
+
+
+@app.command()
+def gc(
+    workflow: Annotated[Path | None, typer.Argument(help="a workflow file, to find its store")] = None,
+    store: Annotated[Path | None, typer.Option(help="the store directory (instead of a workflow)")] = None,
+    keep_runs: Annotated[int | None, typer.Option(min=0, help="keep what the newest N runs use (default: all runs)")] = None,
+    max_size: Annotated[str | None, typer.Option(help="remove least recently used entries until the store fits, e.g. 20G")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run")] = False,
+    json_: JsonOpt = False,
+) -> None:
+    """Remove store entries that no kept run uses, least recently used first."""
+    from .store import Store, parse_size
+
+    if store is None:
+        if workflow is None:
+            raise CtflowError("gc: give a workflow file or --store DIR")
+        store_root = _load(workflow, None).config.store_url
+    else:
+        store_root = str(store)
+    st = Store(store_root)
+    if not st.root.is_dir():
+        raise CtflowError(f"{st.root}: no such store")
+    report = st.gc(keep_runs=keep_runs, max_size=parse_size(max_size) if max_size else None, dry_run=dry_run)
+    if json_:
+        _print_json(report)
+    else:
+        verb = "would remove" if dry_run else "removed"
+        print(f"{verb} {len(report['removed'])} entries ({report['freed_bytes'] / 1e6:.1f} MB), "
+              f"{report['leftovers_removed']} leftovers; {report['kept_entries']} entries kept, "
+              f"{report['size_bytes'] / 1e6:.1f} MB")
+
+
+def main() -> None:
+    try:
+        code = app(standalone_mode=False)
+    except CtflowError as e:
+        _err(str(e))
+        sys.exit(e.exit_code)
+    except KeyboardInterrupt:
+        _err("interrupted")
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as e:  # typer/click usage errors and bugs: still one line
+        import click
+
+        if isinstance(e, click.exceptions.Exit):
+            sys.exit(e.exit_code)
+        if isinstance(e, click.ClickException):
+            _err(e.format_message())
+            sys.exit(2)
+        if isinstance(e, click.exceptions.Abort):
+            _err("aborted")
+            sys.exit(1)
+        if os.environ.get("CTFLOW_DEBUG"):
+            raise
+        _err(f"internal error: {type(e).__name__}: {e} (set CTFLOW_DEBUG=1 for the traceback)")
+        sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,443 @@
+"""``workflow.toml`` to validated models, with ``--set`` overrides.
+
+A workflow file has two tables: ``[workflow]`` (name, store, default chunk
+shape) and ``[stages.NAME]``, one per stage. A stage table names its ``task``,
+its upstream stage (``input = "prep"``, or ``inputs = {slot = "stage"}`` for a
+task with several slots), and the task's own parameters, which the task's
+pydantic model validates. Every error names the file (or ``--set``), the
+stage and the key, and says what would be accepted.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import annotated_types
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import RegistryError, WorkflowError
+from .registry import Params, Task, get_task, kind_fits
+
+OVERRIDE_SOURCE = "--set"
+RESERVED_STAGE_KEYS = ("task", "input", "inputs")
+
+
+class WorkflowSection(BaseModel):
+    """The ``[workflow]`` table."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, description="the workflow's name")
+    store: str = Field(
+        default=".ctflow",
+        description="a directory relative to the workflow file, or an fsspec URL",
+    )
+    chunks: tuple[int, ...] = Field(
+        default=(32, 256, 256), description="the default chunk shape (z, y, x) of volumes"
+    )
+    scheduler: str | None = Field(
+        default=None,
+        description="'local' (a LocalCluster), 'threads', 'sync' or tcp://HOST:PORT",
+    )
+    description: str = ""
+
+    @field_validator("chunks")
+    @classmethod
+    def _positive(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if not v or any(c < 1 for c in v):
+            raise ValueError("must be a list of positive integers, such as [32, 256, 256]")
+        return v
+
+
+@dataclass
+class StageSpec:
+    """One validated stage of a workflow."""
+
+    name: str
+    task: Task
+    params: Params
+    inputs: dict[str, str]  # slot -> upstream stage name
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def param_dict(self) -> dict[str, Any]:
+        return self.params.model_dump(mode="json")
+
+    @property
+    def kind(self) -> str:
+        """The artifact kind this stage makes."""
+        return self.task.output_kind(self.params)
+
+    @property
+    def storage(self) -> str:
+        """Its storage format: the first part of the kind (zarr, mesh, table)."""
+        return self.kind.split("/")[0]
+
+
+@dataclass
+class WorkflowConfig:
+    """A whole validated workflow."""
+
+    path: Path
+    workflow: WorkflowSection
+    stages: dict[str, StageSpec]
+    order: list[str]  # topological
+    overrides: dict[str, Any]
+
+    @property
+    def directory(self) -> Path:
+        return self.path.parent
+
+    @property
+    def store_url(self) -> str:
+        store = self.workflow.store
+        if "://" in store:
+            return store
+        p = Path(store).expanduser()
+        if not p.is_absolute():
+            p = self.directory / p
+        return str(p.resolve())
+
+    def upstream(self, stage: str) -> list[str]:
+        """``stage`` and every stage it depends on, in topological order."""
+        needed: set[str] = set()
+        todo = [stage]
+        while todo:
+            s = todo.pop()
+            if s in needed:
+                continue
+            needed.add(s)
+            todo.extend(self.stages[s].inputs.values())
+        return [s for s in self.order if s in needed]
+
+    def downstream(self, stage: str) -> list[str]:
+        """``stage`` and every stage that depends on it, in topological order."""
+        hit = {stage}
+        for s in self.order:
+            if any(u in hit for u in self.stages[s].inputs.values()):
+                hit.add(s)
+        return [s for s in self.order if s in hit]
+
+
+# ---------------------------------------------------------------- formatting
+
+
+def show_value(value: Any) -> str:
+    """A value as the user would write it in TOML."""
+    try:
+        return json.dumps(value)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _strip_optional(annotation: Any) -> Any:
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        models = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
+        if models:
+            return models[0]
+        if len(args) == 1:
+            return args[0]
+    if origin is typing.Annotated:
+        return _strip_optional(typing.get_args(annotation)[0])
+    return annotation
+
+
+def _field_at(model: type[BaseModel], loc: tuple[Any, ...]):
+    """The pydantic FieldInfo at ``loc`` within ``model``, and its parent model."""
+    current: Any = model
+    info = None
+    parent = model
+    for part in loc:
+        if not (isinstance(current, type) and issubclass(current, BaseModel)):
+            break
+        if not isinstance(part, str) or part not in current.model_fields:
+            return None, current
+        parent = current
+        info = current.model_fields[part]
+        current = _strip_optional(info.annotation)
+    return info, parent
+
+
+def _interval(info) -> str | None:
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in getattr(info, "metadata", []):
+        if isinstance(m, annotated_types.Gt):
+            lo, lo_open = m.gt, True
+        elif isinstance(m, annotated_types.Ge):
+            lo, lo_open = m.ge, False
+        elif isinstance(m, annotated_types.Lt):
+            hi, hi_open = m.lt, True
+        elif isinstance(m, annotated_types.Le):
+            hi, hi_open = m.le, False
+    if lo is None and hi is None:
+        return None
+    if lo is not None and hi is not None:
+        return f"must be in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f"must be {'>' if lo_open else '>='} {lo}"
+    return f"must be {'<' if hi_open else '<='} {hi}"
+
+
+def explain_validation(err: Mapping[str, Any], model: type[BaseModel]) -> str:
+    """One pydantic error as 'what would be accepted'."""
+    loc = tuple(p for p in err["loc"] if not isinstance(p, int) or True)
+    info, parent = _field_at(model, tuple(p for p in loc if isinstance(p, str)))
+    kind = err["type"]
+    if kind == "extra_forbidden":
+        accepted = ", ".join(sorted(parent.model_fields)) if parent is not None else ""
+        return f"unknown key; accepted keys: {accepted}" if accepted else "unknown key"
+    if kind == "missing":
+        return "this key is required"
+    if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal") and info:
+        text = _interval(info) or err["msg"]
+    elif kind == "literal_error":
+        expected = err.get("ctx", {}).get("expected", "")
+        text = f"must be one of {expected.replace(' or ', ', ')}"
+    else:
+        text = err["msg"]
+        for a, b in (("Input should be", "must be"), ("Value error, ", ""), ("Input", "the value")):
+            text = text.replace(a, b)
+    if info is not None and info.description:
+        text += f", {info.description}"
+    return text
+
+
+def _format_loc(prefix: str, loc: tuple[Any, ...]) -> str:
+    out = prefix
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else f".{part}"
+    return out
+
+
+def _get(data: Mapping[str, Any], loc: tuple[Any, ...]) -> Any:
+    cur: Any = data
+    for part in loc:
+        try:
+            cur = cur[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return cur
+
+
+# ---------------------------------------------------------------- overrides
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"recon.cutoff=0.35"`` -> ``("recon.cutoff", 0.35)``; values are TOML."""
+    if "=" not in text:
+        raise WorkflowError(f"{OVERRIDE_SOURCE} {text!r}: expected STAGE.KEY=VALUE, such as recon.cutoff=0.35")
+    key, _, raw = text.partition("=")
+    key = key.strip()
+    if not key or "." not in key:
+        raise WorkflowError(f"{OVERRIDE_SOURCE} {text!r}: expected STAGE.KEY=VALUE, such as recon.cutoff=0.35")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word is a string: --set recon.filter=hann
+    return key, value
+
+
+def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any]) -> set[tuple[str, ...]]:
+    touched: set[tuple[str, ...]] = set()
+    stages = doc.setdefault("stages", {})
+    for dotted, value in overrides.items():
+        parts = tuple(p for p in dotted.split("."))
+        if parts[0] == "stages":
+            parts = parts[1:]
+        if parts[0] == "workflow":
+            path = parts
+            table = doc.setdefault("workflow", {})
+            rest = parts[1:]
+        else:
+            if parts[0] not in stages:
+                known = ", ".join(stages) or "none"
+                raise WorkflowError(
+                    f"{OVERRIDE_SOURCE} {dotted}: no stage {parts[0]!r}; stages are: {known}"
+                )
+            path = ("stages",) + parts
+            table = stages[parts[0]]
+            rest = parts[1:]
+        if not rest:
+            raise WorkflowError(f"{OVERRIDE_SOURCE} {dotted}: name a key inside the table")
+        for p in rest[:-1]:
+            nxt = table.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise WorkflowError(
+                    f"{OVERRIDE_SOURCE} {dotted}: {p!r} is a {type(nxt).__name__}, not a table"
+                )
+            table = nxt
+        table[rest[-1]] = value
+        touched.add(path)
+    return touched
+
+
+# ---------------------------------------------------------------- loading
+
+
+def load_workflow(path: str | Path, overrides: Mapping[str, Any] | None = None) -> WorkflowConfig:
+    """Read, override and validate a workflow file."""
+    path = Path(path)
+    src = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as e:
+        raise WorkflowError(f"{src}: no such workflow file") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise WorkflowError(f"{src}: cannot read the workflow file: {e}") from e
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise WorkflowError(f"{src}: invalid TOML: {e}") from e
+    overrides = dict(overrides or {})
+    touched = _apply_overrides(doc, overrides)
+
+    def source_of(loc: tuple[str, ...]) -> str:
+        for n in range(len(loc), 0, -1):
+            if loc[:n] in touched:
+                return OVERRIDE_SOURCE
+        return src
+
+    for top in doc:
+        if top not in ("workflow", "stages"):
+            raise WorkflowError(f"{src}: {top}: unknown table; accepted: workflow, stages")
+    if "workflow" not in doc or not isinstance(doc["workflow"], dict):
+        raise WorkflowError(f"{src}: workflow: a [workflow] table with a name is required")
+    try:
+        section = WorkflowSection.model_validate(doc["workflow"])
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = ("workflow",) + tuple(err["loc"])
+        value = _get(doc["workflow"], tuple(err["loc"]))
+        shown = "" if err["type"] == "missing" else f" = {show_value(value)}"
+        raise WorkflowError(
+            f"{source_of(loc)}: {_format_loc('workflow', tuple(err['loc']))}{shown}: "
+            f"{explain_validation(err, WorkflowSection)}"
+        ) from e
+
+    raw_stages = doc.get("stages", {})
+    if not isinstance(raw_stages, dict) or not raw_stages:
+        raise WorkflowError(f"{src}: stages: at least one [stages.NAME] table is required")
+
+    specs: dict[str, StageSpec] = {}
+    for name, table in raw_stages.items():
+        where = f"stages.{name}"
+        if not isinstance(table, dict):
+            raise WorkflowError(f"{src}: {where}: must be a table, such as [stages.{name}]")
+        if "task" not in table:
+            raise WorkflowError(f"{src}: {where}.task: this key is required: the registered task to run")
+        task_name = table["task"]
+        try:
+            task = get_task(str(task_name))
+        except RegistryError as e:
+            raise WorkflowError(
+                f"{source_of(('stages', name, 'task'))}: {where}.task = {show_value(task_name)}: {e}"
+            ) from e
+        if "input" in table and "inputs" in table:
+            raise WorkflowError(f"{src}: {where}: give either input or inputs, not both")
+        inputs: dict[str, str] = {}
+        if "input" in table:
+            value = table["input"]
+            if not isinstance(value, str):
+                raise WorkflowError(
+                    f"{source_of(('stages', name, 'input'))}: {where}.input = {show_value(value)}: "
+                    "must be the name of one upstream stage"
+                )
+            slots = list(task.inputs)
+            if len(slots) != 1:
+                accepted = "no inputs" if not slots else "inputs = { " + ", ".join(f'{s} = "STAGE"' for s in slots) + " }"
+                raise WorkflowError(
+                    f"{src}: {where}.input: task {task.name!r} takes {len(slots)} inputs; write {accepted}"
+                )
+            inputs[slots[0]] = value
+        elif "inputs" in table:
+            value = table["inputs"]
+            if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+                raise WorkflowError(
+                    f"{src}: {where}.inputs = {show_value(value)}: must be a table of slot = \"stage\""
+                )
+            for slot, up in value.items():
+                if slot not in task.inputs:
+                    accepted = ", ".join(task.inputs) or "none"
+                    raise WorkflowError(
+                        f"{source_of(('stages', name, 'inputs', slot))}: {where}.inputs.{slot}: "
+                        f"task {task.name!r} has no slot {slot!r}; its slots: {accepted}"
+                    )
+                inputs[slot] = up
+        for slot in task.inputs:
+            if slot not in inputs and slot not in task.optional_inputs:
+                key = "input" if len(task.inputs) == 1 else f"inputs.{slot}"
+                raise WorkflowError(
+                    f"{src}: {where}.{key}: this key is required: task {task.name!r} takes "
+                    f"{task.inputs[slot]} in slot {slot!r}"
+                )
+        params_raw = {k: v for k, v in table.items() if k not in RESERVED_STAGE_KEYS}
+        try:
+            params = task.params.model_validate(params_raw)
+        except ValidationError as e:
+            err = e.errors()[0]
+            loc = tuple(err["loc"])
+            value = _get(params_raw, loc)
+            shown = "" if err["type"] == "missing" else f" = {show_value(value)}"
+            raise WorkflowError(
+                f"{source_of(('stages', name) + tuple(str(p) for p in loc))}: "
+                f"{_format_loc(where, loc)}{shown}: {explain_validation(err, task.params)}"
+            ) from e
+        specs[name] = StageSpec(name=name, task=task, params=params, inputs=inputs, raw=params_raw)
+
+    # references and kinds
+    for name, spec in specs.items():
+        for slot, up in spec.inputs.items():
+            key = "input" if "input" in raw_stages[name] else f"inputs.{slot}"
+            loc = ("stages", name) + tuple(key.split("."))
+            if up not in specs:
+                known = ", ".join(s for s in specs if s != name) or "none"
+                raise WorkflowError(
+                    f"{source_of(loc)}: stages.{name}.{key} = {show_value(up)}: no such stage; "
+                    f"stages are: {known}"
+                )
+            produced = specs[up].kind
+            accepted = spec.task.inputs[slot]
+            if not kind_fits(produced, accepted):
+                acc = accepted if isinstance(accepted, str) else " or ".join(accepted)
+                raise WorkflowError(
+                    f"{source_of(loc)}: stages.{name}.{key} = {show_value(up)}: stage {up!r} makes "
+                    f"{produced}, but slot {slot!r} of task {spec.task.name!r} takes {acc}"
+                )
+    order = _toposort(src, specs)
+    return WorkflowConfig(path=path.resolve(), workflow=section, stages=specs, order=order, overrides=overrides)
+
+
+def _toposort(src: str, specs: Mapping[str, StageSpec]) -> list[str]:
+    """Stages in dependency order (file order among equals); a cycle is an error."""
+    state: dict[str, int] = {}
+    order: list[str] = []
+    stack: list[str] = []
+
+    def visit(name: str) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            cycle = stack[stack.index(name):] + [name]
+            raise WorkflowError(f"{src}: stages form a cycle: {' -> '.join(cycle)}")
+        state[name] = 1
+        stack.append(name)
+        for up in specs[name].inputs.values():
+            visit(up)
+        stack.pop()
+        state[name] = 2
+        order.append(name)
+
+    for name in specs:
+        visit(name)
+    return order

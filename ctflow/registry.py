@@ -1,0 +1,140 @@
+"""The task contract, and how the engine finds tasks.
+
+A task is a pipeline stage's implementation. It declares its name, a version,
+a pydantic ``Params`` model, named input slots with the artifact kinds they
+take, the kind of artifact it makes, and the function that does the work::
+
+    task = Task(
+        name="smooth",
+        version="1",
+        params=SmoothParams,
+        inputs={"input": "zarr/volume"},
+        output="zarr/volume",
+        run=smooth_stage,
+    )
+
+and registers it in its package's ``pyproject.toml``::
+
+    [project.entry-points."ctflow.tasks"]
+    smooth = "mypackage.smooth:task"
+
+The engine finds tasks only through the ``ctflow.tasks`` entry-point group;
+the built-in stages register there in the same way as a third-party package.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import TYPE_CHECKING, Any
+
+from pydantic import BaseModel, ConfigDict
+
+from .errors import RegistryError
+from .keys import code_version
+
+if TYPE_CHECKING:
+    from .context import StageContext
+
+ENTRY_POINT_GROUP = "ctflow.tasks"
+
+
+class Params(BaseModel):
+    """Base class for a task's parameters: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def kind_fits(produced: str, accepted: str | tuple[str, ...]) -> bool:
+    """Whether an artifact of kind ``produced`` fits a slot that takes ``accepted``.
+
+    Kinds are paths such as ``zarr/volume``; a slot that takes ``zarr`` takes
+    every zarr kind, and ``*`` takes anything.
+
+    >>> kind_fits("zarr/volume", "zarr")
+    True
+    >>> kind_fits("mesh", ("zarr/volume", "zarr/labels"))
+    False
+    """
+    options = (accepted,) if isinstance(accepted, str) else tuple(accepted)
+    for option in options:
+        if option == "*" or produced == option or produced.startswith(option + "/"):
+            return True
+    return False
+
+
+@dataclass(frozen=True)
+class Task:
+    """One registered task: see the module docstring."""
+
+    name: str
+    version: str
+    params: type[Params]
+    #: the artifact kind it makes, such as ``zarr/volume``; or a function of
+    #: the parameters, for a task (a loader) whose output depends on them
+    output: str | Callable[[Params], str]
+    run: Callable[[StageContext], Mapping[str, Any] | None]
+    inputs: Mapping[str, str | tuple[str, ...]] = field(default_factory=dict)
+    optional_inputs: tuple[str, ...] = ()
+    #: ``fingerprint(params, workflow_dir) -> dict`` adds facts about external
+    #: files to the key (a loader's input files, say); it must be cheap.
+    fingerprint: Callable[[Params, Any], Mapping[str, Any]] | None = None
+    #: whether the workflow's default chunk shape is part of the key
+    uses_chunks: bool = True
+    description: str = ""
+
+    @property
+    def module(self) -> str:
+        return self.run.__module__
+
+    def output_kind(self, params: Params | None = None) -> str:
+        """The kind of artifact made with these parameters."""
+        if callable(self.output):
+            if params is None:
+                params = self.params()
+            return self.output(params)
+        return self.output
+
+    def code_version(self) -> str:
+        return code_version(self.version, self.module)
+
+
+def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
+    found: dict[str, importlib.metadata.EntryPoint] = {}
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(ep.name, ep)
+    return found
+
+
+def known_tasks() -> list[str]:
+    """Names of every registered task, without importing any of them."""
+    return sorted(_entry_points())
+
+
+@lru_cache(maxsize=None)
+def get_task(name: str) -> Task:
+    """Load the task registered as ``name``."""
+    eps = _entry_points()
+    if name not in eps:
+        known = ", ".join(known_tasks()) or "none are installed"
+        raise RegistryError(f"unknown task {name!r}; known tasks: {known}")
+    ep = eps[name]
+    try:
+        obj = ep.load()
+    except Exception as e:  # a broken plugin must not look like a missing one
+        raise RegistryError(
+            f"task {name!r} ({ep.value}) failed to import: {type(e).__name__}: {e}"
+        ) from e
+    if not isinstance(obj, Task):
+        raise RegistryError(
+            f"entry point {name!r} = {ep.value!r} is a {type(obj).__name__}, not a ctflow Task"
+        )
+    if obj.name != name:
+        raise RegistryError(f"entry point {name!r} loads a task named {obj.name!r}")
+    return obj
+
+
+def clear_cache() -> None:
+    get_task.cache_clear()

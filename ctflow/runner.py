@@ -1,0 +1,376 @@
+"""Running a workflow's stage graph on dask.
+
+Each stage that is not cached becomes one dask task keyed
+``<stage>-<key[:10]>``, depending on its upstream stages' tasks, so the dask
+dashboard shows stage names and independent stages run at the same time.
+Inside, a stage computes its chunks through ``StageContext.compute`` on the
+same scheduler. Cached stages are resolved on the client and never submitted,
+so a fully cached workflow starts no cluster at all.
+
+The default scheduler is a ``dask.distributed.LocalCluster`` of processes, one
+worker per core with one thread each and a memory limit; ``tcp://HOST:PORT``
+attaches to an existing scheduler (which is left running); ``threads`` and
+``sync`` run in this process for debugging.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+import logging
+import os
+import socket
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from .config import WorkflowConfig
+from .errors import WorkflowError
+from .graph import StagePlan, plan
+from .store import Store, now_iso
+
+LIBRARIES = ("ctflow", "numpy", "scipy", "dask", "distributed", "zarr", "numcodecs", "scikit-image",
+             "pydantic", "meshio", "pymeshlab", "numba", "scikit-fem")
+SCHEDULER_ENV = "CTFLOW_SCHEDULER"
+
+
+@lru_cache(maxsize=1)
+def library_versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0]}
+    for lib in LIBRARIES:
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            out[lib] = importlib.metadata.version(lib)
+    return out
+
+
+# ---------------------------------------------------------------- on a worker
+
+
+def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[str, Any]:
+    """Compute one stage into the store, unless it is (or becomes) cached.
+
+    Runs wherever the scheduler puts it. Never raises for a stage's own error:
+    it returns ``{"status": "failed", "error": ...}`` so that independent
+    stages finish, and its dependents are skipped.
+    """
+    from .context import InputArtifact, StageContext
+    from .registry import get_task
+
+    task_name, key, stage = job["task"], job["key"], job["stage"]
+    store = Store(job["store"])
+    base = {"stage": stage, "task": task_name, "key": key,
+            "artifact": str(store.entry_path(task_name, key))}
+    for up in upstream:
+        if up["status"] in ("failed", "skipped"):
+            return {**base, "status": "skipped", "seconds": 0.0,
+                    "error": f"upstream stage {up['stage']!r} {up['status']}"}
+    if not job["force"] and store.has(task_name, key):
+        return {**base, "status": "cached", "seconds": 0.0}
+    lock = store.lock(task_name, key)
+    lock.acquire()
+    try:
+        if not job["force"] and store.has(task_name, key):
+            # another run computed it while we waited for the lock
+            return {**base, "status": "cached", "seconds": 0.0, "waited": round(lock.waited, 3)}
+        started, t0 = now_iso(), time.perf_counter()
+        tmp = store.begin(task_name, key)
+        try:
+            task = get_task(task_name)
+            params = task.params.model_validate(job["params"])
+            inputs = {}
+            for slot, info in job["inputs"].items():
+                meta = store.meta(info["task"], info["key"]) or {}
+                inputs[slot] = InputArtifact(slot=slot, stage=info["stage"], task=info["task"], key=info["key"],
+                                             kind=info["kind"], path=store.entry_path(info["task"], info["key"]),
+                                             meta=meta)
+            ctx = StageContext(stage=stage, task=task_name, key=key, params=params, path=tmp, inputs=inputs,
+                               chunks=tuple(job["chunks"]), scheduler=job["scheduler"],
+                               workflow_dir=Path(job["workflow_dir"]), run_id=job["run_id"], _store=store)
+            returned = task.run(ctx)
+            metrics = {**ctx.metrics, **dict(returned or {})}
+            seconds = time.perf_counter() - t0
+            meta = {
+                "stage": stage,
+                "workflow": job["workflow"],
+                "kind": job["kind"],
+                "params": job["params"],
+                "inputs": {slot: f"{i['task']}/{i['key']}" for slot, i in job["inputs"].items()},
+                "code_version": job["parts"]["code_version"],
+                "key_parts": job["parts"],
+                "metrics": metrics,
+                "versions": library_versions(),
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "started": started,
+                "seconds": round(seconds, 4),
+                "run": job["run_id"],
+            }
+            store.commit(task_name, key, tmp, meta, replace=job["force"])
+            store.clear_failure(task_name, key)
+            return {**base, "status": "computed", "seconds": round(seconds, 4)}
+        except Exception as e:
+            store.abort(tmp)
+            message = f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__
+            store.record_failure(task_name, key, {
+                "stage": stage, "error": message, "traceback": traceback.format_exc(), "time": now_iso(),
+                "run": job["run_id"], "host": socket.gethostname(),
+            })
+            return {**base, "status": "failed", "seconds": round(time.perf_counter() - t0, 4), "error": message}
+        except BaseException:
+            store.abort(tmp)
+            raise
+    finally:
+        lock.release()
+
+
+# ---------------------------------------------------------------- on the client
+
+
+@dataclass
+class StageResult:
+    stage: str
+    task: str
+    key: str
+    status: str
+    seconds: float
+    artifact: str
+    error: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        d = {"task": self.task, "key": self.key, "status": self.status, "seconds": self.seconds,
+             "artifact": self.artifact}
+        if self.error:
+            d["error"] = self.error
+        return d
+
+
+@dataclass
+class RunResult:
+    workflow: str
+    store: str
+    run_id: str
+    stages: dict[str, StageResult] = field(default_factory=dict)
+    seconds: float = 0.0
+    dashboard: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return all(s.status in ("computed", "cached") for s in self.stages.values())
+
+    @property
+    def failed(self) -> list[str]:
+        return [n for n, s in self.stages.items() if s.status not in ("computed", "cached")]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"workflow": self.workflow, "store": self.store, "run": self.run_id,
+                "stages": {n: s.to_json() for n, s in self.stages.items()}}
+
+
+def scheduler_mode(scheduler: str | None) -> str:
+    if scheduler in (None, "", "local", "processes"):
+        return "local"
+    if scheduler in ("threads", "sync"):
+        return scheduler
+    if scheduler.startswith(("tcp://", "tls://", "inproc://", "ws://", "wss://")):
+        return "address"
+    raise WorkflowError(
+        f"--scheduler {scheduler!r}: must be local, threads, sync or a scheduler address such as tcp://127.0.0.1:8786"
+    )
+
+
+@contextlib.contextmanager
+def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | None = None):
+    """A distributed Client: a new LocalCluster, or one attached to an address."""
+    from distributed import Client, LocalCluster
+
+    if scheduler_mode(scheduler) == "address":
+        try:
+            client = Client(scheduler, timeout="10s")
+        except OSError as e:
+            raise WorkflowError(f"--scheduler {scheduler}: cannot connect: {e}") from e
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    import psutil
+
+    n = n_workers or int(os.environ.get("CTFLOW_WORKERS", 0)) or (os.cpu_count() or 1)
+    memory = int(psutil.virtual_memory().total * 0.8 / n)
+    cluster = LocalCluster(
+        n_workers=n, threads_per_worker=1, processes=True, memory_limit=memory,
+        dashboard_address="127.0.0.1:0" if dashboard else None, silence_logs=logging.ERROR,
+        worker_dashboard_address=None,
+    )
+    client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
+
+
+def _jobs(config: WorkflowConfig, plans: Mapping[str, StagePlan], run_id: str, mode: str,
+          force: set[str]) -> dict[str, dict[str, Any]]:
+    jobs = {}
+    for name, p in plans.items():
+        spec = config.stages[name]
+        jobs[name] = {
+            "stage": name, "task": p.task, "key": p.key, "kind": spec.kind, "params": spec.param_dict, "parts": p.parts,
+            "inputs": {slot: {"stage": up, "task": plans[up].task, "key": plans[up].key,
+                              "kind": config.stages[up].kind} for slot, up in spec.inputs.items()},
+            "store": config.store_url, "run_id": run_id, "chunks": list(config.workflow.chunks),
+            "scheduler": "distributed" if mode in ("local", "address") else mode,
+            "workflow": config.workflow.name, "workflow_dir": str(config.directory), "force": name in force,
+        }
+    return jobs
+
+
+ProgressCallback = Callable[[str, Mapping[str, Any]], None]
+
+
+def run(
+    config: WorkflowConfig,
+    *,
+    scheduler: str | None = None,
+    only: Iterable[str] = (),
+    force: Iterable[str] = (),
+    dashboard: bool = False,
+    on_event: ProgressCallback | None = None,
+    keep_open: Callable[[Any], None] | None = None,
+) -> RunResult:
+    """Compute every stage that is not cached (see the module docstring)."""
+    t0 = time.perf_counter()
+    only, force = list(only), list(force)
+    for flag, names in (("--only", only), ("--force", force)):
+        for s in names:
+            if s not in config.stages:
+                raise WorkflowError(f"{flag} {s}: no such stage; stages are: {', '.join(config.order)}")
+    scheduler = scheduler or os.environ.get(SCHEDULER_ENV) or config.workflow.scheduler
+    mode = scheduler_mode(scheduler)
+    plans = plan(config)
+    selected = config.order
+    if only:
+        wanted: set[str] = set()
+        for s in only:
+            wanted.update(config.upstream(s))
+        selected = [s for s in config.order if s in wanted]
+    forced: set[str] = set()
+    for s in force:
+        forced.update(config.downstream(s))
+    forced &= set(selected)
+
+    store = Store(config.store_url)
+    store.root.mkdir(parents=True, exist_ok=True)
+    run_id = store.new_run_id()
+    record = {"id": run_id, "workflow": config.workflow.name, "file": str(config.path), "started": now_iso(),
+              "finished": None, "scheduler": scheduler or "local", "host": socket.gethostname(),
+              "overrides": {k: v for k, v in config.overrides.items()},
+              "stages": {s: {"task": plans[s].task, "key": plans[s].key} for s in selected}}
+    store.write_run(record)
+    result = RunResult(config.workflow.name, str(store.root), run_id)
+    done: dict[str, dict[str, Any]] = {}
+    for s in selected:
+        p = plans[s]
+        if s not in forced and store.has(p.task, p.key):
+            done[s] = {"stage": s, "task": p.task, "key": p.key, "status": "cached", "seconds": 0.0,
+                       "artifact": str(store.entry_path(p.task, p.key))}
+            if on_event:
+                on_event("cached", done[s])
+    todo = [s for s in selected if s not in done]
+    try:
+        if todo:
+            jobs = _jobs(config, plans, run_id, mode, forced)
+            done.update(_execute(config, plans, jobs, todo, done, mode, scheduler, store, run_id,
+                                 dashboard=dashboard, on_event=on_event, result=result, keep_open=keep_open))
+    finally:
+        for s in selected:
+            if s in done:
+                d = done[s]
+                result.stages[s] = StageResult(s, d["task"], d["key"], d["status"], d.get("seconds", 0.0),
+                                               d["artifact"], d.get("error"))
+                record["stages"][s]["status"] = d["status"]
+        record["finished"] = now_iso()
+        record["status"] = "ok" if result.ok and len(result.stages) == len(selected) else "failed"
+        store.write_run(record)
+        store.finish_run(run_id)
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def _execute(config, plans, jobs, todo, done, mode, scheduler, store, run_id, *, dashboard, on_event,
+             result, keep_open) -> dict[str, dict[str, Any]]:
+    from dask import delayed
+
+    def build():
+        nodes: dict[str, Any] = {}
+        for s in todo:
+            ups = []
+            for up in config.stages[s].inputs.values():
+                ups.append(nodes[up] if up in nodes else done[up])
+            nodes[s] = delayed(execute_stage, pure=False)(jobs[s], *ups, dask_key_name=plans[s].dask_key)
+        return nodes
+
+    out: dict[str, dict[str, Any]] = {}
+
+    def poll(finished: Callable[[], dict[str, dict[str, Any]]]) -> None:
+        if on_event is None:
+            return
+        for s, info in store.read_progress(run_id).items():
+            on_event("progress", info)
+        for s, r in finished().items():
+            if s not in out:
+                out[s] = r
+                on_event(r["status"], r)
+
+    if mode in ("threads", "sync"):
+        import dask
+
+        nodes = build()
+        with ThreadPoolExecutor(1) as pool:
+            fut = pool.submit(dask.compute, *[nodes[s] for s in todo], scheduler=mode)
+            while True:
+                try:
+                    values = fut.result(timeout=0.25)
+                    break
+                except TimeoutError:
+                    poll(dict)
+        results = dict(zip(todo, values, strict=True))
+        for s, r in results.items():
+            if s not in out and on_event:
+                on_event(r["status"], r)
+        return results
+
+    from distributed import wait
+
+    with open_client(scheduler or "local", dashboard=dashboard) as client:
+        if dashboard:
+            result.dashboard = client.dashboard_link
+            if on_event:
+                on_event("dashboard", {"url": client.dashboard_link})
+        nodes = build()
+        futures = dict(zip(todo, client.compute([nodes[s] for s in todo]), strict=True))
+
+        def finished() -> dict[str, dict[str, Any]]:
+            return {s: f.result() for s, f in futures.items() if f.done()}
+
+        pending = list(futures.values())
+        while pending:
+            with contextlib.suppress(TimeoutError):
+                wait(pending, timeout=0.25)
+            pending = [f for f in pending if not f.done()]
+            poll(finished)
+        results = {s: f.result() for s, f in futures.items()}
+        for s, r in results.items():
+            if s not in out and on_event:
+                on_event(r["status"], r)
+        if keep_open is not None:
+            keep_open(client)
+        return results

@@ -1,0 +1,103 @@
+"""The Python API: ``Workflow.load(path).run()``."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from . import artifacts, graph, runner
+from .config import WorkflowConfig, load_workflow
+from .errors import ArtifactError, WorkflowError
+from .store import Store
+
+
+class Workflow:
+    """A loaded, validated workflow bound to its store.
+
+    >>> wf = Workflow.load("workflows/quick.toml", overrides={"recon.cutoff": 0.35})  # doctest: +SKIP
+    >>> wf.run().ok  # doctest: +SKIP
+    True
+    """
+
+    def __init__(self, config: WorkflowConfig):
+        self.config = config
+        self._plans: dict[str, graph.StagePlan] | None = None
+
+    @classmethod
+    def load(cls, path: str | Path, overrides: Mapping[str, Any] | None = None) -> Workflow:
+        return cls(load_workflow(path, overrides))
+
+    @property
+    def name(self) -> str:
+        return self.config.workflow.name
+
+    @property
+    def stages(self) -> list[str]:
+        return list(self.config.order)
+
+    @property
+    def store(self) -> Store:
+        return Store(self.config.store_url)
+
+    def plans(self) -> dict[str, graph.StagePlan]:
+        if self._plans is None:
+            self._plans = graph.plan(self.config)
+        return self._plans
+
+    def key(self, stage: str) -> str:
+        self._check(stage)
+        return self.plans()[stage].key
+
+    def run(self, scheduler: str | None = None, *, only: Iterable[str] = (), force: Iterable[str] = (),
+            **kwargs: Any) -> runner.RunResult:
+        return runner.run(self.config, scheduler=scheduler, only=only, force=force, **kwargs)
+
+    def status(self) -> dict[str, dict[str, Any]]:
+        return graph.status(self.config, self.plans())
+
+    def explain(self, stage: str) -> list[str]:
+        self._check(stage)
+        return graph.explain(self.config, stage, self.plans())
+
+    def meta(self, stage: str) -> dict[str, Any]:
+        """The stage's ``meta.json`` for its current key."""
+        self._check(stage)
+        p = self.plans()[stage]
+        meta = self.store.meta(p.task, p.key)
+        if meta is None:
+            failure = self.store.failure(p.task, p.key)
+            hint = f" (its last attempt failed: {failure['error']})" if failure else ""
+            raise ArtifactError(
+                f"stage {stage!r} has no artifact for its current key {p.key[:12]}{hint}; "
+                f"run: ctflow run {self.config.path.name} --only {stage}"
+            )
+        return meta
+
+    def artifact_path(self, stage: str) -> Path:
+        self.meta(stage)
+        p = self.plans()[stage]
+        return self.store.entry_path(p.task, p.key)
+
+    def artifact(self, stage: str):
+        """The opened artifact: a zarr group, a meshio.Mesh (or dict of them), or a dict."""
+        path = self.artifact_path(stage)
+        return artifacts.open_artifact(path, self.config.stages[stage].storage)
+
+    def array(self, stage: str, name: str | None = None):
+        """An array of a zarr artifact, as a dask array."""
+        import dask.array as da
+
+        group = self.artifact(stage)
+        return da.from_zarr(group[name or artifacts.main_array_name(group)])
+
+    def export(self, stage: str, out: str | Path) -> list[Path]:
+        path = self.artifact_path(stage)
+        return artifacts.export_artifact(path, self.config.stages[stage].storage, Path(out),
+                                         what=f"stage {stage!r}")
+
+    def _check(self, stage: str) -> None:
+        if stage not in self.config.stages:
+            raise WorkflowError(
+                f"{self.config.path.name}: no stage {stage!r}; stages are: {', '.join(self.config.order)}"
+            )

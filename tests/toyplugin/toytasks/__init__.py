@@ -1,0 +1,107 @@
+"""Toy tasks for the engine's tests: they know nothing of CT.
+
+``make``   writes a ramp volume ``value * arange`` of a given shape;
+``scale``  multiplies a volume chunk-parallel;
+``total``  sums a volume into a table;
+``sleepy`` waits (for kill and concurrency tests) and passes its input on;
+``boom``   fails on purpose.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import dask.array as da
+import numpy as np
+from pydantic import Field
+
+from ctflow import Params, StageContext, Task
+
+from .helpers import offset
+
+
+class MakeParams(Params):
+    shape: tuple[int, int, int] = (8, 8, 8)
+    value: float = Field(1.0, description="the ramp's slope")
+    seed: int = 0
+
+
+def make(ctx: StageContext):
+    n = int(np.prod(ctx.params.shape))
+    data = da.arange(n, dtype="float32", chunks=max(1, n // 4)).reshape(ctx.params.shape) * ctx.params.value
+    ctx.write_array("volume", data + offset(), main=True,
+                    image={"axes": ("z", "y", "x"), "scale": (1.0, 1.0, 1.0)})
+    return {"voxels": n}
+
+
+class ScaleParams(Params):
+    factor: float = Field(2.0, gt=0, le=10, description="a factor")
+    mode: str = "plain"
+
+
+def scale(ctx: StageContext):
+    vol = ctx.input().array()
+    ctx.write_array("volume", vol * ctx.params.factor, main=True)
+    return {"factor": ctx.params.factor}
+
+
+class TotalParams(Params):
+    pass
+
+
+def total(ctx: StageContext):
+    vol = ctx.input().array()
+    (s,) = ctx.compute([vol.sum()])
+    ctx.write_table({"rows": [{"sum": float(s)}]})
+    return {"sum": float(s)}
+
+
+class SleepyParams(Params):
+    seconds: float = 1.0
+    marker: str = ""
+
+
+def sleepy(ctx: StageContext):
+    if ctx.params.marker:
+        Path(ctx.params.marker).write_text(str(os.getpid()))
+    time.sleep(ctx.params.seconds)
+    vol = ctx.input().array()
+    ctx.write_array("volume", vol, main=True)
+    counter = Path(str(ctx.params.marker) + ".count") if ctx.params.marker else None
+    if counter is not None:
+        with open(counter, "a") as f:
+            f.write("x")
+    return {}
+
+
+class BoomParams(Params):
+    message: str = "boom"
+
+
+def boom(ctx: StageContext):
+    raise RuntimeError(ctx.params.message)
+
+
+class JoinParams(Params):
+    pass
+
+
+def join(ctx: StageContext):
+    a = ctx.input("a").array()
+    b = ctx.input("b").array()
+    ctx.write_array("volume", a + b, main=True)
+
+
+make_task = Task(name="make", version="1", params=MakeParams, output="zarr/volume", run=make)
+scale_task = Task(name="scale", version="1", params=ScaleParams, inputs={"input": "zarr/volume"},
+                  output="zarr/volume", run=scale)
+total_task = Task(name="total", version="1", params=TotalParams, inputs={"input": "zarr"},
+                  output="table", run=total)
+sleepy_task = Task(name="sleepy", version="1", params=SleepyParams, inputs={"input": "zarr/volume"},
+                   output="zarr/volume", run=sleepy)
+boom_task = Task(name="boom", version="1", params=BoomParams, inputs={"input": "zarr"},
+                 output="zarr/volume", run=boom)
+join_task = Task(name="join", version="1", params=JoinParams,
+                 inputs={"a": "zarr/volume", "b": "zarr/volume"}, output="zarr/volume", run=join)
