@@ -66,7 +66,12 @@ class SleepyParams(Params):
 def sleepy(ctx: StageContext):
     if ctx.params.marker:
         Path(ctx.params.marker).write_text(str(os.getpid()))
-    time.sleep(ctx.params.seconds)
+    # a "<marker>.fast" file cuts the wait short without changing the key
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < ctx.params.seconds:
+        if ctx.params.marker and Path(ctx.params.marker + ".fast").exists():
+            break
+        time.sleep(0.05)
     vol = ctx.input().array()
     ctx.write_array("volume", vol, main=True)
     counter = Path(str(ctx.params.marker) + ".count") if ctx.params.marker else None

@@ -1,0 +1,55 @@
+"""Shared fixtures: the toy task plugin, a real LocalCluster, workflow files."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+TOY = Path(__file__).parent / "toyplugin"
+
+# The toy tasks are a real plugin: a dist-info with entry points on sys.path.
+# Subprocesses and dask workers find it through PYTHONPATH.
+if str(TOY) not in sys.path:
+    sys.path.insert(0, str(TOY))
+os.environ["PYTHONPATH"] = os.pathsep.join([str(TOY), *filter(None, [os.environ.get("PYTHONPATH")])])
+os.environ.pop("CTFLOW_SCHEDULER", None)
+
+
+@pytest.fixture(scope="session")
+def cluster_address():
+    """A real dask.distributed LocalCluster: 2 worker processes, 1 thread each."""
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                           worker_dashboard_address=None, silence_logs=40)
+    yield cluster.scheduler_address
+    cluster.close()
+
+
+@pytest.fixture
+def write_workflow(tmp_path):
+    """write_workflow(text, name="workflow.toml") -> path of a workflow file in tmp_path."""
+
+    def write(text: str, name: str = "workflow.toml") -> Path:
+        path = tmp_path / name
+        path.write_text(textwrap.dedent(text))
+        return path
+
+    return write
+
+
+def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, timeout: float = 120):
+    """Run the real ``ctflow`` CLI in a subprocess."""
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "ctflow.cli", *map(str, args)], cwd=cwd, env=full_env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def cli():
+    return run_cli

@@ -1,0 +1,110 @@
+"""Cache keys: canonical parameters, code versions through the AST."""
+
+from __future__ import annotations
+
+import os
+import sys
+import textwrap
+
+import pytest
+
+from ctflow import keys
+
+
+def test_equal_floats_give_one_key():
+    a = keys.stage_key("t", "1", {"cutoff": 0.30, "n": 1.0}, {})
+    b = keys.stage_key("t", "1", {"n": 1, "cutoff": 0.3}, {})
+    assert a == b
+
+
+@pytest.mark.parametrize("change", [
+    ("task", "u"), ("version", "2"), ("params", {"cutoff": 0.31}), ("inputs", {"input": "abc"}),
+    ("extra", {"chunks": [1, 2, 3]}),
+])
+def test_every_part_changes_the_key(change):
+    base = {"task": "t", "version": "1", "params": {"cutoff": 0.3}, "inputs": {}, "extra": {}}
+    ref = keys.stage_key(base["task"], base["version"], base["params"], base["inputs"], base["extra"])
+    base[change[0]] = change[1]
+    assert keys.stage_key(base["task"], base["version"], base["params"], base["inputs"], base["extra"]) != ref
+
+
+def test_key_parts_decode_back():
+    parts = keys.key_parts("t", "1+abc", {"b": 2, "a": 0.5}, {"input": "k"}, {"chunks": [2]})
+    assert parts["params"] == {"a": 0.5, "b": 2}
+    assert keys.stage_key("t", "1+abc", {"b": 2, "a": 0.5}, {"input": "k"}, {"chunks": [2]}) == keys.hash_struct(
+        [parts["tag"], parts["task"], parts["code_version"], parts["params"], parts["inputs"], parts["extra"]]
+    )
+
+
+def test_unhashable_values_are_refused():
+    with pytest.raises(TypeError, match="cannot hash"):
+        keys.canonical({"a": object()})
+
+
+def _write(path, text):
+    path.write_text(textwrap.dedent(text))
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))
+
+
+@pytest.fixture
+def package(tmp_path, monkeypatch):
+    root = tmp_path / "pkgroot"
+    pkg = root / "kvpkg"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    _write(pkg / "helper.py", '''
+        def h():
+            return 1
+    ''')
+    _write(pkg / "stage.py", '''
+        """The stage."""
+        from .helper import h
+
+        def run(ctx):
+            # a comment
+            return h()
+    ''')
+    monkeypatch.syspath_prepend(str(root))
+    yield pkg
+    for name in list(sys.modules):
+        if name.startswith("kvpkg"):
+            del sys.modules[name]
+
+
+def test_docstrings_and_comments_do_not_change_the_code_version(package):
+    v1 = keys.code_version("1", "kvpkg.stage")
+    _write(package / "stage.py", '''
+        """The stage, now documented at length."""
+        from .helper import h
+
+        def run(ctx):
+            """Run it."""
+            return h()   # the same code
+    ''')
+    assert keys.code_version("1", "kvpkg.stage") == v1
+
+
+def test_code_edits_change_the_code_version(package):
+    v1 = keys.code_version("1", "kvpkg.stage")
+    _write(package / "stage.py", '''
+        from .helper import h
+
+        def run(ctx):
+            return h() + 1
+    ''')
+    assert keys.code_version("1", "kvpkg.stage") != v1
+
+
+def test_helper_module_edits_change_the_code_version(package):
+    v1 = keys.code_version("1", "kvpkg.stage")
+    assert set(keys.module_closure("kvpkg.stage")) == {"kvpkg.stage", "kvpkg.helper"}
+    _write(package / "helper.py", '''
+        def h():
+            return 2
+    ''')
+    assert keys.code_version("1", "kvpkg.stage") != v1
+
+
+def test_declared_version_is_part_of_the_code_version(package):
+    assert keys.code_version("1", "kvpkg.stage") != keys.code_version("2", "kvpkg.stage")

@@ -1,0 +1,189 @@
+"""The store under crashes and concurrency: SIGKILL, two runs, stale locks, gc."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ctflow import Workflow
+from ctflow.store import Lock, Store
+
+KILL = """
+[workflow]
+name = "kill"
+store = "store"
+chunks = [2, 8, 8]
+
+[stages.a]
+task = "make"
+shape = [4, 8, 8]
+
+[stages.slow]
+task = "sleepy"
+input = "a"
+seconds = {seconds}
+marker = "{marker}"
+
+[stages.after]
+task = "scale"
+input = "slow"
+"""
+
+
+def _wait_for(path: Path, timeout: float = 60) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"{path} never appeared")
+        time.sleep(0.05)
+
+
+def _popen_run(path: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "ctflow.cli", "run", str(path), "--json", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+
+
+def test_sigkill_mid_stage_leaves_no_entry_and_next_run_recomputes_only_that(write_workflow, tmp_path):
+    marker = tmp_path / "started"
+    path = write_workflow(KILL.format(seconds=30, marker=marker))
+    proc = _popen_run(path)  # the default scheduler: a LocalCluster of worker processes
+    _wait_for(marker, timeout=90)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    wf = Workflow.load(path)
+    store = wf.store
+    assert store.has("make", wf.key("a"))
+    assert not store.has("sleepy", wf.key("slow"))
+    assert not store.entry_path("sleepy", wf.key("slow")).exists(), "a partial entry was left"
+    leftovers = list((store.root / "sleepy").glob(".tmp-*"))
+    assert leftovers, "the killed stage should have left only a temporary directory"
+    # the next run takes over the dead worker's lock and recomputes only what is missing
+    lock = store.lock_path("sleepy", wf.key("slow"))
+    if lock.exists():
+        assert Lock.is_stale(lock)[0] or Lock.holder(lock)["pid"] != proc.pid
+    Path(str(marker) + ".fast").touch()
+    done = _popen_run(path, "--scheduler", "threads")
+    out, err = done.communicate(timeout=120)
+    doc = json.loads(out)
+    assert {n: s["status"] for n, s in doc["stages"].items()} == {
+        "a": "cached", "slow": "computed", "after": "computed"}, err
+    assert store.verify("sleepy", wf.key("slow")) == []
+    report = store.gc()
+    assert report["leftovers_removed"] >= 1
+    assert not list((store.root / "sleepy").glob(".tmp-*"))
+
+
+def test_two_concurrent_runs_compute_each_stage_once(write_workflow, tmp_path):
+    marker = tmp_path / "m"
+    path = write_workflow(KILL.format(seconds=2, marker=marker))
+    p1 = _popen_run(path, "--scheduler", "threads")
+    p2 = _popen_run(path, "--scheduler", "threads")
+    docs = []
+    for p in (p1, p2):
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+        docs.append(json.loads(out))
+    assert Path(str(marker) + ".count").read_text() == "x", "the slow stage ran more than once"
+    for stage in ("a", "slow", "after"):
+        states = sorted(d["stages"][stage]["status"] for d in docs)
+        assert states == ["cached", "computed"], (stage, states)
+        assert docs[0]["stages"][stage]["key"] == docs[1]["stages"][stage]["key"]
+
+
+def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
+    path = tmp_path / "locks" / "t-k.lock"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"token": "old", "pid": dead.pid, "host": os.uname().nodename}))
+    assert Lock.is_stale(path)[0]
+    lock = Lock(path)
+    lock.acquire(timeout=5)
+    assert json.loads(path.read_text())["token"] == lock.token
+    lock.release()
+    assert not path.exists()
+
+
+def test_live_lock_makes_others_wait(tmp_path):
+    from ctflow.errors import LockTimeout
+
+    path = tmp_path / "l.lock"
+    holder = Lock(path)
+    holder.acquire()
+    assert not Lock.is_stale(path)[0]
+    with pytest.raises(LockTimeout, match="held by pid"):
+        Lock(path).acquire(timeout=0.3)
+    holder.release()
+    other = Lock(path)
+    other.acquire(timeout=1)
+    other.release()
+
+
+def test_lock_without_heartbeat_is_stale(tmp_path, monkeypatch):
+    import ctflow.store as st
+
+    path = tmp_path / "l.lock"
+    path.write_text(json.dumps({"token": "x", "pid": 1, "host": "another-host"}))
+    assert not Lock.is_stale(path)[0]
+    old = time.time() - st.STALE_AFTER_S - 5
+    os.utime(path, (old, old))
+    assert Lock.is_stale(path) == (True, f"no heartbeat for {st.STALE_AFTER_S + 5:.0f} s")
+
+
+def test_entry_without_meta_does_not_exist(tmp_path):
+    store = Store(tmp_path)
+    d = store.entry_path("t", "k")
+    d.mkdir(parents=True)
+    (d / "data.bin").write_bytes(b"partial")
+    assert not store.has("t", "k")
+    (d / "meta.json").write_text("{not json")
+    assert not store.has("t", "k")
+    assert list(store.entries()) == []
+
+
+def test_gc_keeps_what_kept_runs_use(write_workflow, cli):
+    path = write_workflow("""
+        [workflow]
+        name = "gc"
+        store = "store"
+        chunks = [4, 8, 8]
+
+        [stages.a]
+        task = "make"
+        shape = [8, 16, 16]
+
+        [stages.b]
+        task = "scale"
+        input = "a"
+        factor = 2.0
+    """)
+    keys = {}
+    for f in (2.0, 3.0, 4.0):
+        wf = Workflow.load(path, overrides={"b.factor": f})
+        wf.run("sync")
+        keys[f] = wf.key("b")
+    store = wf.store
+    assert len(list(store.entries("scale"))) == 3
+    dry = json.loads(cli("gc", path, "--keep-runs", "1", "--dry-run", "--json").stdout)
+    assert len(dry["removed"]) == 2 and len(list(store.entries("scale"))) == 3
+    report = json.loads(cli("gc", path, "--keep-runs", "1", "--json").stdout)
+    assert sorted(report["removed"]) == sorted(f"scale/{keys[f]}" for f in (2.0, 3.0))
+    left = {e.key for e in store.entries()}
+    assert left == {keys[4.0], Workflow.load(path).key("a")}
+    assert len(store.runs()) == 1
+    # --max-size removes least recently used first, and only until the store fits
+    for f in (5.0, 6.0):
+        Workflow.load(path, overrides={"b.factor": f}).run("sync")
+    sizes = {e.key: e.size for e in store.entries()}
+    total = sum(sizes.values())
+    report = store.gc(keep_runs=0, max_size=total - 1)
+    assert report["removed"] == [f"scale/{keys[4.0]}"], report
+    proc = cli("gc", path, "--max-size", "lots")
+    assert proc.returncode == 2 and "--max-size 'lots': expected a size such as 500M" in proc.stderr
