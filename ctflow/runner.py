@@ -207,7 +207,7 @@ def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | Non
     cluster = LocalCluster(
         n_workers=n, threads_per_worker=1, processes=True, memory_limit=memory,
         dashboard_address="127.0.0.1:0" if dashboard else None, silence_logs=logging.ERROR,
-        worker_dashboard_address=None,
+        worker_dashboard_address=None, preload=["ctflow._worker"],
     )
     client = Client(cluster)
     try:

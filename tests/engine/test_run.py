@@ -290,3 +290,32 @@ def test_graph_files(write_workflow, tmp_path, cli):
     dot = (tmp_path / "g.dot").read_text()
     assert '"a" -> "b"' in dot and "cached" in dot and "missing" in dot
     assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_dashboard_url_is_served_until_ctrl_c(write_workflow):
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    path = write_workflow(TOY)
+    proc = subprocess.Popen([sys.executable, "-m", "ctflow.cli", "run", str(path), "--dashboard"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+    url = None
+    for line in proc.stderr:
+        m = re.search(r"press Ctrl-C", line)
+        if "dask dashboard:" in line:
+            url = line.split("dask dashboard:")[1].strip()
+        if m:
+            break
+    assert url and url.startswith("http://127.0.0.1:"), url
+    # the cluster is still up after the run: its dashboard answers
+    with urllib.request.urlopen(url.replace("/status", "/info/main/workers.html"), timeout=30) as r:
+        assert r.status == 200
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert "computed" in out

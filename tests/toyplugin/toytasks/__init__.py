@@ -4,7 +4,9 @@
 ``scale``  multiplies a volume chunk-parallel;
 ``total``  sums a volume into a table;
 ``sleepy`` waits (for kill and concurrency tests) and passes its input on;
-``boom``   fails on purpose.
+``boom``   fails on purpose;
+``npyvolume``, ``npylabels`` write a .npy file as a zarr volume or labels (fixtures for
+the stages downstream of reconstruction).
 """
 
 from __future__ import annotations
@@ -110,3 +112,40 @@ boom_task = Task(name="boom", version="1", params=BoomParams, inputs={"input": "
                  output="zarr/volume", run=boom)
 join_task = Task(name="join", version="1", params=JoinParams,
                  inputs={"a": "zarr/volume", "b": "zarr/volume"}, output="zarr/volume", run=join)
+
+
+class NpyParams(Params):
+    path: str
+    spacing: float = 1.0
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _npy(ctx: StageContext, name: str):
+    data = np.load(Path(ctx.params.path) if Path(ctx.params.path).is_absolute()
+                   else ctx.workflow_dir / ctx.params.path, mmap_mode="r")
+    s = ctx.params.spacing
+    ctx.write_array(name, da.from_array(data, chunks=ctx.default_chunks(data.shape)), main=True,
+                    image={"axes": ("z", "y", "x"), "scale": (s, s, s), "translation": ctx.params.origin})
+    ctx.group().attrs["spacing_mm"] = [s, s, s]
+    ctx.group().attrs["origin_mm"] = list(ctx.params.origin)
+
+
+def npy_volume(ctx: StageContext):
+    _npy(ctx, "volume")
+
+
+def npy_labels(ctx: StageContext):
+    _npy(ctx, "labels")
+
+
+def _npy_fingerprint(params, workflow_dir):
+    p = Path(params.path) if Path(params.path).is_absolute() else Path(workflow_dir) / params.path
+    st = p.stat()
+    return {"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+# test fixtures for the stages downstream of a volume: a .npy file as a volume or labels
+npyvolume_task = Task(name="npyvolume", version="1", params=NpyParams, output="zarr/volume", run=npy_volume,
+                      fingerprint=_npy_fingerprint)
+npylabels_task = Task(name="npylabels", version="1", params=NpyParams, output="zarr/labels", run=npy_labels,
+                      fingerprint=_npy_fingerprint)
