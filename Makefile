@@ -3,8 +3,8 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 CTFLOW  = $(VENV)/bin/ctflow
-# Debian packages that some tests use: pymeshlab's OpenGL runtime, CalculiX, Chromium
-DEB_PACKAGES ?= libgl1 libopengl0 libglib2.0-0 calculix-ccx chromium chromium-driver
+# Debian packages that some tests use (pymeshlab's OpenGL runtime); more join as stages need them
+DEB_PACKAGES ?= libgl1 libopengl0 libglib2.0-0
 
 .PHONY: install system-packages demo test bench lint clean
 

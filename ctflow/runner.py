@@ -192,7 +192,7 @@ def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | Non
 
     if scheduler_mode(scheduler) == "address":
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=os.environ.get("CTFLOW_CONNECT_TIMEOUT", "10s"))
         except OSError as e:
             raise WorkflowError(f"--scheduler {scheduler}: cannot connect: {e}") from e
         try:

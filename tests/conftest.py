@@ -53,3 +53,21 @@ def run_cli(*args: str, cwd: Path | None = None, env: dict | None = None, timeou
 @pytest.fixture
 def cli():
     return run_cli
+
+
+def _require(condition: bool, reason: str) -> None:
+    """Skip with ``reason`` when ``condition`` is false; in CI (CI=true), fail instead."""
+    if condition:
+        return
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"required in CI: {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture
+def require():
+    """require(condition, reason): a test's external need (a Debian package, say).
+
+    Outside CI a missing need skips the test with its reason; in CI it fails.
+    """
+    return _require

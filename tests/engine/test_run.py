@@ -319,3 +319,28 @@ def test_dashboard_url_is_served_until_ctrl_c(write_workflow):
     assert proc.returncode == 0, err
     assert "Traceback" not in err
     assert "computed" in out
+
+
+def test_existing_scheduler_by_address_is_left_running(write_workflow, cluster_address, cli):
+    from distributed import Client
+
+    path = write_workflow(TOY)
+    proc = cli("run", path, "--scheduler", cluster_address, "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert {s["status"] for s in json.loads(proc.stdout)["stages"].values()} == {"computed"}
+    with Client(cluster_address, timeout="10s") as client:
+        assert len(client.scheduler_info()["workers"]) == 2
+    ref = Workflow.load(path)
+    local = json.loads(cli("run", path, "--scheduler", "sync", "--json").stdout)
+    assert {n: s["key"] for n, s in local["stages"].items()} == {n: ref.key(n) for n in ref.stages}
+
+
+def test_bad_scheduler_is_one_line(write_workflow, cli):
+    path = write_workflow(TOY)
+    proc = cli("run", path, "--scheduler", "bogus")
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == ("ctflow: --scheduler 'bogus': must be local, threads, sync or a scheduler "
+                                   "address such as tcp://127.0.0.1:8786")
+    proc = cli("run", path, "--scheduler", "tcp://127.0.0.1:9", env={"CTFLOW_CONNECT_TIMEOUT": "2s"})
+    assert proc.returncode == 2 and proc.stderr.startswith("ctflow: --scheduler tcp://127.0.0.1:9: cannot connect")
+    assert len(proc.stderr.strip().splitlines()) == 1
