@@ -144,6 +144,58 @@ def run(
 
 
 @app.command()
+def sweep(
+    workflow: WorkflowArg,
+    param: Annotated[list[str] | None, typer.Option("--param", help="STAGE.KEY=V1,V2,... or STAGE.KEY=START:STOP:STEP; may repeat (a full grid)")] = None,
+    set_: SetOpt = None,
+    scheduler: Annotated[str | None, typer.Option(help="local | threads | sync | tcp://HOST:PORT")] = None,
+    out: Annotated[Path | None, typer.Option("-o", "--output", help="results.csv; .json, .png and .svg are written beside it")] = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Run a grid of parameter variants as one dask graph, sharing cached stages."""
+    from .config import parse_override
+    from .sweep import parse_param
+    from .sweep import sweep as run_sweep
+
+    params: dict[str, list[Any]] = {}
+    for text in param or []:
+        k, values = parse_param(text)
+        params[k] = values
+    overrides = dict(parse_override(t) for t in set_ or [])
+    with _Progress([]) as progress:
+        result = run_sweep(workflow, params, overrides=overrides, scheduler=scheduler, on_event=progress)
+    if out is not None:
+        if out.suffix.lower() != ".csv":
+            raise CtflowError(f"-o {out}: give a .csv path; the .json, .png and .svg are written beside it")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        result.write_csv(out)
+        out.with_suffix(".json").write_text(json.dumps(result.to_json(), indent=1))
+        result.plot(out)
+    if json_:
+        _print_json(result.to_json())
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        metrics = result.metric_names()
+        table = Table(title=f"sweep of {result.workflow}: {len(result.variants)} variants, {result.seconds:.1f} s")
+        for col in [*result.params, "status", *metrics]:
+            table.add_column(col)
+        for v in result.variants:
+            cells = [str(v["params"][k]) for k in result.params] + [v["status"]]
+            for m in metrics:
+                val = v["metrics"].get(m, "")
+                cells.append(f"{val:.4g}" if isinstance(val, float) else str(val))
+            table.add_row(*cells)
+        Console().print(table)
+    if not result.ok:
+        for v in result.variants:
+            if v["status"] != "ok":
+                _err(f"variant {v['params']} failed at {', '.join(v['failed'])}")
+        raise typer.Exit(1)
+
+
+@app.command()
 def status(workflow: WorkflowArg, set_: SetOpt = None, json_: JsonOpt = False) -> None:
     """Say which stages are cached, stale or missing."""
     wf = _load(workflow, set_)

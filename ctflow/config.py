@@ -90,6 +90,7 @@ class WorkflowConfig:
     stages: dict[str, StageSpec]
     order: list[str]  # topological
     overrides: dict[str, Any]
+    sweep: dict[str, Any] = field(default_factory=dict)  # the [sweep] table, unexpanded
 
     @property
     def directory(self) -> Path:
@@ -248,7 +249,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any]) -> set[tuple[str, ...]]:
+def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any],
+                     source: str = OVERRIDE_SOURCE) -> set[tuple[str, ...]]:
     touched: set[tuple[str, ...]] = set()
     stages = doc.setdefault("stages", {})
     for dotted, value in overrides.items():
@@ -262,20 +264,16 @@ def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any]) -> set[t
         else:
             if parts[0] not in stages:
                 known = ", ".join(stages) or "none"
-                raise WorkflowError(
-                    f"{OVERRIDE_SOURCE} {dotted}: no stage {parts[0]!r}; stages are: {known}"
-                )
+                raise WorkflowError(f"{source} {dotted}: no stage {parts[0]!r}; stages are: {known}")
             path = ("stages",) + parts
             table = stages[parts[0]]
             rest = parts[1:]
         if not rest:
-            raise WorkflowError(f"{OVERRIDE_SOURCE} {dotted}: name a key inside the table")
+            raise WorkflowError(f"{source} {dotted}: name a key inside the table")
         for p in rest[:-1]:
             nxt = table.setdefault(p, {})
             if not isinstance(nxt, dict):
-                raise WorkflowError(
-                    f"{OVERRIDE_SOURCE} {dotted}: {p!r} is a {type(nxt).__name__}, not a table"
-                )
+                raise WorkflowError(f"{source} {dotted}: {p!r} is a {type(nxt).__name__}, not a table")
             table = nxt
         table[rest[-1]] = value
         touched.add(path)
@@ -285,8 +283,12 @@ def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any]) -> set[t
 # ---------------------------------------------------------------- loading
 
 
-def load_workflow(path: str | Path, overrides: Mapping[str, Any] | None = None) -> WorkflowConfig:
-    """Read, override and validate a workflow file."""
+def load_workflow(path: str | Path, overrides: Mapping[str, Any] | None = None, *,
+                  source: str = OVERRIDE_SOURCE) -> WorkflowConfig:
+    """Read, override and validate a workflow file.
+
+    ``source`` names the overrides in error messages (``--set``, ``--param``).
+    """
     path = Path(path)
     src = str(path)
     try:
@@ -300,17 +302,18 @@ def load_workflow(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     except tomllib.TOMLDecodeError as e:
         raise WorkflowError(f"{src}: invalid TOML: {e}") from e
     overrides = dict(overrides or {})
-    touched = _apply_overrides(doc, overrides)
+    sweep = doc.pop("sweep", None)
+    touched = _apply_overrides(doc, overrides, source)
 
     def source_of(loc: tuple[str, ...]) -> str:
         for n in range(len(loc), 0, -1):
             if loc[:n] in touched:
-                return OVERRIDE_SOURCE
+                return source
         return src
 
     for top in doc:
         if top not in ("workflow", "stages"):
-            raise WorkflowError(f"{src}: {top}: unknown table; accepted: workflow, stages")
+            raise WorkflowError(f"{src}: {top}: unknown table; accepted: workflow, stages, sweep")
     if "workflow" not in doc or not isinstance(doc["workflow"], dict):
         raise WorkflowError(f"{src}: workflow: a [workflow] table with a name is required")
     try:
@@ -415,7 +418,10 @@ def load_workflow(path: str | Path, overrides: Mapping[str, Any] | None = None) 
                     f"{produced}, but slot {slot!r} of task {spec.task.name!r} takes {acc}"
                 )
     order = _toposort(src, specs)
-    return WorkflowConfig(path=path.resolve(), workflow=section, stages=specs, order=order, overrides=overrides)
+    if sweep is not None and not isinstance(sweep, dict):
+        raise WorkflowError(f"{src}: sweep: must be a table of \"STAGE.KEY\" = [values] or \"start:stop:step\"")
+    return WorkflowConfig(path=path.resolve(), workflow=section, stages=specs, order=order, overrides=overrides,
+                          sweep=dict(sweep or {}))
 
 
 def _toposort(src: str, specs: Mapping[str, StageSpec]) -> list[str]:

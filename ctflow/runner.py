@@ -236,25 +236,27 @@ def _jobs(config: WorkflowConfig, plans: Mapping[str, StagePlan], run_id: str, m
 ProgressCallback = Callable[[str, Mapping[str, Any]], None]
 
 
-def run(
-    config: WorkflowConfig,
-    *,
-    scheduler: str | None = None,
-    only: Iterable[str] = (),
-    force: Iterable[str] = (),
-    dashboard: bool = False,
-    on_event: ProgressCallback | None = None,
-    keep_open: Callable[[Any], None] | None = None,
-) -> RunResult:
-    """Compute every stage that is not cached (see the module docstring)."""
-    t0 = time.perf_counter()
-    only, force = list(only), list(force)
+@dataclass
+class _Variant:
+    """One workflow configuration inside a (possibly multi-variant) run."""
+
+    config: WorkflowConfig
+    plans: dict[str, StagePlan]
+    selected: list[str]
+    forced: set[str]
+    store: Store
+    run_id: str
+    record: dict[str, Any]
+    result: RunResult
+    done: dict[str, dict[str, Any]] = field(default_factory=dict)
+    node_of: dict[str, str] = field(default_factory=dict)
+
+
+def _prepare(config: WorkflowConfig, only: list[str], force: list[str], scheduler: str | None) -> _Variant:
     for flag, names in (("--only", only), ("--force", force)):
         for s in names:
             if s not in config.stages:
                 raise WorkflowError(f"{flag} {s}: no such stage; stages are: {', '.join(config.order)}")
-    scheduler = scheduler or os.environ.get(SCHEDULER_ENV) or config.workflow.scheduler
-    mode = scheduler_mode(scheduler)
     plans = plan(config)
     selected = config.order
     if only:
@@ -266,100 +268,150 @@ def run(
     for s in force:
         forced.update(config.downstream(s))
     forced &= set(selected)
-
     store = Store(config.store_url)
     store.root.mkdir(parents=True, exist_ok=True)
     run_id = store.new_run_id()
     record = {"id": run_id, "workflow": config.workflow.name, "file": str(config.path), "started": now_iso(),
               "finished": None, "scheduler": scheduler or "local", "host": socket.gethostname(),
-              "overrides": {k: v for k, v in config.overrides.items()},
+              "overrides": dict(config.overrides),
               "stages": {s: {"task": plans[s].task, "key": plans[s].key} for s in selected}}
     store.write_run(record)
-    result = RunResult(config.workflow.name, str(store.root), run_id)
-    done: dict[str, dict[str, Any]] = {}
-    for s in selected:
-        p = plans[s]
-        if s not in forced and store.has(p.task, p.key):
-            done[s] = {"stage": s, "task": p.task, "key": p.key, "status": "cached", "seconds": 0.0,
-                       "artifact": str(store.entry_path(p.task, p.key))}
-            if on_event:
-                on_event("cached", done[s])
-    todo = [s for s in selected if s not in done]
+    return _Variant(config, plans, list(selected), forced, store, run_id, record,
+                    RunResult(config.workflow.name, str(store.root), run_id))
+
+
+def run(config: WorkflowConfig, **kwargs: Any) -> RunResult:
+    """Compute every stage of one workflow that is not cached (see the module docstring)."""
+    return run_many([config], **kwargs)[0]
+
+
+def run_many(
+    configs: list[WorkflowConfig],
+    *,
+    scheduler: str | None = None,
+    only: Iterable[str] = (),
+    force: Iterable[str] = (),
+    dashboard: bool = False,
+    on_event: ProgressCallback | None = None,
+    keep_open: Callable[[Any], None] | None = None,
+) -> list[RunResult]:
+    """Run several variants of a workflow as one dask graph.
+
+    Stages with the same key in several variants (a sweep's shared upstream)
+    are one task, computed once; the variants' other stages run concurrently.
+    Each variant gets its own run record and result; a failed variant does not
+    stop the others.
+    """
+    t0 = time.perf_counter()
+    only, force = list(only), list(force)
+    scheduler = scheduler or os.environ.get(SCHEDULER_ENV) or configs[0].workflow.scheduler
+    mode = scheduler_mode(scheduler)
+    variants = [_prepare(c, only, force, scheduler) for c in configs]
+    nodes: dict[str, dict[str, Any]] = {}  # dask key -> {"job", "ups": [dask key | cached result]}
+    for v in variants:
+        jobs = _jobs(v.config, v.plans, v.run_id, mode, v.forced)
+        for s in v.selected:
+            p = v.plans[s]
+            if s not in v.forced and v.store.has(p.task, p.key):
+                v.done[s] = {"stage": s, "task": p.task, "key": p.key, "status": "cached", "seconds": 0.0,
+                             "artifact": str(v.store.entry_path(p.task, p.key))}
+                if on_event:
+                    on_event("cached", v.done[s])
+                continue
+            dk = p.dask_key
+            v.node_of[s] = dk
+            if dk in nodes:
+                nodes[dk]["job"]["force"] |= jobs[s]["force"]
+                continue
+            ups = [v.node_of[up] if up in v.node_of else v.done[up]
+                   for up in v.config.stages[s].inputs.values()]
+            nodes[dk] = {"job": jobs[s], "ups": ups}
     try:
-        if todo:
-            jobs = _jobs(config, plans, run_id, mode, forced)
-            done.update(_execute(config, plans, jobs, todo, done, mode, scheduler, store, run_id,
-                                 dashboard=dashboard, on_event=on_event, result=result, keep_open=keep_open))
+        if nodes:
+            results = _execute(nodes, mode, scheduler, variants, dashboard=dashboard, on_event=on_event,
+                               keep_open=keep_open)
+            for v in variants:
+                for s, dk in v.node_of.items():
+                    v.done[s] = results[dk]
     finally:
-        for s in selected:
-            if s in done:
-                d = done[s]
-                result.stages[s] = StageResult(s, d["task"], d["key"], d["status"], d.get("seconds", 0.0),
-                                               d["artifact"], d.get("error"))
-                record["stages"][s]["status"] = d["status"]
-        record["finished"] = now_iso()
-        record["status"] = "ok" if result.ok and len(result.stages) == len(selected) else "failed"
-        store.write_run(record)
-        store.finish_run(run_id)
-    result.seconds = time.perf_counter() - t0
-    return result
+        for v in variants:
+            for s in v.selected:
+                if s in v.done:
+                    d = v.done[s]
+                    v.result.stages[s] = StageResult(s, d["task"], d["key"], d["status"], d.get("seconds", 0.0),
+                                                     d["artifact"], d.get("error"))
+                    v.record["stages"][s]["status"] = d["status"]
+            v.record["finished"] = now_iso()
+            v.record["status"] = "ok" if v.result.ok and len(v.result.stages) == len(v.selected) else "failed"
+            v.store.write_run(v.record)
+            v.store.finish_run(v.run_id)
+            v.result.seconds = time.perf_counter() - t0
+            if dashboard:
+                v.result.dashboard = variants[0].result.dashboard
+    return [v.result for v in variants]
 
 
-def _execute(config, plans, jobs, todo, done, mode, scheduler, store, run_id, *, dashboard, on_event,
-             result, keep_open) -> dict[str, dict[str, Any]]:
+def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None, variants: list[_Variant], *,
+             dashboard: bool, on_event: ProgressCallback | None,
+             keep_open: Callable[[Any], None] | None) -> dict[str, dict[str, Any]]:
     from dask import delayed
 
-    def build():
-        nodes: dict[str, Any] = {}
-        for s in todo:
-            ups = []
-            for up in config.stages[s].inputs.values():
-                ups.append(nodes[up] if up in nodes else done[up])
-            nodes[s] = delayed(execute_stage, pure=False)(jobs[s], *ups, dask_key_name=plans[s].dask_key)
-        return nodes
+    def build() -> dict[str, Any]:
+        built: dict[str, Any] = {}
+        for dk, node in nodes.items():  # insertion order is topological
+            ups = [built[u] if isinstance(u, str) else u for u in node["ups"]]
+            built[dk] = delayed(execute_stage, pure=False)(node["job"], *ups, dask_key_name=dk)
+        return built
 
-    out: dict[str, dict[str, Any]] = {}
+    seen: set[str] = set()
 
     def poll(finished: Callable[[], dict[str, dict[str, Any]]]) -> None:
         if on_event is None:
             return
-        for s, info in store.read_progress(run_id).items():
-            on_event("progress", info)
-        for s, r in finished().items():
-            if s not in out:
-                out[s] = r
+        for v in variants:
+            for info in v.store.read_progress(v.run_id).values():
+                on_event("progress", info)
+        for dk, r in finished().items():
+            if dk not in seen:
+                seen.add(dk)
                 on_event(r["status"], r)
 
+    def report(results: dict[str, dict[str, Any]]) -> None:
+        for dk, r in results.items():
+            if dk not in seen and on_event:
+                seen.add(dk)
+                on_event(r["status"], r)
+
+    keys = list(nodes)
     if mode in ("threads", "sync"):
         import dask
 
-        nodes = build()
+        built = build()
         with ThreadPoolExecutor(1) as pool:
-            fut = pool.submit(dask.compute, *[nodes[s] for s in todo], scheduler=mode)
+            fut = pool.submit(dask.compute, *[built[k] for k in keys], scheduler=mode)
             while True:
                 try:
                     values = fut.result(timeout=0.25)
                     break
                 except TimeoutError:
                     poll(dict)
-        results = dict(zip(todo, values, strict=True))
-        for s, r in results.items():
-            if s not in out and on_event:
-                on_event(r["status"], r)
+        results = dict(zip(keys, values, strict=True))
+        report(results)
         return results
 
     from distributed import wait
 
     with open_client(scheduler or "local", dashboard=dashboard) as client:
         if dashboard:
-            result.dashboard = client.dashboard_link
+            for v in variants:
+                v.result.dashboard = client.dashboard_link
             if on_event:
                 on_event("dashboard", {"url": client.dashboard_link})
-        nodes = build()
-        futures = dict(zip(todo, client.compute([nodes[s] for s in todo]), strict=True))
+        built = build()
+        futures = dict(zip(keys, client.compute([built[k] for k in keys]), strict=True))
 
         def finished() -> dict[str, dict[str, Any]]:
-            return {s: f.result() for s, f in futures.items() if f.done()}
+            return {k: f.result() for k, f in futures.items() if f.done()}
 
         pending = list(futures.values())
         while pending:
@@ -367,10 +419,8 @@ def _execute(config, plans, jobs, todo, done, mode, scheduler, store, run_id, *,
                 wait(pending, timeout=0.25)
             pending = [f for f in pending if not f.done()]
             poll(finished)
-        results = {s: f.result() for s, f in futures.items()}
-        for s, r in results.items():
-            if s not in out and on_event:
-                on_event(r["status"], r)
+        results = {k: f.result() for k, f in futures.items()}
+        report(results)
         if keep_open is not None:
             keep_open(client)
         return results

@@ -25,8 +25,9 @@ class Workflow:
         self._plans: dict[str, graph.StagePlan] | None = None
 
     @classmethod
-    def load(cls, path: str | Path, overrides: Mapping[str, Any] | None = None) -> Workflow:
-        return cls(load_workflow(path, overrides))
+    def load(cls, path: str | Path, overrides: Mapping[str, Any] | None = None, *,
+             source: str = "--set") -> Workflow:
+        return cls(load_workflow(path, overrides, source=source))
 
     @property
     def name(self) -> str:

@@ -46,7 +46,7 @@ class ScaleParams(Params):
 def scale(ctx: StageContext):
     vol = ctx.input().array()
     ctx.write_array("volume", vol * ctx.params.factor, main=True)
-    return {"factor": ctx.params.factor}
+    return {"applied": ctx.params.factor}
 
 
 class TotalParams(Params):
