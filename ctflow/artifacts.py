@@ -95,12 +95,27 @@ def write_meshes(entry: Path, meshes: Mapping[str, Any], sidecar: Mapping[str, A
 
     d = entry / MESH_DIR
     d.mkdir(parents=True, exist_ok=True)
+    import numpy as np
+
     files = {}
+    sets = {}
     for name, mesh in meshes.items():
         fn = f"{name}{ext}"
-        meshio.write(d / fn, mesh, binary=True) if ext == ".ply" else meshio.write(d / fn, mesh)
+        # most formats drop node and element sets (and meshio's writers fold them
+        # into data arrays, in place): keep them beside the mesh instead
+        arrays = {f"point_sets/{k}": np.asarray(v) for k, v in (mesh.point_sets or {}).items()}
+        for k, blocks in (mesh.cell_sets or {}).items():
+            for i, v in enumerate(blocks):
+                arrays[f"cell_sets/{k}/{i}"] = np.asarray(v if v is not None else [], dtype=np.int64)
+        plain = meshio.Mesh(mesh.points, mesh.cells, point_data=dict(mesh.point_data),
+                            cell_data={k: list(v) for k, v in mesh.cell_data.items()},
+                            field_data=dict(mesh.field_data))
+        meshio.write(d / fn, plain, binary=True) if ext == ".ply" else meshio.write(d / fn, plain)
         files[name] = f"{MESH_DIR}/{fn}"
-    doc = {"files": files, **sidecar}
+        if arrays:
+            np.savez_compressed(d / f"{name}.sets.npz", **arrays)
+            sets[name] = f"{MESH_DIR}/{name}.sets.npz"
+    doc = {"files": files, **({"sets": sets} if sets else {}), **sidecar}
     (entry / MESH_SIDECAR).write_text(json.dumps(doc, indent=1, sort_keys=True))
 
 
@@ -110,8 +125,27 @@ def open_meshes(entry: Path) -> dict[str, Any]:
     side = entry / MESH_SIDECAR
     if not side.exists():
         raise ArtifactError(f"{entry}: no {MESH_SIDECAR} in this entry")
+    import numpy as np
+
     doc = json.loads(side.read_text())
-    return {name: meshio.read(entry / rel) for name, rel in doc["files"].items()}
+    out = {}
+    for name, rel in doc["files"].items():
+        mesh = meshio.read(entry / rel)
+        if name in doc.get("sets", {}):
+            with np.load(entry / doc["sets"][name]) as z:
+                cell_sets: dict[str, dict[int, Any]] = {}
+                for k in z.files:
+                    kind, _, rest = k.partition("/")
+                    if kind == "point_sets":
+                        mesh.point_sets[rest] = z[k]
+                    else:
+                        set_name, _, i = rest.rpartition("/")
+                        cell_sets.setdefault(set_name, {})[int(i)] = z[k]
+                for set_name, blocks in cell_sets.items():
+                    mesh.cell_sets[set_name] = [blocks.get(i, np.zeros(0, dtype=np.int64))
+                                                for i in range(len(mesh.cells))]
+        out[name] = mesh
+    return out
 
 
 def write_table(entry: Path, table: Mapping[str, Any] | Sequence[Mapping[str, Any]]) -> None:

@@ -81,6 +81,9 @@ class Task:
     #: ``fingerprint(params, workflow_dir) -> dict`` adds facts about external
     #: files to the key (a loader's input files, say); it must be cheap.
     fingerprint: Callable[[Params, Any], Mapping[str, Any]] | None = None
+    #: ``{".inp": write(entry_dir, out_path) -> list[Path]}``: the task's own
+    #: exporters, tried before the generic ones of its storage format
+    exporters: Mapping[str, Callable[[Any, Any], Any]] = field(default_factory=dict)
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
     description: str = ""

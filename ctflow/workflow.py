@@ -94,6 +94,11 @@ class Workflow:
 
     def export(self, stage: str, out: str | Path) -> list[Path]:
         path = self.artifact_path(stage)
+        out = Path(out)
+        own = self.config.stages[stage].task.exporters.get(out.suffix.lower())
+        if own is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            return [Path(p) for p in own(path, out)]
         return artifacts.export_artifact(path, self.config.stages[stage].storage, Path(out),
                                          what=f"stage {stage!r}")
 
