@@ -1,0 +1,317 @@
+"""Voxel-driven back-projectors (numba) for parallel, fan and cone beam.
+
+Geometry (all lengths in detector-pixel units, so a kernel never sees mm)
+-------------------------------------------------------------------------
+* The rotation axis is the volume's z axis and passes through the image
+  centre: pixel ``(i, j)`` of an ``(ny, nx)`` slice sits at
+  ``x = (j - (nx - 1) / 2) * pixel``, ``y = (i - (ny - 1) / 2) * pixel``.
+* At projection angle ``theta`` the detector axis is ``u = (cos, sin)`` and the
+  rays run along ``d = (-sin, cos)``. In parallel beam a point projects to
+  detector column ``x cos + y sin + center``; ``center`` is the column of the
+  rotation axis, ``(n_det - 1) / 2`` when it is geometric.
+* In fan and cone beam the source sits at ``-R d`` and a flat detector at
+  ``+D d``; a point projects to column ``(P.u) (R + D) / (R + P.d) + center``
+  and, in cone beam, to row ``z (R + D) / (R + P.d) + center_row``.
+
+The projections passed in are already filtered (and, for fan and cone beam,
+cosine weighted); each kernel adds ``weight[k] * q_k(point)`` over the angles,
+with linear interpolation along the detector and zero outside it.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, fastmath=False)
+def backproject_parallel(filtered, cos, sin, weight, center, ny, nx, pixel):
+    """Back-project parallel-beam projections onto slices.
+
+    Parameters
+    ----------
+    filtered : (n_angles, n_slices, n_det) float32 ndarray
+        Filtered projections, one detector row per slice.
+    cos, sin, weight : (n_angles,) float64 ndarray
+        Cosine and sine of each angle and its quadrature weight (radians).
+    center : float
+        Detector column of the rotation axis.
+    ny, nx : int
+        Slice shape.
+    pixel : float
+        Slice pixel size in detector pixels.
+
+    Returns
+    -------
+    out : (n_slices, ny, nx) float32 ndarray
+    """
+    n_angles, n_slices, n_det = filtered.shape
+    out = np.zeros((n_slices, ny, nx), dtype=np.float32)
+    acc = np.zeros((ny, nx), dtype=np.float64)
+    cx = (nx - 1) / 2.0
+    cy = (ny - 1) / 2.0
+    for s in range(n_slices):
+        acc[:, :] = 0.0
+        for k in range(n_angles):
+            row = filtered[k, s]
+            c = cos[k] * pixel
+            sn = sin[k] * pixel
+            w = weight[k]
+            for i in range(ny):
+                t = (0.0 - cx) * c + (i - cy) * sn + center
+                for j in range(nx):
+                    fl = np.floor(t)
+                    idx = int(fl)
+                    if idx >= 0 and idx < n_det - 1:
+                        f = t - fl
+                        acc[i, j] += w * ((1.0 - f) * row[idx] + f * row[idx + 1])
+                    elif idx == n_det - 1 and t == fl:
+                        acc[i, j] += w * row[idx]
+                    t += c
+        for i in range(ny):
+            for j in range(nx):
+                out[s, i, j] = acc[i, j]
+    return out
+
+
+@numba.njit(cache=True, fastmath=False)
+def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det):
+    """Back-project fan-beam projections (flat detector) with the ``1/U^2`` weight.
+
+    Parameters
+    ----------
+    filtered : (n_angles, n_slices, n_det) float32 ndarray
+        Weighted, filtered projections, one detector row per slice.
+    cos, sin, weight : (n_angles,) float64 ndarray
+        Source angle cosines, sines and quadrature weights (radians).
+    center : float
+        Detector column of the central ray.
+    ny, nx : int
+        Slice shape.
+    pixel : float
+        Slice pixel size in detector pixels.
+    r_src, r_det : float
+        Source-to-axis and axis-to-detector distances in detector pixels.
+
+    Returns
+    -------
+    out : (n_slices, ny, nx) float32 ndarray
+    """
+    n_angles, n_slices, n_det = filtered.shape
+    out = np.zeros((n_slices, ny, nx), dtype=np.float32)
+    acc = np.zeros((ny, nx), dtype=np.float64)
+    cx = (nx - 1) / 2.0
+    cy = (ny - 1) / 2.0
+    mag = r_src + r_det
+    for s in range(n_slices):
+        acc[:, :] = 0.0
+        for k in range(n_angles):
+            row = filtered[k, s]
+            c = cos[k]
+            sn = sin[k]
+            w = weight[k]
+            for i in range(ny):
+                y = (i - cy) * pixel
+                for j in range(nx):
+                    x = (j - cx) * pixel
+                    pu = x * c + y * sn
+                    pd = r_src - x * sn + y * c
+                    if pd <= 0.0:
+                        continue
+                    t = pu * mag / pd + center
+                    fl = np.floor(t)
+                    idx = int(fl)
+                    if idx >= 0 and idx < n_det - 1:
+                        f = t - fl
+                        acc[i, j] += w * (r_src * r_src / (pd * pd)) * ((1.0 - f) * row[idx] + f * row[idx + 1])
+        for i in range(ny):
+            for j in range(nx):
+                out[s, i, j] = acc[i, j]
+    return out
+
+
+@numba.njit(cache=True, fastmath=False)
+def backproject_cone(filtered, row0, cos, sin, weight, center, center_row, z, ny, nx, pixel, r_src, r_det):
+    """FDK back-projection of weighted, filtered cone-beam projections.
+
+    Parameters
+    ----------
+    filtered : (n_angles, n_rows, n_det) float32 ndarray
+        A window of detector rows, starting at absolute row ``row0``.
+    row0 : int
+        Absolute detector row of ``filtered[:, 0]``.
+    cos, sin, weight : (n_angles,) float64 ndarray
+    center, center_row : float
+        Detector column and row of the central ray (absolute indices).
+    z : (n_slices,) float64 ndarray
+        Height of each slice above the central plane, in detector pixels.
+    ny, nx : int
+    pixel : float
+        Slice pixel size in detector pixels.
+    r_src, r_det : float
+        Source-to-axis and axis-to-detector distances in detector pixels.
+
+    Returns
+    -------
+    out : (n_slices, ny, nx) float32 ndarray
+    """
+    n_angles, n_rows, n_det = filtered.shape
+    n_slices = z.shape[0]
+    out = np.zeros((n_slices, ny, nx), dtype=np.float32)
+    acc = np.zeros((ny, nx), dtype=np.float64)
+    cx = (nx - 1) / 2.0
+    cy = (ny - 1) / 2.0
+    mag = r_src + r_det
+    for s in range(n_slices):
+        acc[:, :] = 0.0
+        zs = z[s]
+        for k in range(n_angles):
+            c = cos[k]
+            sn = sin[k]
+            w = weight[k]
+            for i in range(ny):
+                y = (i - cy) * pixel
+                for j in range(nx):
+                    x = (j - cx) * pixel
+                    pu = x * c + y * sn
+                    pd = r_src - x * sn + y * c
+                    if pd <= 0.0:
+                        continue
+                    m = mag / pd
+                    t = pu * m + center
+                    v = zs * m + center_row - row0
+                    ft = np.floor(t)
+                    fv = np.floor(v)
+                    it = int(ft)
+                    iv = int(fv)
+                    if it >= 0 and it < n_det - 1 and iv >= 0 and iv < n_rows - 1:
+                        a = t - ft
+                        b = v - fv
+                        val = ((1.0 - b) * ((1.0 - a) * filtered[k, iv, it] + a * filtered[k, iv, it + 1])
+                               + b * ((1.0 - a) * filtered[k, iv + 1, it] + a * filtered[k, iv + 1, it + 1]))
+                        acc[i, j] += w * (r_src * r_src / (pd * pd)) * val
+        for i in range(ny):
+            for j in range(nx):
+                out[s, i, j] = acc[i, j]
+    return out
+
+
+def angle_weights(theta: np.ndarray, *, total: float) -> np.ndarray:
+    """Quadrature weights for (possibly uneven) increasing angles that sum to ``total``.
+
+    Each angle gets half the gap to each neighbour; the end angles get the
+    neighbouring gap in full, as for a uniform scan whose last view is one step
+    short of the end of the arc.
+
+    Parameters
+    ----------
+    theta : (n_angles,) ndarray, radians, increasing
+    total : float
+        The sum of the weights (pi for parallel beam).
+
+    Returns
+    -------
+    w : (n_angles,) float64 ndarray
+
+    >>> angle_weights(np.linspace(0, np.pi, 4, endpoint=False), total=np.pi)
+    array([0.78539816, 0.78539816, 0.78539816, 0.78539816])
+    """
+    theta = np.asarray(theta, dtype=float)
+    if theta.size == 1:
+        return np.array([total])
+    gaps = np.diff(theta)
+    if np.any(gaps <= 0):
+        raise ValueError("angles must be strictly increasing")
+    w = np.empty_like(theta)
+    w[1:-1] = 0.5 * (gaps[:-1] + gaps[1:])
+    w[0] = gaps[0]
+    w[-1] = gaps[-1]
+    return w * (total / w.sum())
+
+
+def scan_arc(theta: np.ndarray) -> float:
+    """The angular range a scan covers, one mean step past its last view (radians)."""
+    theta = np.asarray(theta, dtype=float)
+    if theta.size < 2:
+        return 0.0
+    return float(theta[-1] - theta[0] + (theta[-1] - theta[0]) / (theta.size - 1))
+
+
+def parker_weights(beta: np.ndarray, gamma: np.ndarray, *, half_fan: float) -> np.ndarray:
+    """Parker's short-scan weights in this module's geometry.
+
+    A fan ray at source angle ``beta`` and fan angle ``gamma`` (``gamma > 0``
+    towards ``+u``) is the same line as the ray at ``beta + pi - 2 gamma``,
+    ``-gamma``; the weights of the two add up to one.
+
+    Parameters
+    ----------
+    beta : (n_angles,) ndarray
+        Source angles from the start of the scan, radians, in [0, pi + 2 half_fan].
+    gamma : (n_det,) ndarray
+        Fan angle of each detector column, radians.
+    half_fan : float
+        Half the scan's excess over pi: the scan covers ``pi + 2 half_fan``;
+        at least ``max |gamma|``.
+
+    Returns
+    -------
+    w : (n_angles, n_det) float64 ndarray
+    """
+    b = np.asarray(beta, dtype=float)[:, None]
+    g = np.asarray(gamma, dtype=float)[None, :]
+    d = float(half_fan)
+    w = np.ones(np.broadcast(b, g).shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rise = np.sin(np.pi / 4 * b / (d + g)) ** 2
+        fall = np.sin(np.pi / 4 * (np.pi + 2 * d - b) / (d - g)) ** 2
+    w = np.where(b < 2 * (d + g), rise, w)
+    w = np.where(b > np.pi + 2 * g, fall, w)
+    w = np.where((b < 0) | (b > np.pi + 2 * d), 0.0, w)
+    return np.nan_to_num(w, nan=0.0)
+
+
+@numba.njit(cache=True, fastmath=False)
+def project_parallel(image, cos, sin, center, n_det, pixel):
+    """Pixel-driven parallel-beam forward projection (the back-projector's adjoint).
+
+    Parameters
+    ----------
+    image : (ny, nx) float32 ndarray
+        Attenuation per slice pixel.
+    cos, sin : (n_angles,) float64 ndarray
+    center : float
+        Detector column of the rotation axis.
+    n_det : int
+    pixel : float
+        Slice pixel size in detector pixels.
+
+    Returns
+    -------
+    sinogram : (n_angles, n_det) float32 ndarray
+        Line integrals in detector-pixel units, each pixel's mass split
+        linearly between the two nearest detector columns.
+    """
+    ny, nx = image.shape
+    n_angles = cos.shape[0]
+    out = np.zeros((n_angles, n_det), dtype=np.float32)
+    cx = (nx - 1) / 2.0
+    cy = (ny - 1) / 2.0
+    for k in range(n_angles):
+        c = cos[k] * pixel
+        sn = sin[k] * pixel
+        for i in range(ny):
+            for j in range(nx):
+                v = image[i, j]
+                if v == 0.0:
+                    continue
+                t = (j - cx) * c + (i - cy) * sn + center
+                fl = np.floor(t)
+                idx = int(fl)
+                f = t - fl
+                if idx >= 0 and idx < n_det:
+                    out[k, idx] += v * (1.0 - f)
+                if idx + 1 >= 0 and idx + 1 < n_det:
+                    out[k, idx + 1] += v * f
+    out *= pixel * pixel
+    return out

@@ -1,0 +1,335 @@
+"""The ``preprocess`` stage: raw counts to float32 attenuation sinograms.
+
+Steps, each optional and in this order, chunk-parallel over blocks of
+detector rows (with a halo of rows for the 2-D detector filters):
+
+1. ``normalize``: ``(P - D) / (F - D)`` with the mean flat and dark; values
+   that are not positive are clipped to 1e-6 and counted.
+2. ``bad_pixels``: a dead/hot pixel map from the flats and darks
+   (:func:`~ctflow.tasks.kernels.correct.bad_pixel_map`), in-painted with the
+   median of the good neighbours.
+3. ``zingers``: selective median; a value is replaced by its local median when
+   it exceeds it by more than ``threshold`` times the median (relative).
+4. ``deconvolve``: Wiener deconvolution by a Gaussian detector PSF.
+5. ``-log``.
+6. ``rings``: stripe removal on each sinogram ("vo-all", "sorting",
+   "wavelet-fft" or "none").
+7. ``beam_hardening``: the polynomial ``p(x) = x + a2 x^2 + ...``; its
+   coefficients are given, fitted to a step-wedge calibration, fitted to the
+   scan's spectrum and a material, or fitted automatically so that a uniform
+   object's reconstruction is flat. The metrics say which.
+
+The output group holds ``sinograms`` (n_angles, n_rows, n_cols) float32,
+chunked by detector rows, ``angles``, per-row counts under ``qc/``, and the
+scan's ``geometry`` and ``scanner`` attributes with a ``preprocess`` record.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import dask.array as da
+import numpy as np
+import zarr
+from dask import delayed
+from pydantic import BaseModel, ConfigDict, Field
+
+from ctflow import Params, StageContext, Task
+from ctflow.artifacts import ZARR_DIR
+from ctflow.errors import StageError
+
+from .kernels import correct, rings
+
+VERSION = "1"
+
+
+class _Step(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class BadPixels(_Step):
+    size: int = Field(3, ge=3, le=15, description="neighbourhood width in pixels (odd)")
+    threshold: float = Field(0.3, gt=0, description="relative gain deviation from the local median")
+    hot_sigma: float = Field(10.0, gt=0, description="robust standard deviations above the dark median")
+
+
+class Zingers(_Step):
+    threshold: float = Field(0.1, gt=0, description="relative excess over the local median")
+    size: int = Field(3, ge=3, le=15, description="neighbourhood width in pixels")
+
+
+class Rings(_Step):
+    method: Literal["vo-all", "sorting", "wavelet-fft", "none"] = "vo-all"
+    snr: float = Field(3.0, gt=0, description="stripe-to-noise detection ratio")
+    large_size: int = Field(51, ge=3, description="median window for large stripes, columns")
+    small_size: int = Field(21, ge=3, description="median window for small stripes, columns")
+    levels: int = Field(4, ge=1, le=10, description="wavelet levels (wavelet-fft)")
+    sigma: float = Field(2.0, gt=0, description="Fourier damping width (wavelet-fft)")
+
+
+class Calibration(_Step):
+    path_mm: list[float] = Field(description="step-wedge path lengths in mm")
+    attenuation: list[float] = Field(description="the measured line integrals -ln(I/I0) through them")
+
+
+class BeamHardening(_Step):
+    method: Literal["polynomial", "none"] = "none"
+    order: int = Field(3, ge=2, le=6, description="the polynomial's order")
+    source: Literal["spectrum", "calibration", "auto", "coefficients"] | None = Field(
+        None, description="where the coefficients come from; by default the scan's spectrum when it "
+                          "is polychromatic, else auto")
+    material: str = Field("water", description="the material of the spectrum fit")
+    coefficients: list[float] | None = Field(None, description="[a2, a3, ...] when source = 'coefficients'")
+    calibration: Calibration | None = None
+    auto_rows: int = Field(4, ge=1, description="detector rows the automatic fit uses")
+
+
+class Deconvolve(_Step):
+    method: Literal["wiener", "none"] = "none"
+    sigma: float = Field(1.0, gt=0, description="the Gaussian detector PSF's sigma in pixels")
+    noise: float = Field(0.01, gt=0, description="noise-to-signal power ratio")
+
+
+class PreprocessParams(Params):
+    normalize: bool = Field(True, description="flat/dark correction and -log")
+    bad_pixels: BadPixels | None = None
+    zingers: Zingers | None = None
+    rings: Rings = Rings(method="none")
+    beam_hardening: BeamHardening = BeamHardening()
+    deconvolve: Deconvolve = Deconvolve()
+    rows_per_chunk: int | None = Field(None, ge=1, description="detector rows per chunk")
+
+
+# ---------------------------------------------------------------- the block kernel
+
+def _rings(sino: np.ndarray, r: Rings) -> np.ndarray:
+    if r.method == "none":
+        return sino
+    if r.method == "vo-all":
+        return rings.remove_all_stripes(sino, snr=r.snr, large_size=r.large_size, small_size=r.small_size)
+    if r.method == "sorting":
+        return rings.remove_stripes_sorting(sino, size=r.small_size)
+    return rings.remove_stripes_wavelet_fft(sino, levels=r.levels, sigma=r.sigma)
+
+
+def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, halo: tuple[int, int],
+                  coefficients=None):
+    """Preprocess one block of detector rows (with its halo rows).
+
+    Parameters
+    ----------
+    projections : (n_angles, n_rows + halo rows, n_cols) ndarray, counts
+    flat, dark : (n_rows + halo rows, n_cols) ndarray
+        Mean flat and dark of the same rows.
+    bad : (n_rows + halo rows, n_cols) bool ndarray or None
+    halo : (before, after)
+        Halo rows to trim from the result.
+    coefficients : sequence of float, optional
+        Beam-hardening coefficients ``[a2, ...]`` to apply; none to skip.
+
+    Returns
+    -------
+    sinograms : (n_angles, n_rows, n_cols) float32 ndarray
+    counts : dict of (n_rows,) int64 ndarrays
+        ``clipped``, ``zingers`` and ``bad_pixels`` per row.
+    """
+    p = params
+    n_total = projections.shape[1]
+    keep = slice(halo[0], n_total - halo[1])
+    if p.normalize:
+        data, _ = correct.normalize(projections, flat, dark)
+        clipped_mask = ~(np.asarray(projections, np.float32) - dark > 0) | ~(flat - dark > 0)
+        clipped = clipped_mask[:, keep].sum(axis=(0, 2))
+    else:
+        data = np.asarray(projections, dtype=np.float32)
+        clipped = np.zeros(n_total - sum(halo), np.int64)
+    bad_count = np.zeros(n_total - sum(halo), np.int64)
+    if bad is not None and bad.any():
+        data = correct.inpaint_bad_pixels(data, bad, size=p.bad_pixels.size)
+        bad_count = bad[keep].sum(axis=1) * data.shape[0]
+    zing = np.zeros(n_total - sum(halo), np.int64)
+    if p.zingers is not None:
+        before = data
+        data, _ = correct.remove_zingers(data, threshold=p.zingers.threshold, size=p.zingers.size)
+        zing = (before != data)[:, keep].sum(axis=(0, 2))
+    if p.deconvolve.method == "wiener":
+        data = correct.wiener_deconvolve(data, sigma=p.deconvolve.sigma, noise=p.deconvolve.noise)
+        data = np.clip(data, 1e-6, None) if p.normalize else data
+    data = data[:, keep]
+    if p.normalize:
+        data = correct.minus_log(data)
+    if p.rings.method != "none":
+        data = np.stack([_rings(data[:, r], p.rings) for r in range(data.shape[1])], axis=1)
+    if coefficients is not None:
+        data = correct.apply_polynomial(data, coefficients)
+    counts = {"clipped": np.asarray(clipped, np.int64), "zingers": np.asarray(zing, np.int64),
+              "bad_pixels": np.asarray(bad_count, np.int64)}
+    return np.ascontiguousarray(data, dtype=np.float32), counts
+
+
+def _block_task(proj, flat, dark, bad, params, halo, coefficients, qc_path, r0):
+    out, counts = prepare_block(np.asarray(proj), flat, dark, bad, params=params, halo=halo,
+                                coefficients=coefficients)
+    if qc_path is not None:
+        for name, c in counts.items():
+            zarr.open_array(f"{qc_path}/{name}", mode="r+")[r0:r0 + c.size] = c
+    return out
+
+
+# ---------------------------------------------------------------- beam hardening
+
+def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
+    """(coefficients, record) for the polynomial; ``sample`` makes pre-BH rows on demand."""
+    source = bh.source
+    scanner = attrs.get("scanner", {}) or {}
+    if source is None:
+        source = "spectrum" if scanner.get("polychromatic") and scanner.get("spectrum") else "auto"
+    record = {"method": "polynomial", "order": bh.order, "source": source}
+    if source == "coefficients":
+        if not bh.coefficients or len(bh.coefficients) != bh.order - 1:
+            raise _fail(ctx, f"beam_hardening.coefficients must list {bh.order - 1} values [a2 .. a{bh.order}]")
+        coef = np.asarray(bh.coefficients, float)
+    elif source == "calibration":
+        if bh.calibration is None or len(bh.calibration.path_mm) < bh.order:
+            raise _fail(ctx, f"beam_hardening.calibration needs at least {bh.order} (path_mm, attenuation) pairs")
+        coef, mu0 = correct.fit_polynomial_from_paths(bh.calibration.attenuation, bh.calibration.path_mm,
+                                                      order=bh.order)
+        record["mu0_per_mm"] = mu0
+    elif source == "spectrum":
+        spec = np.asarray(scanner.get("spectrum") or [], dtype=float)
+        if spec.ndim != 2 or spec.shape[0] < 2:
+            raise _fail(ctx, "beam_hardening.source = 'spectrum' needs a polychromatic 'spectrum' in the scan's "
+                             "scanner attributes; use 'calibration', 'auto' or 'coefficients'")
+        from .kernels import spectrum as spectrum_tables
+
+        try:
+            mu_e = spectrum_tables.mu(bh.material, spec[:, 0])
+            e_eff = float(scanner.get("effective_energy_kev") or np.sum(spec[:, 0] * spec[:, 1]) / spec[:, 1].sum())
+            mu_ref = float(spectrum_tables.mu(bh.material, np.array([e_eff]))[0])
+        except ValueError as e:
+            raise _fail(ctx, f"beam_hardening.material: {e}") from e
+        longest = float(np.hypot(*geometry["volume_shape"][1:]) * geometry["voxel_size_mm"])
+        measured, ideal = correct.spectrum_curve(spec[:, 0], spec[:, 1], mu_e, mu_reference=mu_ref,
+                                                 max_path_mm=longest)
+        coef = correct.fit_polynomial(measured, ideal, order=bh.order)
+        record.update({"material": bh.material, "effective_energy_kev": e_eff, "mu_reference_per_mm": mu_ref})
+    else:  # auto
+        coef, mu0 = _auto_fit(ctx, bh, sample, theta, geometry)
+        record["mu0_per_mm"] = mu0
+    record["coefficients"] = [float(c) for c in coef]
+    return coef, record
+
+
+def _auto_fit(ctx, bh, sample, theta, geometry):
+    """Fit so that a single-material object's reconstruction is flat (parallel beam).
+
+    A few central rows are reconstructed, the object is segmented (Otsu) and
+    forward projected to path lengths, and ``p(m) = mu0 L`` is fitted to the
+    measured line integrals through it.
+    """
+    from skimage.filters import threshold_otsu
+
+    from .kernels.backproject import project_parallel
+    from .kernels.fbp import fbp_parallel
+
+    if geometry["type"] != "parallel":
+        raise _fail(ctx, "beam_hardening.source = 'auto' needs a parallel-beam scan; use 'spectrum' or "
+                         "'calibration'")
+    sino = sample()  # (K, rows, n_det)
+    col_pitch = float(geometry["pixel_pitch_mm"][1])
+    center = float(geometry.get("center_col", (sino.shape[2] - 1) / 2))
+    recon = fbp_parallel(sino, theta, center=center)
+    measured, paths = [], []
+    for r in range(sino.shape[1]):
+        mask = (recon[r] > threshold_otsu(recon[r])).astype(np.float32)
+        L = project_parallel(mask, np.cos(theta), np.sin(theta), center, sino.shape[2], 1.0) * col_pitch
+        through = L > 2 * col_pitch
+        measured.append(sino[:, r][through])
+        paths.append(L[through])
+    return correct.fit_polynomial_from_paths(np.concatenate(measured), np.concatenate(paths), order=bh.order)
+
+
+# ---------------------------------------------------------------- the stage
+
+def _fail(ctx: StageContext, message: str) -> StageError:
+    return StageError(f"stage {ctx.stage!r} (preprocess): {message}")
+
+
+def run(ctx: StageContext) -> dict:
+    p: PreprocessParams = ctx.params
+    src = ctx.input()
+    group = src.group()
+    attrs = dict(group.attrs)
+    geometry = attrs.get("geometry")
+    if not geometry:
+        raise _fail(ctx, "the scan has no 'geometry' attribute")
+    proj = src.array("projections")
+    n_angles, n_rows, n_cols = proj.shape
+    theta = np.asarray(group["angles"][...], dtype=np.float64)
+    flat = np.asarray(group["flats"][...], np.float32).mean(axis=0) if p.normalize else None
+    dark = np.asarray(group["darks"][...], np.float32).mean(axis=0) if p.normalize else None
+    bad = None
+    if p.bad_pixels is not None:
+        bad = correct.bad_pixel_map(group["flats"][...], group["darks"][...], size=p.bad_pixels.size,
+                                    threshold=p.bad_pixels.threshold, hot_sigma=p.bad_pixels.hot_sigma)
+    # the steps run one after another, so their halos add up
+    h = (correct.halo_rows(median_size=p.bad_pixels.size if p.bad_pixels else 1)
+         + correct.halo_rows(median_size=p.zingers.size if p.zingers else 1)
+         + correct.halo_rows(psf_sigma=p.deconvolve.sigma if p.deconvolve.method == "wiener" else 0.0))
+    rows_per_chunk = int(p.rows_per_chunk or proj.chunksize[1])
+
+    def block(r0, r1, coefficients, qc_path):
+        a, b = max(0, r0 - h), min(n_rows, r1 + h)
+        sl = slice(a, b)
+        part = delayed(_block_task, pure=True)(
+            proj[:, sl, :], None if flat is None else flat[sl], None if dark is None else dark[sl],
+            None if bad is None else bad[sl], p, (r0 - a, b - r1), coefficients, qc_path, r0)
+        return da.from_delayed(part, shape=(n_angles, r1 - r0, n_cols), dtype=np.float32)
+
+    steps = [s for s, on in [("normalize", p.normalize), ("bad_pixels", bad is not None),
+                             ("zingers", p.zingers is not None),
+                             ("deconvolve", p.deconvolve.method != "none"), ("rings", p.rings.method != "none"),
+                             ("beam_hardening", p.beam_hardening.method != "none")] if on]
+    record: dict = {"steps": steps}
+    coefficients = None
+    if p.beam_hardening.method == "polynomial":
+        def sample():
+            k = min(p.beam_hardening.auto_rows, n_rows)
+            mid = n_rows // 2
+            r0 = max(0, mid - k // 2)
+            (arr,) = ctx.compute([block(r0, r0 + k, None, None)], label="beam-hardening fit")
+            return arr
+
+        coefficients, record["beam_hardening"] = _beam_hardening_fit(ctx, p.beam_hardening, attrs, sample,
+                                                                     theta, geometry)
+    qc_path = str(ctx.path / ZARR_DIR / "qc")
+    for name in ("clipped", "zingers", "bad_pixels"):
+        ctx.write_array(f"qc/{name}", np.zeros(n_rows, np.int64), chunks=(rows_per_chunk,))
+    blocks = [block(r0, min(n_rows, r0 + rows_per_chunk), coefficients, qc_path)
+              for r0 in range(0, n_rows, rows_per_chunk)]
+    sinograms = da.concatenate(blocks, axis=1)
+    ctx.write_array("sinograms", sinograms, chunks=(n_angles, rows_per_chunk, n_cols), dtype="float32",
+                    main=True, attrs={"unit": "attenuation line integral (dimensionless)",
+                                      "axes": ["angle", "row", "col"]})
+    ctx.write_array("angles", theta)
+    out = ctx.group()
+    qc = {name: int(np.asarray(out[f"qc/{name}"][...]).sum()) for name in ("clipped", "zingers", "bad_pixels")}
+    record.update({"clipped_values": qc["clipped"], "zingers_replaced": qc["zingers"],
+                   "bad_pixel_values_replaced": qc["bad_pixels"],
+                   "bad_pixels_in_map": int(bad.sum()) if bad is not None else 0})
+    if p.rings.method != "none":
+        record["rings"] = p.rings.model_dump()
+    out.attrs.update({"geometry": geometry, "preprocess": record,
+                      **({"scanner": attrs["scanner"]} if "scanner" in attrs else {})})
+    return record
+
+
+task = Task(
+    name="preprocess",
+    version=VERSION,
+    params=PreprocessParams,
+    inputs={"input": "zarr/scan"},
+    output="zarr/sinograms",
+    run=run,
+    description="flat/dark, bad pixels, zingers, deconvolution, -log, rings and beam hardening",
+)

@@ -1,0 +1,253 @@
+"""The ``reconstruct`` stage: attenuation sinograms to a volume in 1/mm.
+
+Algorithms: ``fbp`` (parallel beam, and fan beam by weighted FBP without
+rebinning), ``gridrec`` (parallel beam, a NUFFT Fourier path) and ``fdk``
+(cone beam). The filter's ``cutoff`` is a fraction of the Nyquist frequency
+(ASTRA's ``FilterD`` convention; the filter is zero above it); see
+:mod:`ctflow.tasks.kernels.filters`. ``center`` is a detector column in index
+coordinates where ``(n_det - 1) / 2`` is geometric; ``None`` takes the scan's
+``center_col`` and ``"auto"`` fits it from the data (parallel beam).
+
+The volume is reconstructed chunk-parallel by blocks of slices; each block
+reads only the detector rows it projects onto, so the whole volume is never in
+one process. Slice ``z`` (index ``k`` of ``nz``) lies ``(k - (nz-1)/2) * voxel``
+above the central detector row ``center_row``; rows map to z with the
+magnification of the axis (1 in parallel beam).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import dask.array as da
+import numpy as np
+from dask import delayed
+from pydantic import Field
+
+from ctflow import Params, StageContext, Task
+from ctflow.errors import StageError
+
+from .kernels.fbp import (
+    cone_rows_needed,
+    fbp_fan,
+    fbp_parallel,
+    fdk_backproject,
+    fdk_filter,
+    find_center,
+)
+from .kernels.filters import FILTERS
+from .kernels.gridrec import gridrec
+
+VERSION = "1"
+Algorithm = Literal["fbp", "gridrec", "fdk"]
+FilterName = Literal["ramp", "shepp-logan", "cosine", "hamming", "hann", "parzen", "butterworth"]
+assert set(FilterName.__args__) == set(FILTERS)
+
+
+class ReconstructParams(Params):
+    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel) or 'fdk' (cone)")
+    filter: FilterName = Field("ramp", description="the window applied to the ramp")
+    cutoff: float = Field(1.0, gt=0, le=1, description="a fraction of the Nyquist frequency")
+    order: int = Field(4, ge=1, le=32, description="the Butterworth filter's order")
+    center: float | Literal["auto"] | None = Field(
+        None, description="detector column of the rotation axis ((n_det - 1) / 2 is geometric), "
+                          "'auto', or none for the scan's own")
+    shape: tuple[int, int, int] | None = Field(None, description="volume shape (z, y, x); the scan's by default")
+    voxel_mm: float | None = Field(None, gt=0, description="voxel size in mm; the scan's by default")
+    slices_per_chunk: int | None = Field(None, ge=1, description="slices per chunk; the workflow's z chunk by default")
+
+
+def reconstruct_slice(
+    sinogram: np.ndarray,
+    theta: np.ndarray,
+    *,
+    algorithm: Literal["fbp", "gridrec"] = "fbp",
+    filter: str = "ramp",
+    cutoff: float = 1.0,
+    center: float | None = None,
+) -> np.ndarray:
+    """Reconstruct one parallel-beam slice.
+
+    Parameters
+    ----------
+    sinogram : (n_angles, n_det) ndarray
+        Line integrals in detector-pixel units.
+    theta : (n_angles,) ndarray
+        Projection angles in radians, increasing, covering 180 (or 360) degrees.
+    algorithm : {"fbp", "gridrec"}
+    filter : str
+        ramp | shepp-logan | cosine | hamming | hann | parzen | butterworth.
+    cutoff : float
+        Fraction of the Nyquist frequency in (0, 1]; the filter is zero above it.
+    center : float, optional
+        Detector column of the rotation axis; ``(n_det - 1) / 2`` by default.
+
+    Returns
+    -------
+    image : (n_det, n_det) float32 ndarray
+        Attenuation per pixel: exact line integrals in pixel units reconstruct
+        the attenuation image itself. Pixel ``(i, j)`` sits at
+        ``x = j - (n-1)/2``, ``y = i - (n-1)/2``, and the projection at
+        ``theta`` integrates along ``(-sin, cos)``.
+
+    Examples
+    --------
+    >>> theta = np.linspace(0, np.pi, 90, endpoint=False)
+    >>> t = np.arange(64) - 31.5
+    >>> disc = 2 * np.sqrt(np.clip(20.0**2 - t**2, 0, None)) * 0.5   # mu = 0.5, r = 20
+    >>> image = reconstruct_slice(np.tile(disc, (90, 1)), theta)
+    >>> round(float(image[24:40, 24:40].mean()), 2)
+    0.5
+    """
+    sino = np.asarray(sinogram, dtype=np.float32)
+    if sino.ndim != 2 or sino.shape[0] != np.size(theta):
+        raise ValueError(f"sinogram shape {sino.shape} does not match {np.size(theta)} angles "
+                         "(expected (n_angles, n_det))")
+    if algorithm == "fbp":
+        return fbp_parallel(sino[:, None, :], theta, filter=filter, cutoff=cutoff, center=center)[0]
+    if algorithm == "gridrec":
+        return gridrec(sino[:, None, :], theta, filter=filter, cutoff=cutoff, center=center)[0]
+    raise ValueError(f"unknown algorithm {algorithm!r} for one parallel-beam slice; pick 'fbp' or 'gridrec'")
+
+
+# ---------------------------------------------------------------- chunk blocks
+
+def _slice_rows(z_mm: np.ndarray, *, row_pitch: float, magnification: float, center_row: float):
+    """Fractional detector row of each slice (parallel and fan beam)."""
+    return z_mm * magnification / row_pitch + center_row
+
+
+def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarray:
+    """(K, n_slices, n_det) sinograms at fractional ``rows``; exact rows are copied as they are."""
+    n_avail = sub.shape[1]
+    out = np.empty((sub.shape[0], rows.size, sub.shape[2]), dtype=np.float32)
+    for s, r in enumerate(rows):
+        i = int(np.floor(r)) - row0
+        f = float(r - np.floor(r))
+        if f == 0.0 or i + 1 >= n_avail:
+            out[:, s] = sub[:, min(max(i, 0), n_avail - 1)]
+        else:
+            out[:, s] = (1 - f) * sub[:, i] + f * sub[:, i + 1]
+    return out
+
+
+def _recon_block(sub, theta, rows, row0, geo, p):
+    sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
+    kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], cutoff=p["cutoff"],
+              center=geo["center"])
+    if p["algorithm"] == "gridrec":
+        out = gridrec(sino, theta, **kw)
+    elif geo["type"] == "fan":
+        out = fbp_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
+    else:
+        out = fbp_parallel(sino, theta, **kw)
+    return out / np.float32(geo["col_pitch"])
+
+
+def _fdk_filter_block(block, theta, rows, geo, p):
+    return fdk_filter(block, theta, rows=rows, r_src=geo["r_src"], r_det=geo["r_det"], center=geo["center"],
+                      center_row=geo["center_row"], filter=p["filter"], cutoff=p["cutoff"])
+
+
+def _fdk_block(sub, theta, row0, z_rows, geo):
+    out = fdk_backproject(np.asarray(sub), theta, row0=row0, z=z_rows, r_src=geo["r_src"], r_det=geo["r_det"],
+                          center=geo["center"], center_row=geo["center_row"], shape=geo["shape_yx"],
+                          pixel=geo["pixel"])
+    return out / np.float32(geo["col_pitch"])
+
+
+# ---------------------------------------------------------------- the stage
+
+def _fail(ctx: StageContext, message: str) -> StageError:
+    return StageError(f"stage {ctx.stage!r} (reconstruct): {message}")
+
+
+def run(ctx: StageContext) -> dict:
+    p: ReconstructParams = ctx.params
+    src = ctx.input()
+    group = src.group()
+    attrs = dict(group.attrs)
+    g = attrs.get("geometry")
+    if not g:
+        raise _fail(ctx, "the input has no 'geometry' attribute; feed it a preprocess stage's sinograms")
+    sino = src.array("sinograms")
+    theta = np.asarray(group["angles"][...], dtype=np.float64)
+    n_angles, n_rows, n_det = sino.shape
+    beam = g["type"]
+    if p.algorithm == "gridrec" and beam != "parallel":
+        raise _fail(ctx, f"algorithm 'gridrec' needs a parallel-beam scan; this one is {beam!r}: use 'fbp'")
+    if p.algorithm == "fdk" and beam != "cone":
+        raise _fail(ctx, f"algorithm 'fdk' needs a cone-beam scan; this one is {beam!r}: use 'fbp'")
+    if p.algorithm == "fbp" and beam == "cone":
+        raise _fail(ctx, "a cone-beam scan needs algorithm 'fdk'")
+    row_pitch, col_pitch = (float(v) for v in g["pixel_pitch_mm"])
+    voxel = float(p.voxel_mm or g["voxel_size_mm"])
+    nz, ny, nx = (int(v) for v in (p.shape or g["volume_shape"]))
+    center_row = float(g.get("center_row", (n_rows - 1) / 2.0))
+    if p.center == "auto":
+        if beam != "parallel":
+            raise _fail(ctx, f"center = 'auto' needs a parallel-beam scan; give the column for {beam!r} beam")
+        (mid,) = ctx.compute([sino[:, int(round(center_row)) if 0 <= center_row < n_rows else n_rows // 2, :]],
+                             label="centre")
+        center = find_center(mid, theta)
+    elif p.center is None:
+        center = float(g.get("center_col", (n_det - 1) / 2.0))
+    else:
+        center = float(p.center)
+    r_src = float(g.get("source_origin_mm") or 0.0) / col_pitch
+    r_det = float(g.get("origin_detector_mm") or 0.0) / col_pitch
+    magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
+    geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
+           "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
+    pd = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff}
+    per_chunk = int(p.slices_per_chunk or ctx.default_chunks((nz, ny, nx))[0])
+    z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
+
+    blocks = []
+    if beam in ("parallel", "fan"):
+        rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
+        if rows_all.min() < -1e-6 or rows_all.max() > n_rows - 1 + 1e-6:
+            raise _fail(ctx, f"the volume's {nz} slices of {voxel} mm reach detector rows "
+                             f"{rows_all.min():.1f}..{rows_all.max():.1f}, outside 0..{n_rows - 1}")
+        rows_all = np.clip(rows_all, 0, n_rows - 1)
+        for z0 in range(0, nz, per_chunk):
+            rows = rows_all[z0:z0 + per_chunk]
+            r0 = int(np.floor(rows.min()))
+            r1 = min(n_rows, int(np.floor(rows.max())) + 2)
+            part = delayed(_recon_block, pure=True)(sino[:, r0:r1, :], theta, rows, r0, geo, pd)
+            blocks.append(da.from_delayed(part, shape=(rows.size, ny, nx), dtype=np.float32))
+    else:  # cone: weight and filter each row block once, then back-project slice blocks
+        filtered = sino.map_blocks(
+            lambda b, block_info=None: _fdk_filter_block(
+                b, theta, np.arange(*block_info[0]["array-location"][1]), geo, pd),
+            dtype=np.float32)
+        radius = np.hypot(nx, ny) / 2.0 * geo["pixel"]
+        for z0 in range(0, nz, per_chunk):
+            z_rows = z_mm[z0:z0 + per_chunk] / row_pitch  # heights in detector rows
+            r0, r1 = cone_rows_needed(z_rows, radius=radius, r_src=r_src, r_det=r_det,
+                                      center_row=center_row, n_rows=n_rows)
+            part = delayed(_fdk_block, pure=True)(filtered[:, r0:r1, :], theta, r0, z_rows, geo)
+            blocks.append(da.from_delayed(part, shape=(z_rows.size, ny, nx), dtype=np.float32))
+    volume = da.concatenate(blocks, axis=0)
+    origin = [-(n - 1) / 2.0 * voxel for n in (nz, ny, nx)]
+    info = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff,
+            "cutoff_convention": "fraction of the Nyquist frequency (ASTRA FilterD)",
+            "center_col": center, "center_mode": "auto" if p.center == "auto" else (
+                "scan" if p.center is None else "given"), "beam": beam, "unit": "1/mm"}
+    ctx.write_array("volume", volume, chunks=(per_chunk, ny, nx), dtype="float32", main=True,
+                    attrs=info, image={"axes": ("z", "y", "x"), "scale": [voxel] * 3, "translation": origin})
+    grp = ctx.group()
+    grp.attrs.update({"geometry": g, "reconstruction": info, **({"scanner": attrs["scanner"]}
+                                                                   if "scanner" in attrs else {})})
+    return {**info, "shape": [nz, ny, nx], "voxel_mm": voxel, "chunks": len(blocks)}
+
+
+task = Task(
+    name="reconstruct",
+    version=VERSION,
+    params=ReconstructParams,
+    inputs={"input": "zarr/sinograms"},
+    output="zarr/volume",
+    run=run,
+    description="FBP (parallel, fan), gridrec (Fourier) and FDK (cone) reconstruction in 1/mm",
+)

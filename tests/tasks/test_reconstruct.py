@@ -1,0 +1,222 @@
+"""Reconstruction against exact line integrals of analytic phantoms (no inverse crime)."""
+
+import numpy as np
+import pytest
+from analytic import (
+    ELLIPSES,
+    cone_sphere_projections,
+    ellipse_image,
+    fan_sinogram,
+    parallel_sinogram,
+    scaled,
+)
+
+from ctflow.tasks.kernels.backproject import parker_weights
+from ctflow.tasks.kernels.fbp import fbp_fan, fdk, find_center
+from ctflow.tasks.reconstruct import reconstruct_slice
+
+# RMSE of ASTRA 2.5's CPU FBP (ram-lak, linear projector) on the phantom of
+# _phantom(256, 360), measured on this project's machine; ASTRA itself is GPL
+# and in the bench extra only (see test_against_astra_live for the live check).
+ASTRA_RMSE_256_360 = 0.02176
+
+
+def _phantom(n, k):
+    theta = np.linspace(0, np.pi, k, endpoint=False)
+    ell = scaled(ELLIPSES, n / 2 * 0.9)
+    c = np.arange(n) - (n - 1) / 2
+    mask = (c[None] ** 2 + c[:, None] ** 2) < (n / 2 - 2) ** 2
+    return theta, parallel_sinogram(theta, n, ell), ellipse_image(n, ell), mask
+
+
+def _rmse(a, b, mask):
+    return float(np.sqrt(np.mean((a - b)[mask] ** 2)))
+
+
+@pytest.mark.parametrize("algorithm", ["fbp", "gridrec"])
+def test_uniform_disc_reconstructs_its_mu(algorithm):
+    theta = np.linspace(0, np.pi, 180, endpoint=False)
+    sino = parallel_sinogram(theta, 64, [(0.37, 0.0, 0.0, 25.0, 25.0, 0.0)])
+    img = reconstruct_slice(sino, theta, algorithm=algorithm)
+    assert img.shape == (64, 64) and img.dtype == np.float32
+    assert img[22:42, 22:42].mean() == pytest.approx(0.37, rel=2e-3)
+
+
+@pytest.mark.parametrize("algorithm", ["fbp", "gridrec"])
+def test_accuracy_within_1_1_of_astra(algorithm):
+    theta, sino, truth, mask = _phantom(256, 360)
+    img = reconstruct_slice(sino, theta, algorithm=algorithm)
+    assert _rmse(img, truth, mask) <= 1.1 * ASTRA_RMSE_256_360
+
+
+def test_against_astra_live():
+    astra = pytest.importorskip("astra", reason="astra-toolbox (bench extra) is not installed")
+    theta, sino, truth, mask = _phantom(128, 180)
+    n = 128
+    vg = astra.create_vol_geom(n, n)
+    pg = astra.create_proj_geom("parallel", 1.0, n, theta)
+    sid = astra.data2d.create("-sino", pg, sino)
+    rid = astra.data2d.create("-vol", vg)
+    cfg = astra.astra_dict("FBP")
+    cfg.update(ReconstructionDataId=rid, ProjectionDataId=sid, ProjectorId=astra.create_projector("linear", pg, vg))
+    alg = astra.algorithm.create(cfg)
+    astra.algorithm.run(alg)
+    ref = astra.data2d.get(rid)[::-1]  # ASTRA's rows run along -y
+    astra.algorithm.delete(alg)
+    astra.data2d.delete([sid, rid])
+    for algorithm in ("fbp", "gridrec"):
+        assert _rmse(reconstruct_slice(sino, theta, algorithm=algorithm), truth, mask) <= 1.1 * _rmse(ref, truth, mask)
+
+
+@pytest.mark.parametrize("algorithm", ["fbp", "gridrec"])
+def test_cutoff_removes_power_above_it(algorithm):
+    theta, sino, _, _ = _phantom(128, 180)
+
+    def high_power(img):
+        spec = np.abs(np.fft.fftshift(np.fft.fft2(img))) ** 2
+        f = np.fft.fftshift(np.fft.fftfreq(img.shape[0]))
+        rho = np.hypot(f[:, None], f[None, :]) / 0.5  # fraction of Nyquist
+        return spec[rho > 0.35].sum()
+
+    full = high_power(reconstruct_slice(sino, theta, algorithm=algorithm, filter="shepp-logan", cutoff=1.0))
+    low = high_power(reconstruct_slice(sino, theta, algorithm=algorithm, filter="shepp-logan", cutoff=0.3))
+    assert low < 0.02 * full
+
+
+def test_centre_auto_finds_an_offset_axis():
+    theta = np.linspace(0, np.pi, 180, endpoint=False)
+    sino = parallel_sinogram(theta, 128, scaled(ELLIPSES, 50), center=63.5 + 3.3)
+    assert find_center(sino, theta) == pytest.approx(66.8, abs=0.1)
+    img = reconstruct_slice(sino, theta, center=find_center(sino, theta))
+    truth = ellipse_image(128, scaled(ELLIPSES, 50))
+    assert np.abs(img - truth)[40:88, 40:88].mean() < 0.05
+
+
+def _disc_extent(img, level):
+    inside = img > level
+    rows, cols = np.nonzero(inside)
+    return rows.max() - rows.min() + 1, cols.max() - cols.min() + 1, inside
+
+
+@pytest.mark.parametrize("arc", ["full", "short"])
+def test_fan_beam_disc_is_round_with_the_right_diameter(arc):
+    n, r_src, r_det = 96, 300.0, 150.0
+    pixel = r_src / (r_src + r_det)  # slice pixel at the axis, in detector pitches
+    radius = 20.0 * pixel  # 20 slice pixels
+    if arc == "full":
+        theta = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    else:
+        half_fan = np.arctan((n / 2) / (r_src + r_det))
+        theta = np.linspace(0, np.pi + 2 * half_fan + 0.02, 240, endpoint=False)
+    sino = fan_sinogram(theta, n, [(1.0, 3.0 * pixel, -5.0 * pixel, radius, radius, 0.0)], r_src=r_src, r_det=r_det)
+    img = fbp_fan(sino[:, None], theta, r_src=r_src, r_det=r_det, pixel=pixel)[0]
+    h, w, inside = _disc_extent(img, 0.5)
+    assert abs(h - 40) <= 1 and abs(w - 40) <= 1
+    rows, cols = np.nonzero(inside)
+    assert rows.mean() == pytest.approx((n - 1) / 2 - 5, abs=0.5)
+    assert cols.mean() == pytest.approx((n - 1) / 2 + 3, abs=0.5)
+    assert np.median(img[inside]) == pytest.approx(1.0, abs=0.02)
+
+
+def test_parker_weights_sum_to_one_over_conjugate_rays():
+    gamma = np.linspace(-0.18, 0.18, 19)  # inside the fan (|gamma| < half_fan)
+    beta = np.linspace(0, np.pi + 0.4, 200)
+    w = parker_weights(beta, gamma, half_fan=0.2)
+    for j, g in enumerate(gamma):
+        b2 = beta + np.pi - 2 * g
+        ok = b2 <= np.pi + 0.4
+        w2 = parker_weights(b2[ok], np.array([-g]), half_fan=0.2)[:, 0]
+        assert np.allclose(w[ok, j] + w2, 1.0, atol=1e-9)
+
+
+def test_fdk_sphere_is_round_with_the_right_diameter():
+    n, r_src, r_det = 48, 120.0, 80.0
+    pixel = r_src / (r_src + r_det)
+    radius = 12.0 * pixel  # 12 voxels
+    theta = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    proj = cone_sphere_projections(theta, n, n, [(1.0, 0.0, 0.0, 2.0 * pixel, radius)], r_src=r_src, r_det=r_det)
+    vol = fdk(proj, theta, r_src=r_src, r_det=r_det, pixel=pixel, shape=(n, n, n))
+    inside = vol > 0.5
+    for axis in range(3):
+        other = tuple(a for a in range(3) if a != axis)
+        assert abs(int(inside.any(axis=other).sum()) - 24) <= 1
+    z = np.nonzero(inside.any(axis=(1, 2)))[0]
+    assert z.mean() == pytest.approx((n - 1) / 2 + 2, abs=0.6)
+    assert np.median(vol[inside]) == pytest.approx(1.0, abs=0.03)
+
+
+# ---------------------------------------------------------------- the stage
+
+WORKFLOW = """
+[workflow]
+name = "recon-test"
+chunks = [2, 64, 64]
+[stages.scan]
+task = "testscan"
+n_rows = 4
+phantom = "ellipses"
+[stages.prep]
+task = "preprocess"
+input = "scan"
+[stages.recon]
+task = "reconstruct"
+input = "prep"
+algorithm = "{algorithm}"
+filter = "shepp-logan"
+cutoff = 0.5
+"""
+
+
+@pytest.mark.parametrize("algorithm", ["fbp", "gridrec"])
+def test_stage_chunked_equals_single_chunk(workflow, algorithm):
+    wf = workflow(WORKFLOW.format(algorithm=algorithm))
+    assert wf.run(scheduler="sync").ok
+    chunked = np.asarray(wf.array("recon"))
+    wf1 = workflow(WORKFLOW.format(algorithm=algorithm), name="one.toml", overrides={"recon.slices_per_chunk": 4})
+    assert wf1.run(scheduler="sync").ok
+    single = np.asarray(wf1.array("recon"))
+    assert chunked.shape == (4, 64, 64) and chunked.dtype == np.float32
+    np.testing.assert_array_equal(chunked, single)
+    group = wf.artifact("recon")
+    assert group["volume"].chunks[0] == 2
+    ms = group.attrs["ome"]["multiscales"][0]
+    assert ms["datasets"][0]["coordinateTransformations"][0]["scale"] == [1.0, 1.0, 1.0]
+    meta = wf.meta("recon")
+    assert meta["metrics"]["cutoff"] == 0.5
+
+
+def test_stage_disc_in_per_mm(workflow):
+    wf = workflow("""
+    [workflow]
+    name = "disc"
+    [stages.scan]
+    task = "testscan"
+    n_rows = 2
+    pixel_mm = 0.5
+    mu_per_mm = 0.04
+    [stages.prep]
+    task = "preprocess"
+    input = "scan"
+    [stages.recon]
+    task = "reconstruct"
+    input = "prep"
+    center = "auto"
+    """)
+    assert wf.run(scheduler="sync").ok
+    vol = np.asarray(wf.array("recon"))
+    assert vol[:, 24:40, 24:40].mean() == pytest.approx(0.04, rel=5e-3)
+    assert wf.meta("recon")["metrics"]["center_col"] == pytest.approx(31.5, abs=0.05)
+
+
+def test_cutoff_out_of_range_names_file_stage_and_key(workflow):
+    import ctflow
+
+    with pytest.raises(ctflow.CtflowError, match=r"stages\.recon\.cutoff = 1\.7.*\(0, 1\].*Nyquist"):
+        workflow(WORKFLOW.format(algorithm="fbp"), overrides={"recon.cutoff": 1.7})
+
+
+def test_gridrec_on_fan_data_is_refused():
+    from ctflow.tasks.reconstruct import reconstruct_slice as rs
+
+    with pytest.raises(ValueError, match="pick 'fbp' or 'gridrec'"):
+        rs(np.zeros((4, 8)), np.arange(4.0), algorithm="fdk")
