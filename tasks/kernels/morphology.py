@@ -1,0 +1,243 @@
+"""Grey-scale morphology for segmentation: footprints, dilation, reconstruction, gradient.
+
+Conventions
+-----------
+* **Footprints** are balls (``mode="3d"``) or discs in the (y, x) plane
+  (``mode="2d"``, a ``(1, 2r+1, 2r+1)`` footprint) of radius ``r`` voxels:
+  the offsets ``d`` with ``|d| <= r + 0.5``. A footprint of radius ``r``
+  reaches ``r`` voxels, so a chunk-parallel filter needs a halo of ``r``
+  along each axis it spans (:func:`halo`).
+* **Borders:** every local filter here uses ``mode="nearest"``; the chunked
+  wrappers add halos only between chunks (dask's ``boundary="none"``), so a
+  chunked filter sees the same border as the single-array one and equals it
+  exactly.
+* **Reconstruction by erosion** of a marker ``m >= f`` over a mask ``f``
+  iterates ``r <- max(erode(r), f)`` with the unit neighbourhood (26-connected
+  in 3D, 8-connected in each slice in 2D) until nothing changes. It is done
+  with Vincent's (1993) hybrid algorithm (a raster scan, an anti-raster scan,
+  then a FIFO queue), compiled with numba. It only compares and copies
+  values, so its result is exact, whatever the order of updates; that is what
+  lets the chunked version (halo exchanges until nothing changes) equal it.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from scipy import ndimage as ndi
+
+MODES = ("2d", "3d")
+
+
+def footprint(radius: int, mode: str = "3d") -> np.ndarray:
+    """Boolean ball (``"3d"``) or in-plane disc (``"2d"``) of ``radius`` voxels.
+
+    Returns
+    -------
+    (2r+1, 2r+1, 2r+1) or (1, 2r+1, 2r+1) bool ndarray
+
+    >>> footprint(1, "2d").astype(int)[0]
+    array([[0, 1, 0],
+           [1, 1, 1],
+           [0, 1, 0]])
+    """
+    r = int(radius)
+    if r < 0:
+        raise ValueError(f"radius = {radius}: must be >= 0 voxels")
+    if mode not in MODES:
+        raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
+    c = np.arange(-r, r + 1)
+    if mode == "2d":
+        yy, xx = np.meshgrid(c, c, indexing="ij")
+        return (yy**2 + xx**2 <= (r + 0.5) ** 2)[None]
+    zz, yy, xx = np.meshgrid(c, c, c, indexing="ij")
+    return zz**2 + yy**2 + xx**2 <= (r + 0.5) ** 2
+
+
+def halo(radius: int, mode: str = "3d") -> tuple[int, int, int]:
+    """The halo (z, y, x) in voxels that a footprint of ``radius`` needs."""
+    r = int(radius)
+    return (0, r, r) if mode == "2d" else (r, r, r)
+
+
+def unit_footprint(mode: str = "3d") -> np.ndarray:
+    """The full 3×3×3 (``"3d"``) or 1×3×3 (``"2d"``) neighbourhood."""
+    return np.ones((1, 3, 3) if mode == "2d" else (3, 3, 3), dtype=bool)
+
+
+def grey_dilation(volume: np.ndarray, *, radius: int, mode: str = "3d") -> np.ndarray:
+    """Grey-scale dilation (maximum filter) over a ball or disc of ``radius`` voxels.
+
+    Parameters
+    ----------
+    volume : (Z, Y, X) ndarray
+    radius : int, voxels
+    mode : "3d" | "2d"
+
+    Returns
+    -------
+    (Z, Y, X) ndarray, same dtype
+    """
+    if radius == 0:
+        return np.array(volume, copy=True)
+    return ndi.maximum_filter(volume, footprint=footprint(radius, mode), mode="nearest")
+
+
+def morphological_gradient(volume: np.ndarray, *, mode: str = "3d") -> np.ndarray:
+    """Dilation minus erosion over the unit neighbourhood (halo 1 voxel).
+
+    Returns
+    -------
+    (Z, Y, X) float32 ndarray, in the units of ``volume``
+    """
+    fp = unit_footprint(mode)
+    v = np.asarray(volume, dtype=np.float32)
+    return ndi.maximum_filter(v, footprint=fp, mode="nearest") - ndi.minimum_filter(v, footprint=fp, mode="nearest")
+
+
+def _offsets(shape_p: tuple[int, int, int], mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """Flat offsets of the unit neighbours in a padded array: (earlier, later) in raster order."""
+    _, ny, nx = shape_p
+    offs = []
+    for dz in ((0,) if mode == "2d" else (-1, 0, 1)):
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dz or dy or dx:
+                    offs.append((dz * ny + dy) * nx + dx)
+    offs = np.array(sorted(offs), dtype=np.int64)
+    return offs[offs < 0], offs[offs > 0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
+    """In place: J <- reconstruction by dilation of J under I (padded flat arrays, J <= I)."""
+    # raster scan
+    for z in range(1, nz - 1):
+        for y in range(1, ny - 1):
+            base = (z * ny + y) * nx
+            for x in range(1, nx - 1):
+                p = base + x
+                m = J[p]
+                for o in before:
+                    v = J[p + o]
+                    if v > m:
+                        m = v
+                if m > I[p]:
+                    m = I[p]
+                J[p] = m
+    cap = 1 << 16
+    queue = np.empty(cap, dtype=np.int64)
+    head = 0
+    size = 0
+    # anti-raster scan
+    for z in range(nz - 2, 0, -1):
+        for y in range(ny - 2, 0, -1):
+            base = (z * ny + y) * nx
+            for x in range(nx - 2, 0, -1):
+                p = base + x
+                m = J[p]
+                for o in after:
+                    v = J[p + o]
+                    if v > m:
+                        m = v
+                if m > I[p]:
+                    m = I[p]
+                J[p] = m
+                for o in after:
+                    q = p + o
+                    if J[q] < m and J[q] < I[q]:
+                        if size == cap:
+                            bigger = np.empty(cap * 2, dtype=np.int64)
+                            for k in range(size):
+                                bigger[k] = queue[(head + k) % cap]
+                            queue = bigger
+                            head = 0
+                            cap *= 2
+                        queue[(head + size) % cap] = p
+                        size += 1
+                        break
+    # propagation
+    while size > 0:
+        p = queue[head]
+        head = (head + 1) % cap
+        size -= 1
+        jp = J[p]
+        for o in before:
+            q = p + o
+            if J[q] < jp and J[q] != I[q]:
+                J[q] = jp if jp < I[q] else I[q]
+                if size == cap:
+                    bigger = np.empty(cap * 2, dtype=np.int64)
+                    for k in range(size):
+                        bigger[k] = queue[(head + k) % cap]
+                    queue = bigger
+                    head = 0
+                    cap *= 2
+                queue[(head + size) % cap] = q
+                size += 1
+        for o in after:
+            q = p + o
+            if J[q] < jp and J[q] != I[q]:
+                J[q] = jp if jp < I[q] else I[q]
+                if size == cap:
+                    bigger = np.empty(cap * 2, dtype=np.int64)
+                    for k in range(size):
+                        bigger[k] = queue[(head + k) % cap]
+                    queue = bigger
+                    head = 0
+                    cap *= 2
+                queue[(head + size) % cap] = q
+                size += 1
+
+
+def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d") -> np.ndarray:
+    """Grey-scale reconstruction by erosion of ``marker`` over ``mask``.
+
+    Parameters
+    ----------
+    marker : (Z, Y, X) ndarray
+        The start, ``>= mask`` everywhere (a grey-scale dilation of ``mask``).
+    mask : (Z, Y, X) ndarray
+        The lower bound (the volume itself).
+    mode : "3d" (26-connected) | "2d" (8-connected within each z slice)
+
+    Returns
+    -------
+    (Z, Y, X) ndarray, dtype of ``mask``: the largest image ``r`` with
+    ``mask <= r <= marker`` and ``r = max(erode(r), mask)``; it equals
+    ``skimage.morphology.reconstruction(marker, mask, method="erosion")``
+    with a unit footprint.
+
+    >>> f = np.array([[[1, 1, 1, 1, 1], [1, 3, 3, 3, 1], [1, 3, 0, 3, 1], [1, 3, 3, 3, 1], [1, 1, 1, 1, 1]]], float)
+    >>> reconstruct_by_erosion(np.full_like(f, 3), f, mode="2d")[0, 2]
+    array([1., 3., 3., 3., 1.])
+    """
+    marker = np.asarray(marker)
+    mask = np.asarray(mask)
+    if marker.shape != mask.shape or marker.ndim != 3:
+        raise ValueError(f"marker {marker.shape} and mask {mask.shape}: must be the same (Z, Y, X) shape")
+    dtype = mask.dtype if mask.dtype.kind == "f" else np.dtype(np.float64)
+    if mode not in MODES:
+        raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
+    # work on negated values (erosion = -dilation(-x)); negation is exact
+    J = np.pad(-np.maximum(marker.astype(dtype), mask.astype(dtype)), 1, constant_values=-np.inf)
+    I = np.pad(-mask.astype(dtype), 1, constant_values=-np.inf)  # noqa: E741
+    before, after = _offsets(J.shape, mode)
+    Jf = J.ravel()
+    _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
+    out = -J[1:-1, 1:-1, 1:-1]
+    return np.ascontiguousarray(out)
+
+
+def fill_holes(mask: np.ndarray, *, mode: str = "3d") -> np.ndarray:
+    """Fill the background regions of ``mask`` that do not reach the array's border.
+
+    Background connectivity is 6 (3D) or 4 (each slice, 2D).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if mode == "2d":
+        out = np.empty_like(mask)
+        for z in range(mask.shape[0]):
+            out[z] = ndi.binary_fill_holes(mask[z])
+        return out
+    return ndi.binary_fill_holes(mask)

@@ -1,0 +1,125 @@
+"""Thresholds from histograms: Otsu's and the valley between two modes.
+
+Both take a histogram (counts over equal bins with their edges), so a
+chunk-parallel caller sums per-chunk histograms (a reduction) and calls them
+on the total: the threshold is the same whatever the chunking.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+N_BINS = 256
+
+
+def otsu(counts: np.ndarray, edges: np.ndarray) -> float:
+    """Otsu's threshold: the bin edge that maximises the between-class variance.
+
+    Parameters
+    ----------
+    counts : (B,) array of counts
+    edges : (B + 1,) array, in the units of the image
+
+    Returns
+    -------
+    float: the upper edge of the lower class's last bin (the middle of a plateau of equal scores)
+
+    >>> otsu(np.array([5, 5, 0, 0, 5, 5]), np.arange(7.0))  # the middle of the gap
+    3.0
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(counts)[:-1]
+    w1 = counts.sum() - w0
+    s0 = np.cumsum(counts * centres)[:-1]
+    s1 = (counts * centres).sum() - s0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = w0 * w1 * (s0 / w0 - s1 / w1) ** 2
+    between = np.where((w0 > 0) & (w1 > 0), between, -1.0)
+    best = np.flatnonzero(between == between.max())
+    i = int(best[len(best) // 2])  # the middle of a plateau of equal scores
+    return float(edges[i + 1])
+
+
+def multi_otsu(counts: np.ndarray, edges: np.ndarray) -> tuple[float, float]:
+    """Otsu's two thresholds for three classes (air, material, dense objects).
+
+    An exhaustive search over pairs of bin edges of the between-class variance.
+
+    Returns
+    -------
+    (t_low, t_high), in the units of the image
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w = np.concatenate([[0.0], np.cumsum(counts)])
+    s = np.concatenate([[0.0], np.cumsum(counts * centres)])
+    n = len(counts)
+    i = np.arange(1, n - 1)[:, None]  # the first class is bins [0, i)
+    j = np.arange(2, n)[None, :]  # the second is [i, j), the third [j, n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w0, w1, w2 = w[i], w[j] - w[i], w[n] - w[j]
+        s0, s1, s2 = s[i], s[j] - s[i], s[n] - s[j]
+        score = s0**2 / w0 + s1**2 / w1 + s2**2 / w2
+    score = np.where((j > i) & (w0 > 0) & (w1 > 0) & (w2 > 0), score, -np.inf)
+    a, b = np.unravel_index(int(np.argmax(score)), score.shape)
+    return float(edges[int(i[a, 0])]), float(edges[int(j[0, b])])
+
+
+def valley(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5) -> float:
+    """The minimum of the histogram between its two highest modes.
+
+    The histogram is smoothed with a moving average of ``smooth_bins`` bins
+    (repeated until at most two modes remain, at most 50 times).
+
+    Raises
+    ------
+    ValueError
+        when the histogram has a single mode.
+    """
+    h = np.asarray(counts, dtype=np.float64)
+    k = np.ones(smooth_bins) / smooth_bins
+    for _ in range(50):
+        peaks = [i for i in range(1, len(h) - 1) if h[i] > h[i - 1] and h[i] >= h[i + 1]]
+        if h[0] > h[1]:
+            peaks.insert(0, 0)
+        if h[-1] > h[-2]:
+            peaks.append(len(h) - 1)
+        if len(peaks) <= 2:
+            break
+        h = np.convolve(h, k, mode="same")
+    if len(peaks) < 2:
+        raise ValueError("the histogram has a single mode: no valley between two modes")
+    top = sorted(sorted(peaks, key=lambda i: h[i])[-2:])
+    i = top[0] + int(np.argmin(h[top[0]: top[1] + 1]))
+    return float(edges[i + 1])
+
+
+def histogram_edges(vmin: float, vmax: float, n_bins: int = N_BINS) -> np.ndarray:
+    """Equal bins over [vmin, vmax] (widened a little when the two are equal)."""
+    if not np.isfinite(vmin) or not np.isfinite(vmax):
+        raise ValueError(f"the volume's range [{vmin}, {vmax}] is not finite")
+    if vmax <= vmin:
+        vmax = vmin + 1.0
+    return np.linspace(vmin, vmax, n_bins + 1)
+
+
+def histogram(values: np.ndarray, edges: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
+    """Counts of ``values`` (optionally where ``where``) in the bins ``edges``: (B,) int64."""
+    v = np.asarray(values)
+    if where is not None:
+        v = v[np.asarray(where, dtype=bool)]
+    return np.histogram(v, bins=edges)[0].astype(np.int64)
+
+
+def pick(threshold: str | float, counts: np.ndarray, edges: np.ndarray) -> float:
+    """``"otsu"``, ``"multi-otsu"`` (the lower of three classes' thresholds), ``"valley"`` or a number."""
+    if isinstance(threshold, str):
+        if threshold == "otsu":
+            return otsu(counts, edges)
+        if threshold == "multi-otsu":
+            return multi_otsu(counts, edges)[0]
+        if threshold == "valley":
+            return valley(counts, edges)
+        raise ValueError(f"threshold {threshold!r}: must be 'otsu', 'multi-otsu', 'valley' or a number")
+    return float(threshold)

@@ -1,0 +1,355 @@
+"""The ``segment`` stage: the study's morphological watershed, chunk-parallel, with corrections as data.
+
+::
+
+    [stages.seg]
+    task = "segment"
+    input = "recon"
+    mode = "3d"                 # "2d": slice by slice, as in the study; "3d": 3D neighbourhoods
+    method = "morphological"    # or "threshold", the plain baseline
+    texture_radius = 3          # voxels
+    threshold = "otsu"          # "otsu" | "valley" | a number in 1/mm
+    min_size = 100              # voxels
+    fill_holes = true
+
+    [stages.seg.corrections]
+    drop = [7]
+    merge = [[3, 4]]
+    split = [{ label = 2, seeds = [[10, 40, 40], [12, 80, 82]] }]
+    keep_largest = 5
+
+The pipeline is described in :mod:`ctflow.tasks.kernels.watershed`; its
+chunk-parallel form in :mod:`ctflow.tasks.kernels.chunked`. The output
+(``zarr/labels``) holds ``labels`` (uint32, 0 air, 1 envelope, 2+ objects by
+decreasing size), ``histograms/{before,after,edges}`` and the group attributes
+``spacing_mm``, ``origin_mm``, ``thresholds`` and ``label_table``. When the
+upstream scan has ``truth/labels``, the metrics hold the Dice score of each
+truth label against its best match and the merged and split counts.
+
+Corrections refer to the automatic segmentation's labels and are applied in
+the order split, merge, drop, keep_largest; labels keep their numbers (a split
+adds new numbers after the largest).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from ctflow import Params, StageContext, Task
+
+from .kernels import chunked, morphology
+from .kernels import labels as labelling
+from .kernels import watershed as ws
+
+VERSION = "1"
+
+
+class SplitParams(Params):
+    label: int = Field(..., ge=1, description="the label to cut")
+    seeds: tuple[tuple[int, int, int], ...] = Field(
+        ..., min_length=2, description="two or more (z, y, x) voxels inside the label, one per piece")
+
+
+class Corrections(Params):
+    drop: tuple[int, ...] = Field((), description="labels to remove (objects become envelope, or air without one)")
+    merge: tuple[tuple[int, ...], ...] = Field((), description="groups of labels that become the group's smallest")
+    split: tuple[SplitParams, ...] = Field((), description="seeded watershed cuts inside one label each")
+    keep_largest: int | None = Field(None, ge=1, description="keep this many objects (labels >= 2), the largest")
+
+    def any(self) -> bool:
+        return bool(self.drop or self.merge or self.split or self.keep_largest)
+
+
+class SegmentParams(Params):
+    mode: Literal["3d", "2d"] = Field("3d", description="'3d': 3D neighbourhoods; '2d': slice by slice")
+    method: Literal["morphological", "threshold"] = Field(
+        "morphological", description="'morphological' (dilation, reconstruction, watershed) or 'threshold'")
+    texture_radius: int = Field(3, ge=0, le=32, description="voxels: the grey-scale dilation's radius")
+    threshold: Literal["otsu", "valley"] | float = Field(
+        "otsu", description="objects' threshold on the reconstructed volume: 'otsu', 'valley' or a number in 1/mm")
+    envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
+        "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
+    min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")
+    fill_holes: bool = Field(True, description="fill enclosed cavities of the envelope and of the objects")
+    marker_erosion: int = Field(1, ge=0, le=8, description="voxels: erosion of the objects' mask for markers")
+    marker_min_size: int = Field(8, ge=1, description="voxels: smaller markers are dropped")
+    watershed_halo: int = Field(8, ge=1, le=64, description="voxels of chunk overlap for the 3D watershed")
+    corrections: Corrections = Field(default_factory=Corrections, description="drop, merge, split, keep_largest")
+
+    def options(self) -> ws.SegmentOptions:
+        env = None if self.envelope_threshold == "none" else self.envelope_threshold
+        return ws.SegmentOptions(mode=self.mode, method=self.method, texture_radius=self.texture_radius,
+                                 threshold=self.threshold, envelope_threshold=env, min_size=self.min_size,
+                                 fill_holes=self.fill_holes, marker_erosion=self.marker_erosion,
+                                 marker_min_size=self.marker_min_size)
+
+
+# ------------------------------------------------------------------ checks shared by the API and the stage
+
+
+def _check_found(info: ws.SegmentInfo, p: SegmentParams, n_labels: int) -> None:
+    if info.extra.get("objects_voxels", 1) == 0:
+        raise ValueError(f"threshold = {p.threshold!r} ({info.t_objects:.6g} 1/mm): leaves no object voxels "
+                         f"inside the envelope; try a lower number or 'otsu'")
+    if n_labels == 0:
+        raise ValueError(f"min_size = {p.min_size}: no object of at least {p.min_size} voxels remains; "
+                         f"the segmentation would be empty")
+
+
+def _apply_block(block, *, lut, patches, block_info=None):
+    out = np.asarray(block, dtype=np.int64)
+    if patches:
+        out = out.copy()
+        loc = block_info[0]["array-location"] if block_info else [(0, s) for s in out.shape]
+        for (start, patch) in patches:
+            lo = [max(a, s) for (a, _), s in zip(loc, start, strict=True)]
+            hi = [min(b, s + n) for (_, b), s, n in zip(loc, start, patch.shape, strict=True)]
+            if any(h <= lo_ for lo_, h in zip(lo, hi, strict=True)):
+                continue
+            dst = tuple(slice(l_ - a, h - a) for l_, h, (a, _) in zip(lo, hi, loc, strict=True))
+            src = tuple(slice(l_ - s, h - s) for l_, h, s in zip(lo, hi, start, strict=True))
+            out[dst] = patch[src]
+    return lut[out].astype(np.uint32)
+
+
+def _plan_corrections(corr: Corrections, stats: dict, read_patch):
+    """Splits (as patches) then the LUT of merges, drops and keep_largest.
+
+    ``read_patch(start, stop) -> (labels, gradient)`` reads a box of the
+    automatic labels and of the gradient.
+    """
+    present = [int(i) for i in np.flatnonzero(stats["count"]) if i > 0]
+    sizes = np.asarray(stats["count"], dtype=np.int64)
+    patches = []
+    next_new = len(sizes)
+    for i, sp in enumerate(corr.split):
+        key = f"corrections.split[{i}]"
+        if sp.label not in present:
+            raise ValueError(f"{key}.label = {sp.label}: label {sp.label} does not exist; "
+                             f"the labels are {', '.join(map(str, present))}")
+        start = np.maximum(stats["lo"][sp.label] - 1, 0)
+        stop = stats["hi"][sp.label] + 2
+        lab, grad = read_patch(tuple(start), tuple(stop))
+        for j, seed in enumerate(sp.seeds):
+            if any(not (0 <= s < n) for s, n in zip(seed, stop, strict=True)) or any(
+                    s < a for s, a in zip(seed, start, strict=True)):
+                raise ValueError(f"{key}.seeds[{j}] = {list(seed)}: not inside label {sp.label}")
+        cut = labelling.split_patch(lab, grad, labelling.Split(sp.label, tuple(sp.seeds)), origin=tuple(start),
+                                    first_new=next_new, key=key)
+        patches.append((tuple(int(s) for s in start), cut))
+        next_new += len(sp.seeds) - 1
+    new_sizes = np.zeros(next_new, dtype=np.int64)
+    new_sizes[: len(sizes)] = sizes
+    for _, cut in patches:
+        counts = np.bincount(cut.ravel(), minlength=next_new)
+        for lab in np.flatnonzero(counts):
+            if lab >= len(sizes):
+                new_sizes[lab] += counts[lab]
+        for sp in corr.split:
+            new_sizes[sp.label] = 0
+    for sp, (_, cut) in zip(corr.split, patches, strict=True):
+        new_sizes[sp.label] += int((cut == sp.label).sum())
+    existing = present + list(range(len(sizes), next_new))
+    lut = labelling.correction_lut(new_sizes, drop=corr.drop, merge=corr.merge, keep_largest=corr.keep_largest,
+                                   existing=existing)
+    return lut, patches
+
+
+# ------------------------------------------------------------------ the Python API
+
+
+def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morphological", texture_radius: int = 3,
+                   threshold: str | float = "otsu", envelope_threshold: str | float = "multi-otsu",
+                   min_size: int = 100, fill_holes: bool = True, marker_erosion: int = 1,
+                   marker_min_size: int = 8, corrections: dict | None = None) -> np.ndarray:
+    """Segment an in-memory CT volume with the study's morphological watershed.
+
+    Parameters
+    ----------
+    volume : (Z, Y, X) float ndarray
+        Linear attenuation in 1/mm (any monotone grey scale works: the
+        thresholds come from its histograms).
+    mode : "3d" | "2d"
+    method : "morphological" | "threshold"
+    texture_radius : voxels, the grey-scale dilation's radius
+    threshold, envelope_threshold : "otsu", "valley" (and "multi-otsu",
+        "none" for the envelope) or a number in the volume's unit
+    min_size : voxels; fill_holes : bool
+    marker_erosion, marker_min_size : voxels
+    corrections : ``{"drop": [...], "merge": [[...]], "split": [{"label": 2,
+        "seeds": [[z, y, x], ...]}], "keep_largest": n}``
+
+    Returns
+    -------
+    (Z, Y, X) uint32 ndarray: 0 air, 1 envelope (soft tissue, a part), 2+ objects
+
+    Raises
+    ------
+    ValueError
+        with one line naming the key, for parameters that the data rule out.
+
+    Examples
+    --------
+    >>> z, y, x = np.indices((24, 24, 24))
+    >>> vol = np.where((z - 11.5)**2 + (y - 11.5)**2 + (x - 11.5)**2 < 64, 0.05, 0.0).astype(np.float32)
+    >>> labels = segment_volume(vol, envelope_threshold="none", min_size=10)
+    >>> sorted(np.unique(labels).tolist())
+    [0, 2]
+    """
+    p = SegmentParams(mode=mode, method=method, texture_radius=texture_radius, threshold=threshold,
+                      envelope_threshold=envelope_threshold, min_size=min_size, fill_holes=fill_holes,
+                      marker_erosion=marker_erosion, marker_min_size=marker_min_size,
+                      corrections=corrections or {})
+    v = np.asarray(volume, dtype=np.float32)
+    labels, info = ws.segment_array(v, p.options())
+    _check_found(info, p, int((labels >= 2).any()))
+    if not p.corrections.any():
+        return labels
+    n = int(labels.max())
+    stats = labelling.block_stats(labels, v, n=n)
+    grey = morphology.reconstruct_by_erosion(
+        morphology.grey_dilation(v, radius=p.texture_radius, mode=p.mode), v, mode=p.mode) \
+        if p.method == "morphological" else v
+    grad = morphology.morphological_gradient(grey, mode=p.mode)
+
+    def read_patch(start, stop):
+        box = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
+        return labels[box].astype(np.int64), grad[box]
+
+    lut, patches = _plan_corrections(p.corrections, stats, read_patch)
+    return _apply_block(labels, lut=lut, patches=patches)
+
+
+# ------------------------------------------------------------------ the stage
+
+
+def _geometry(group, shape) -> tuple[list[float], list[float]]:
+    attrs = dict(group.attrs)
+    spacing = attrs.get("spacing_mm")
+    origin = attrs.get("origin_mm")
+    for ms in attrs.get("ome", {}).get("multiscales", []):
+        for t in ms["datasets"][0].get("coordinateTransformations", []):
+            if t["type"] == "scale" and spacing is None:
+                spacing = t["scale"]
+            if t["type"] == "translation" and origin is None:
+                origin = t["translation"]
+    spacing = [float(s) for s in (spacing or [1.0, 1.0, 1.0])][-len(shape):]
+    origin = [float(s) for s in (origin or [0.0, 0.0, 0.0])][-len(shape):]
+    return spacing, origin
+
+
+def _stats_block(labels, volume, *, n, block_info=None):
+    origin = [a for a, _ in block_info[0]["array-location"]]
+    return np.array([[[labelling.block_stats(labels, volume, n=n, origin=origin)]]], dtype=object)
+
+
+def _table(ctx: StageContext, labels_da, volume, n: int) -> dict:
+    parts = labels_da.map_blocks(_stats_block, volume, n=n, dtype=object, chunks=(1, 1, 1))
+    (arr,) = ctx.compute([parts], label="label table")
+    return labelling.combine_stats(list(np.asarray(arr).ravel()))
+
+
+def _contingency_block(truth, labels, *, n_truth, n_labels):
+    return labelling.contingency_block(truth, labels, n_truth=n_truth, n_labels=n_labels)[None, None, None]
+
+
+def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
+    scan = ctx.input().find_upstream("zarr/scan")
+    if scan is None:
+        return {"scored": False, "why": "no upstream scan"}
+    group = scan.group()
+    try:
+        truth_arr = group["truth/labels"]
+    except KeyError:
+        return {"scored": False, "why": "the upstream scan has no truth/labels"}
+    import dask.array as da
+
+    truth = da.from_zarr(truth_arr)
+    if truth.shape != labels_da.shape:
+        return {"scored": False, "why": f"truth/labels {truth.shape} and labels {labels_da.shape} differ in shape"}
+    truth = truth.rechunk(labels_da.chunks)
+    (n_truth,) = ctx.compute([truth.max()], label="truth")
+    n_truth = int(n_truth)
+    parts = da.map_blocks(_contingency_block, truth, labels_da, n_truth=n_truth, n_labels=n_labels,
+                          dtype=np.int64, new_axis=(3, 4), chunks=(1, 1, 1, n_truth + 1, n_labels + 1))
+    (table,) = ctx.compute([parts.sum(axis=(0, 1, 2))], label="scores")
+    return {"scored": True, **labelling.score(np.asarray(table))}
+
+
+def run(ctx: StageContext):
+    import dask.array as da
+
+    p: SegmentParams = ctx.params
+    art = ctx.input()
+    group = art.group()
+    volume = art.array()
+    if volume.ndim != 3:
+        raise ValueError(f"input: the volume has shape {volume.shape}; segment needs (z, y, x)")
+    spacing, origin = _geometry(group, volume.shape)
+    volume = volume.astype(np.float32).rechunk(ctx.default_chunks(volume.shape))
+    ex = chunked.Executor(ctx.path / "scratch", compute=ctx.compute)
+    try:
+        auto, info = chunked.segment(volume, ex, p.options(), watershed_halo=p.watershed_halo)
+        n_auto = int(info.extra["n_labels"])
+        _check_found(info, p, n_auto - 1)
+        final = auto
+        n = n_auto
+        if p.corrections.any():
+            auto = ex.persist("auto", auto.rechunk(volume.chunks))
+            stats = _table(ctx, auto, volume, n_auto)
+            grad = chunked.gradient(info.extra["grey"].rechunk(volume.chunks), mode=p.mode)
+
+            def read_patch(start, stop):
+                box = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
+                lab, g = ctx.compute([auto[box], grad[box]], label="split")
+                return np.asarray(lab, dtype=np.int64), np.asarray(g)
+
+            lut, patches = _plan_corrections(p.corrections, stats, read_patch)
+            final = auto.map_blocks(_apply_block, lut=lut, patches=patches, dtype=np.uint32)
+            n = int(lut.max())
+        chunks = ctx.default_chunks(volume.shape)
+        ctx.write_array("labels", final.rechunk(chunks), dtype=np.uint32, main=True,
+                        image={"axes": ("z", "y", "x"), "scale": spacing, "translation": origin})
+    finally:
+        ex.cleanup()
+    written = da.from_zarr(ctx.group()["labels"])
+    stats = _table(ctx, written, volume.rechunk(written.chunks), n)
+    rows = labelling.label_table(stats, spacing=spacing, origin_mm=origin)
+    objects = [r for r in rows if r["label"] >= 2]
+    if not objects:
+        raise ValueError("corrections: they leave no object (label >= 2); the segmentation would be empty")
+    ctx.write_array("histograms/before", info.before)
+    ctx.write_array("histograms/after", info.after)
+    ctx.write_array("histograms/edges", info.edges.astype(np.float64))
+    g = ctx.group()
+    g.attrs["spacing_mm"] = spacing
+    g.attrs["origin_mm"] = origin
+    g.attrs["label_table"] = rows
+    g.attrs["thresholds"] = {"envelope": info.t_envelope, "objects": info.t_objects, "unit": "1/mm"}
+    metrics = {
+        "labels": len(rows),
+        "objects": len(objects),
+        "markers": info.n_markers,
+        "threshold_envelope": info.t_envelope,
+        "threshold_objects": info.t_objects,
+        "reconstruction_rounds": info.extra.get("rounds", 0),
+        "mode": p.mode,
+        "method": p.method,
+        "corrected": p.corrections.any(),
+    }
+    metrics["score"] = _scores(ctx, written, int(max(r["label"] for r in rows)))
+    return metrics
+
+
+task = Task(
+    name="segment",
+    version=VERSION,
+    params=SegmentParams,
+    inputs={"input": "zarr/volume"},
+    output="zarr/labels",
+    run=run,
+    description="morphological watershed (2D or 3D) with corrections as data, scored against the truth",
+)

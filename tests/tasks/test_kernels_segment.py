@@ -1,0 +1,197 @@
+"""Segmentation kernels: exact chunked equivalents, thresholds, tables, scores and corrections."""
+
+from __future__ import annotations
+
+import dask
+import dask.array as da
+import numpy as np
+import pytest
+from ctflow.tasks.kernels import chunked, morphology, thresholds
+from ctflow.tasks.kernels import labels as labelling
+from ctflow.tasks.kernels import watershed as ws
+from scipy import ndimage as ndi
+from segment_phantoms import hand_like, part_like
+from skimage.morphology import reconstruction
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return hand_like(48)
+
+
+@pytest.fixture
+def ex(tmp_path):
+    with dask.config.set(scheduler="sync"):
+        yield chunked.Executor(tmp_path / "scratch")
+
+
+def same_partition(a, b):
+    """Whether two label images are equal up to renumbering (0 stays 0)."""
+    if not np.array_equal(a > 0, b > 0):
+        return False
+    pairs = np.unique(np.stack([a.ravel(), b.ravel()]), axis=1)
+    return len(np.unique(pairs[0])) == len(np.unique(pairs[1])) == pairs.shape[1]
+
+
+def agreement(a, b):
+    """Fraction of voxels on which ``a`` agrees with ``b`` after mapping each label of ``a`` to its majority in ``b``."""
+    agree = 0
+    for lab in np.unique(a):
+        _, counts = np.unique(b[a == lab], return_counts=True)
+        agree += counts.max()
+    return agree / a.size
+
+
+@pytest.mark.parametrize("mode", ["3d", "2d"])
+def test_reconstruction_equals_scikit_image(mode):
+    rng = np.random.default_rng(3)
+    f = rng.random((12, 20, 17)).astype(np.float32)
+    d = morphology.grey_dilation(f, radius=2, mode=mode)
+    ours = morphology.reconstruct_by_erosion(d, f, mode=mode)
+    if mode == "3d":
+        ref = reconstruction(d, f, method="erosion", footprint=np.ones((3, 3, 3)))
+    else:
+        ref = np.stack([reconstruction(d[z], f[z], method="erosion") for z in range(len(f))])
+    np.testing.assert_array_equal(ours, ref.astype(np.float32))
+
+
+@pytest.mark.parametrize("mode", ["3d", "2d"])
+def test_chunked_reconstruction_equals_single_array_exactly(hand, ex, mode):
+    v, _ = hand
+    ref = morphology.reconstruct_by_erosion(morphology.grey_dilation(v, radius=3, mode=mode), v, mode=mode)
+    dv = da.from_array(v, chunks=16)
+    out, rounds = chunked.reconstruct_by_erosion(chunked.grey_dilation(dv, radius=3, mode=mode), dv, ex, mode=mode)
+    np.testing.assert_array_equal(out.compute(), ref)
+    assert rounds >= 2  # propagation crossed chunk borders
+
+
+def test_chunked_components_and_holes_equal_single_array(ex):
+    rng = np.random.default_rng(0)
+    mask = ndi.gaussian_filter(rng.random((30, 33, 28)), 1.5) > 0.5
+    dm = da.from_array(mask, chunks=(8, 11, 9))
+    for structure in (ws.FULL_3D, chunked.CROSS_3D):
+        lab, n = chunked.components(dm, ex, structure=structure)
+        ref, n_ref = ndi.label(mask, structure=structure)
+        assert n == n_ref
+        assert same_partition(lab.compute(), ref)
+    filled = chunked.fill_holes(dm, ex, mode="3d").compute()
+    np.testing.assert_array_equal(filled, ndi.binary_fill_holes(mask))
+
+
+def test_chunked_watershed_agrees_with_single_array(hand, ex):
+    """The watershed with global markers and overlap: measured against one array."""
+    v, _ = hand
+    grey = morphology.reconstruct_by_erosion(morphology.grey_dilation(v, radius=3), v)
+    obj = grey > 0.03
+    markers, _ = ws.markers_from_mask(obj, mode="3d", erosion=1, min_size=8)
+    grad = morphology.morphological_gradient(grey)
+    ref = ws.watershed(grad, markers, obj)
+    out = chunked.watershed(da.from_array(grad, chunks=16), da.from_array(markers, chunks=16),
+                            da.from_array(obj, chunks=16), mode="3d", halo=8).compute()
+    frac = float((out == ref).mean())
+    assert frac >= 0.999, f"chunked watershed agrees on {100 * frac:.4f} % of voxels"
+
+
+@pytest.mark.parametrize("name", ["hand", "part"])
+@pytest.mark.parametrize("mode", ["3d", "2d"])
+def test_chunked_pipeline_matches_one_chunk(ex, name, mode):
+    v, _ = hand_like(48) if name == "hand" else part_like(48)
+    opts = ws.SegmentOptions(mode=mode)
+    ref, info = ws.segment_array(v, opts)
+    lab, cinfo = chunked.segment(da.from_array(v, chunks=24), ex, opts)
+    lab = lab.compute()
+    assert cinfo.t_objects == info.t_objects and cinfo.t_envelope == info.t_envelope
+    np.testing.assert_array_equal(cinfo.before, info.before)
+    np.testing.assert_array_equal(cinfo.after, info.after)
+    assert agreement(lab, ref) >= 0.999 and agreement(ref, lab) >= 0.999
+
+
+def _scores(labels, truth):
+    n_t, n_s = int(truth.max()), int(labels.max())
+    return labelling.score(labelling.contingency_block(truth, labels, n_truth=n_t, n_labels=n_s))
+
+
+def test_hand_3d_separates_every_bone_2d_reported(hand):
+    v, truth = hand
+    s3 = _scores(ws.segment_array(v, ws.SegmentOptions(mode="3d"))[0], truth)
+    assert s3["merged"] == 0 and s3["split"] == 0
+    assert s3["min_object_dice"] >= 0.95, s3
+    assert len(set(s3["best_match"][str(t)] for t in (2, 3, 4))) == 3
+    # the study's slice-by-slice pipeline on bones that touch (no gap): its figures, whatever they are
+    v0, truth0 = hand_like(48, gap=0.0)
+    s2 = _scores(ws.segment_array(v0, ws.SegmentOptions(mode="2d"))[0], truth0)
+    s3_0 = _scores(ws.segment_array(v0, ws.SegmentOptions(mode="3d"))[0], truth0)
+    print(f"\nhand gap=1: 3d dice {s3['dice']}\nhand gap=0: 2d {s2}\nhand gap=0: 3d {s3_0}")
+    assert s2["truth_objects"] == 3
+
+
+def test_reconstruction_removes_texture(hand):
+    """Closing by reconstruction smooths the trabecular interior and lifts it towards the cortex."""
+    v, truth = hand
+    grey = morphology.reconstruct_by_erosion(morphology.grey_dilation(v, radius=3), v)
+    interior = ndi.binary_erosion(truth >= 2, iterations=2)
+    assert grey[interior].std() < 0.8 * v[interior].std()
+    assert grey[interior].mean() > v[interior].mean() + 0.002  # 1/mm
+    assert np.all(grey >= v)
+
+
+def test_part_dice_and_thin_wall_connected():
+    v, truth = part_like(48)
+    labels, _ = ws.segment_array(v, ws.SegmentOptions(mode="3d"))
+    s = _scores(labels, truth)
+    assert s["dice"]["1"] >= 0.98 and s["dice"]["2"] >= 0.98, s
+    _, n = ndi.label(labels == 1, structure=ws.FULL_3D)
+    assert n == 1
+
+
+def test_thresholds_on_known_histograms():
+    edges = np.arange(7.0)
+    assert thresholds.otsu(np.array([5, 5, 0, 0, 5, 5]), edges) == 3.0  # the middle of the gap
+    h = np.array([9, 9, 0, 0, 4, 4, 0, 0, 2, 2], dtype=float)
+    lo, hi = thresholds.multi_otsu(h, np.arange(11.0))
+    assert 2 <= lo <= 4 and 6 <= hi <= 8
+    x = np.linspace(0, 1, 101)
+    bimodal = np.exp(-((x - 0.2) / 0.05) ** 2) + 0.5 * np.exp(-((x - 0.7) / 0.05) ** 2)
+    assert 0.35 < thresholds.valley(bimodal * 1000, np.linspace(0, 1, 102)) < 0.55
+    with pytest.raises(ValueError, match="single mode"):
+        thresholds.valley(np.exp(-((x - 0.5) / 0.1) ** 2), np.linspace(0, 1, 102))
+
+
+def test_table_from_blocks_equals_whole():
+    rng = np.random.default_rng(1)
+    lab = rng.integers(0, 4, (10, 12, 14))
+    vol = rng.random(lab.shape)
+    whole = labelling.block_stats(lab, vol, n=3)
+    parts = [labelling.block_stats(lab[:4], vol[:4], n=3),
+             labelling.block_stats(lab[4:], vol[4:], n=3, origin=(4, 0, 0))]
+    combined = labelling.combine_stats(parts)
+    for k in whole:
+        np.testing.assert_allclose(combined[k], whole[k])
+    rows = labelling.label_table(whole, spacing=(0.5, 0.5, 0.5), origin_mm=(1, 2, 3))
+    r2 = next(r for r in rows if r["label"] == 2)
+    assert r2["voxels"] == (lab == 2).sum() and r2["volume_mm3"] == pytest.approx(0.125 * r2["voxels"])
+    np.testing.assert_allclose(r2["centroid_voxels"], np.argwhere(lab == 2).mean(0), atol=1e-3)
+    assert r2["mean_intensity"] == pytest.approx(vol[lab == 2].mean())
+
+
+def test_scores_count_merges_and_splits():
+    truth = np.zeros((1, 4, 12), dtype=int)
+    truth[0, :, 0:4], truth[0, :, 4:8], truth[0, :, 8:12] = 2, 3, 4
+    seg = np.zeros_like(truth)
+    seg[0, :, 0:8] = 2  # truth 2 and 3 merged
+    seg[0, :2, 8:12], seg[0, 2:, 8:12] = 3, 4  # truth 4 split
+    s = labelling.score(labelling.contingency_block(truth, seg, n_truth=4, n_labels=4))
+    assert s["merged"] == 2 and s["split"] == 1
+    assert s["dice"]["2"] == pytest.approx(2 * 16 / (16 + 32), abs=1e-4)
+
+
+def test_correction_lut():
+    sizes = np.array([10, 50, 9, 8, 7, 6])
+    lut = labelling.correction_lut(sizes, merge=[[3, 4]], drop=[5])
+    assert lut.tolist() == [0, 1, 2, 3, 3, 1]
+    lut = labelling.correction_lut(sizes, keep_largest=2)
+    assert lut.tolist() == [0, 1, 2, 3, 1, 1]
+    with pytest.raises(ValueError, match=r"corrections.merge\[0\] = \[3, 9\]: label 9 does not exist"):
+        labelling.correction_lut(sizes, merge=[[3, 9]])
+    with pytest.raises(ValueError, match=r"corrections.drop\[0\] = 7"):
+        labelling.correction_lut(sizes, drop=[7])
