@@ -1,0 +1,443 @@
+"""The ``surface`` stage: one closed, checked triangle mesh per label.
+
+Labels (uint32 ``(z, y, x)``, from a ``zarr/labels`` artifact) become one
+triangle surface per label:
+
+1. **marching cubes** (scikit-image's Lewiner variant) on each label's mask,
+   chunk-parallel: one task per chunk, with a one-voxel overlap on its low side,
+   welded at the seams into the surface that a single-volume extraction gives
+   (the same vertices and faces, up to order; see
+   :mod:`ctflow.tasks.kernels.marching`). The volume counts as padded with
+   background, so objects that touch its faces are capped and closed;
+2. **smoothing**: ``taubin`` (keeps the volume; default, 20 steps),
+   ``laplacian`` (shrinks; for comparison), ``feature-preserving`` (two-step
+   normal smoothing: keeps edges sharper than ``feature_angle`` and flat faces
+   flat) or ``none``;
+3. **cleaning** (duplicate vertices, zero-area faces) and **decimation** by
+   quadric edge collapse to remove ``decimate`` of the vertices, keeping the
+   topology;
+4. **checks** after every step: watertight, manifold, consistently oriented and
+   outward, and the Euler characteristic and genus of each component, which
+   must equal the voxel object's (6-connected) Euler number and must not change
+   from step to step; a label may also be given an expected genus. A failed
+   check is a :class:`SurfaceCheckError` naming the label.
+
+Coordinate convention (the ``hexmesh`` stage relies on it)
+    Mesh points are in millimetres, in ``(x, y, z)`` order. Voxel
+    ``labels[iz, iy, ix]`` is centred at::
+
+        (x, y, z) = (origin_x + sx * ix, origin_y + sy * iy, origin_z + sz * iz)
+
+    where ``spacing_mm = [sz, sy, sx]`` and ``origin_mm = [oz, oy, ox]`` are
+    the labels group's attributes (array-axis order). Face normals (right-hand
+    rule) point out of the label. A surface lies half a voxel outside the
+    centres of its label's boundary voxels.
+
+``labels = "all"``
+    every label ``>= 1`` present, the soft-tissue envelope (label 1) included:
+    its surface is the skin plus one inner surface around each object it holds.
+    ``"objects"`` takes every label ``>= 2`` (label 1 alone when it is the only
+    one); a list takes those labels, each of which must be present.
+
+Sidecar (``meshes.json``), per label: vertex and face counts (raw and final),
+volume (mm³), area (mm²), Euler characteristic and genus per component,
+watertight/manifold/oriented flags, the Hausdorff distance (mean, max; mm)
+between the final and the raw surface, and, when the label's analytic shape is
+known (``truth`` here, or an upstream artifact's ``analytic_truth`` attribute,
+in the form of :mod:`ctflow.tasks.kernels.mesh`), the distance to the true
+surface and the volume and area errors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import ConfigDict, Field, field_validator
+
+from ctflow import Params, StageContext, Task
+from ctflow.errors import StageError
+
+from .kernels import marching, topology
+from .kernels import mesh as shapes
+from .kernels import smoothing as meshlab
+
+METHODS = ("taubin", "laplacian", "feature-preserving", "none")
+
+
+class SurfaceCheckError(StageError):
+    """A surface failed a check (watertight, manifold, oriented, topology)."""
+
+
+class Smoothing(Params):
+    """How the raw marching-cubes surface is smoothed."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    method: Literal["taubin", "laplacian", "feature-preserving", "none"] = "taubin"
+    iterations: int = Field(20, ge=0, le=1000, description="smoothing steps")
+    lambda_: float = Field(0.5, alias="lambda", gt=0, lt=1, description="Taubin's shrink factor")
+    mu: float = Field(-0.51, lt=0, gt=-1, description="Taubin's inflate factor; |mu| > lambda")
+
+
+class SurfaceParams(Params):
+    labels: Literal["all", "objects"] | list[int] = Field(
+        "all", description='"all" (every label >= 1), "objects" (>= 2) or a list of label ids')
+    smoothing: Smoothing = Field(default_factory=Smoothing)
+    feature_angle: float = Field(60.0, gt=0, lt=180, description="degrees; feature-preserving only")
+    decimate: float = Field(0.7, ge=0, lt=1, description="fraction of the vertices removed")
+    genus: dict[int, int] = Field(default_factory=dict, description="expected genus per label")
+    truth: dict[int, dict[str, Any]] = Field(default_factory=dict,
+                                             description="analytic shape per label, in mm")
+
+    @field_validator("smoothing", mode="before")
+    @classmethod
+    def _method_name(cls, v):
+        return {"method": v} if isinstance(v, str) else v
+
+    @field_validator("labels")
+    @classmethod
+    def _ids(cls, v):
+        if isinstance(v, list) and (not v or min(v) < 1):
+            raise ValueError("a list of labels must name ids >= 1 (0 is the background)")
+        return v
+
+    @field_validator("truth")
+    @classmethod
+    def _shapes(cls, v):
+        for lab, shape in v.items():
+            if shape.get("shape") not in shapes.SHAPES:
+                raise ValueError(f"truth.{lab}.shape = {shape.get('shape')!r}: pick one of "
+                                 f"{', '.join(shapes.SHAPES)}")
+        return v
+
+
+# ---------------------------------------------------------------- per label
+
+
+def _to_world(verts: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+              spacing: Sequence[float], origin: Sequence[float]):
+    """Voxel indices (iz, iy, ix) to mm (x, y, z); the axis swap mirrors, so the winding is reversed."""
+    sp = np.asarray(spacing, float)[::-1]
+    org = np.asarray(origin, float)[::-1]
+    return org + verts[:, ::-1] * sp, faces[:, ::-1].copy(), normals[:, ::-1] / sp
+
+
+def _check(label: int, step: str, verts, faces, *, raw: topology.Topology | None = None,
+           normals=None, voxel_euler: int | None = None, expect_genus: int | None = None):
+    t = topology.check_topology(verts, faces)
+    where = f"label {label}, after {step}"
+    if not t.ok:
+        raise SurfaceCheckError(f"surface of {where}: " + "; ".join(t.problems))
+    if normals is not None:
+        _, flab = topology.face_components(len(verts), faces)
+        for c in range(t.components):
+            frac = topology.outward_fraction(verts, faces[flab == c], normals)
+            if frac < 0.5:
+                raise SurfaceCheckError(f"surface of {where}: component {c} faces inward "
+                                        f"({frac:.0%} of its area faces outward)")
+    if voxel_euler is not None and sum(t.euler) != 2 * voxel_euler:
+        raise SurfaceCheckError(
+            f"surface of {where}: Euler characteristic {sum(t.euler)} but the voxel object's "
+            f"(6-connected) Euler number is {voxel_euler}, so it should be {2 * voxel_euler}")
+    if raw is not None:
+        if sorted(t.genus) != sorted(raw.genus):
+            raise SurfaceCheckError(f"surface of {where}: genus per component {sorted(t.genus)} "
+                                    f"changed from {sorted(raw.genus)}")
+        if sorted(np.sign(t.volumes)) != sorted(np.sign(raw.volumes)):
+            raise SurfaceCheckError(f"surface of {where}: a component turned inside out")
+    if expect_genus is not None and sum(t.genus) != expect_genus:
+        raise SurfaceCheckError(f"surface of {where}: genus {sum(t.genus)} (per component "
+                                f"{t.genus}), expected {expect_genus}")
+    return t
+
+
+def finish_surface(
+    label: int,
+    verts: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    voxel_euler: int,
+    *,
+    spacing: Sequence[float],
+    origin: Sequence[float],
+    smoothing: Smoothing,
+    feature_angle: float,
+    decimate: float,
+    expect_genus: int | None = None,
+    truth: Mapping[str, Any] | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Check, smooth, clean, decimate and measure one label's welded surface.
+
+    Parameters
+    ----------
+    label : int
+    verts : (V, 3) float
+        Raw marching-cubes vertices, voxel indices ``(iz, iy, ix)``.
+    faces : (F, 3) int
+        Outward in index space.
+    normals : (V, 3) float
+        Outward gradient normals, index space.
+    voxel_euler : int
+        Euler number of the label's 6-connected voxel object.
+    spacing, origin : (3,) floats
+        mm, array-axis order ``(z, y, x)``.
+
+    Returns
+    -------
+    points : (V', 3) float64
+        mm, ``(x, y, z)``.
+    faces : (F', 3) int64
+    report : dict
+        The sidecar entry of this label.
+    """
+    v, f, n = _to_world(verts, faces, normals, spacing, origin)
+    raw_t = _check(label, "marching cubes", v, f, normals=n, voxel_euler=voxel_euler,
+                   expect_genus=expect_genus)
+    raw_v, raw_f = v, f
+    report: dict[str, Any] = {
+        "vertices_raw": int(len(v)), "faces_raw": int(len(f)),
+        "volume_raw_mm3": topology.signed_volume(v, f), "area_raw_mm2": topology.surface_area(v, f),
+        "voxel_euler": int(voxel_euler),
+    }
+    v, f = meshlab.smooth(v, f, method=smoothing.method, iterations=smoothing.iterations,
+                          lambda_=smoothing.lambda_, mu=smoothing.mu, feature_angle=feature_angle)
+    _check(label, f"{smoothing.method} smoothing", v, f, raw=raw_t, expect_genus=expect_genus)
+    if decimate > 0:
+        v, f = meshlab.clean(v, f)
+        _check(label, "cleaning", v, f, raw=raw_t, expect_genus=expect_genus)
+        n_before = len(v)
+        v, f = meshlab.decimate(v, f, fraction=decimate, euler=sum(raw_t.euler),
+                                planar=smoothing.method == "feature-preserving")
+        report["decimated_fraction"] = float(1 - len(v) / n_before)
+    final = _check(label, "decimation" if decimate > 0 else "smoothing", v, f, raw=raw_t,
+                   expect_genus=expect_genus)
+    h = meshlab.hausdorff(v, f, raw_v, raw_f)
+    report.update({
+        "vertices": int(len(v)), "faces": int(len(f)),
+        "volume_mm3": topology.signed_volume(v, f), "area_mm2": topology.surface_area(v, f),
+        "components": final.components, "euler": final.euler, "genus": final.genus,
+        "genus_total": int(sum(final.genus)),
+        "watertight": final.watertight, "manifold": final.manifold, "oriented": final.oriented,
+        "outward": True,
+        "hausdorff_mean_mm": h["mean"], "hausdorff_max_mm": h["max"],
+    })
+    if truth:
+        report.update(shapes.truth_errors(v, f, truth, volume=report["volume_mm3"], area=report["area_mm2"]))
+        raw_err = shapes.truth_errors(raw_v, raw_f, truth, volume=report["volume_raw_mm3"],
+                                      area=report["area_raw_mm2"])
+        report.update({f"raw_{k}": val for k, val in raw_err.items() if not k.startswith("truth_v")
+                       and not k.startswith("truth_a")})
+    return v, f, report
+
+
+# ---------------------------------------------------------------- the API
+
+
+def _select(present: Sequence[int], wanted) -> list[int]:
+    present = sorted(int(p) for p in present)
+    if wanted == "all":
+        return present
+    if wanted == "objects":
+        objs = [p for p in present if p >= 2]
+        return objs or present
+    return sorted(int(w) for w in wanted)
+
+
+def _chunks(shape: Sequence[int], chunks: Sequence[int] | None) -> tuple[tuple[int, ...], ...]:
+    if chunks is None:
+        return tuple((int(s),) for s in shape)
+    out = []
+    for s, c in zip(shape, chunks, strict=True):
+        c = max(1, min(int(c), int(s)))
+        out.append(tuple([c] * (s // c) + ([s % c] if s % c else [])))
+    return tuple(out)
+
+
+def extract_surfaces(
+    labels: np.ndarray,
+    *,
+    spacing: Sequence[float] = (1.0, 1.0, 1.0),
+    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    smoothing: str | Mapping[str, Any] | Smoothing = "taubin",
+    decimate: float = 0.7,
+    feature_angle: float = 60.0,
+    ids: Literal["all", "objects"] | Sequence[int] = "all",
+    chunks: Sequence[int] | None = None,
+    genus: Mapping[int, int] | None = None,
+    truth: Mapping[int, Mapping[str, Any]] | None = None,
+    report: dict | None = None,
+) -> dict[int, Any]:
+    """One checked triangle surface per label of an in-memory labels volume.
+
+    Parameters
+    ----------
+    labels : (Z, Y, X) ndarray of int
+        0 is background.
+    spacing, origin : (3,) floats
+        Voxel size and the first voxel's centre, mm, array-axis order ``(z, y, x)``.
+    smoothing : str or mapping
+        A method name (``taubin``, ``laplacian``, ``feature-preserving``,
+        ``none``) or ``{"method": ..., "iterations": ..., "lambda": ..., "mu": ...}``.
+    decimate : float
+        Fraction of the vertices to remove, in ``[0, 1)``.
+    feature_angle : float
+        Degrees, for ``feature-preserving``.
+    ids : "all", "objects" or sequence of int
+        Which labels (see the module docstring).
+    chunks : (3,) ints, optional
+        Extract chunk by chunk with this chunk shape (the result is the same).
+    genus : mapping, optional
+        Expected genus per label.
+    truth : mapping, optional
+        Analytic shape per label (see :mod:`ctflow.tasks.kernels.mesh`), in mm.
+    report : dict, optional
+        Filled with the sidecar entry of each label, keyed by label.
+
+    Returns
+    -------
+    dict
+        ``{label: meshio.Mesh}``: points ``(V, 3)`` float64 in mm, ``(x, y, z)``
+        (see the module docstring); one ``"triangle"`` cell block.
+
+    Raises
+    ------
+    SurfaceCheckError
+        A surface failed a check; the message names the label and the step.
+    """
+    import meshio
+
+    meshlab.require_pymeshlab()
+    labels = np.asarray(labels)
+    if labels.ndim != 3:
+        raise ValueError(f"labels must be a (Z, Y, X) array; got shape {labels.shape}")
+    params = SurfaceParams(labels=ids if isinstance(ids, str) else list(ids), smoothing=smoothing,
+                           feature_angle=feature_angle, decimate=decimate, genus=dict(genus or {}),
+                           truth={int(k): dict(v) for k, v in (truth or {}).items()})
+    wanted = None if isinstance(params.labels, str) else params.labels
+    results = [marching.extract_block(labels[reg], pad=pad, offset=off, labels=wanted)
+               for reg, pad, off in marching.block_regions(labels.shape, _chunks(labels.shape, chunks))]
+    welded = marching.merge_block_results(results)
+    selected = _check_selection(params, welded, "extract_surfaces")
+    out = {}
+    for lab in selected:
+        v, f, n, e = welded[lab]
+        pts, tri, rep = finish_surface(lab, v, f, n, e, spacing=spacing, origin=origin,
+                                       smoothing=params.smoothing, feature_angle=params.feature_angle,
+                                       decimate=params.decimate, expect_genus=params.genus.get(lab),
+                                       truth=params.truth.get(lab))
+        out[lab] = meshio.Mesh(pts, [("triangle", tri)])
+        if report is not None:
+            report[lab] = rep
+    return out
+
+
+def _check_selection(params: SurfaceParams, welded: Mapping[int, Any], where: str) -> list[int]:
+    present = [lab for lab, (v, f, n, e) in welded.items() if len(f)]
+    if not present:
+        raise StageError(f"{where}: the labels volume has no label >= 1 (an empty segmentation)")
+    selected = _select(present, params.labels)
+    missing = [s for s in selected if s not in present]
+    if missing:
+        raise StageError(f"{where}: labels = {params.labels}: {missing} not in the volume; "
+                         f"it has {sorted(present)}")
+    return selected
+
+
+# ---------------------------------------------------------------- the stage
+
+
+def _geometry(group) -> tuple[list[float], list[float]]:
+    attrs = dict(group.attrs)
+    spacing = attrs.get("spacing_mm")
+    origin = attrs.get("origin_mm")
+    if spacing is None or origin is None:
+        for ms in attrs.get("ome", {}).get("multiscales", []):
+            for t in ms["datasets"][0].get("coordinateTransformations", []):
+                if t["type"] == "scale" and spacing is None:
+                    spacing = t["scale"][-3:]
+                if t["type"] == "translation" and origin is None:
+                    origin = t["translation"][-3:]
+            break
+    return [float(s) for s in (spacing or (1.0, 1.0, 1.0))], [float(o) for o in (origin or (0.0, 0.0, 0.0))]
+
+
+def _upstream_truth(inp) -> dict[int, dict[str, Any]]:
+    """Analytic shapes recorded upstream as a zarr group's ``analytic_truth`` attribute."""
+    for art in inp.ancestors():
+        if art.storage != "zarr":
+            continue
+        try:
+            found = dict(art.group().attrs).get("analytic_truth")
+        except Exception:  # an unreadable ancestor carries no truth
+            continue
+        if found:
+            return {int(k): dict(v) for k, v in found.items()}
+    return {}
+
+
+def surface_stage(ctx: StageContext) -> dict[str, Any]:
+    from dask import delayed
+
+    p: SurfaceParams = ctx.params
+    try:
+        meshlab.require_pymeshlab()
+    except meshlab.MeshlabMissing as e:
+        raise StageError(f"stage {ctx.stage!r}: {e}") from e
+    inp = ctx.input()
+    group = inp.group()
+    spacing, origin = _geometry(group)
+    arr = inp.array()
+    if arr.ndim != 3:
+        raise StageError(f"stage {ctx.stage!r}: labels must be (z, y, x); got shape {arr.shape}")
+    wanted = None if isinstance(p.labels, str) else list(p.labels)
+    blocks = [delayed(marching.extract_block, pure=True)(arr[reg], pad=pad, offset=off, labels=wanted)
+              for reg, pad, off in marching.block_regions(arr.shape, arr.chunks)]
+    welded = marching.merge_block_results(ctx.compute(blocks, label="chunks"))
+    selected = _check_selection(p, welded, f"stage {ctx.stage!r}")
+    truth = {**_upstream_truth(inp), **p.truth}
+    jobs = []
+    for lab in selected:
+        v, f, n, e = welded[lab]
+        jobs.append(delayed(finish_surface, pure=True)(
+            lab, v, f, n, e, spacing=spacing, origin=origin, smoothing=p.smoothing,
+            feature_angle=p.feature_angle, decimate=p.decimate, expect_genus=p.genus.get(lab),
+            truth=truth.get(lab)))
+    del welded
+    try:
+        finished = ctx.compute(jobs, label="labels")
+    except SurfaceCheckError as e:
+        raise SurfaceCheckError(f"stage {ctx.stage!r}: {e}") from e
+    import meshio
+
+    meshes, per_label = {}, {}
+    for lab, (pts, tri, rep) in zip(selected, finished, strict=True):
+        meshes[f"label-{lab}"] = meshio.Mesh(pts, [("triangle", tri)])
+        per_label[str(lab)] = rep
+    sidecar = {
+        "convention": "points in mm, (x, y, z) = origin + spacing * (ix, iy, iz); outward normals",
+        "spacing_mm": spacing, "origin_mm": origin,
+        "smoothing": p.smoothing.model_dump(by_alias=True), "feature_angle": p.feature_angle,
+        "decimate": p.decimate, "labels": per_label,
+    }
+    ctx.write_meshes(meshes, sidecar)
+    return {
+        "labels": [int(s) for s in selected],
+        "vertices": int(sum(r["vertices"] for r in per_label.values())),
+        "faces": int(sum(r["faces"] for r in per_label.values())),
+        "vertices_raw": int(sum(r["vertices_raw"] for r in per_label.values())),
+    }
+
+
+task = Task(
+    name="surface",
+    version="1",
+    params=SurfaceParams,
+    inputs={"input": "zarr/labels"},
+    output="mesh/surface",
+    run=surface_stage,
+    uses_chunks=False,
+    description="one closed, checked triangle surface per label: chunked marching cubes, "
+                "smoothing, decimation",
+)

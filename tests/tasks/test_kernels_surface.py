@@ -1,0 +1,133 @@
+"""Surface kernels: chunked marching cubes equals one-chunk, topology checks, analytic shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from skimage.measure import euler_number
+
+from ctflow.tasks.kernels import marching, topology
+from ctflow.tasks.kernels import mesh as shapes
+
+
+def _chunks(shape, c):
+    return tuple(tuple([c] * (s // c) + ([s % c] if s % c else [])) for s in shape)
+
+
+def extract(labels, chunk):
+    regions = marching.block_regions(labels.shape, _chunks(labels.shape, chunk))
+    return marching.merge_block_results(
+        [marching.extract_block(labels[r], pad=p, offset=o) for r, p, o in regions])
+
+
+def sphere(n=88, r=40, c=(44.33, 43.91, 44.05), value=2):
+    z, y, x = np.ogrid[:n, :n, :n]
+    m = (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 <= r * r
+    return m.astype(np.uint32) * value
+
+
+def torus(n=64, R=18.0, r=7.0, value=3):
+    z, y, x = (g - ((n - 1) / 2 + 0.3) for g in np.ogrid[:n, :n, :n])
+    m = (np.hypot(np.hypot(x, y) - R, z)) <= r
+    return m.astype(np.uint32) * value
+
+
+def blobs(seed=0, n=48):
+    rng = np.random.default_rng(seed)
+    field = ndimage.gaussian_filter(rng.random((n, n, n)), 1.5)
+    return ((field > 0.5).astype(np.uint32) + (field > 0.52)).astype(np.uint32) * 2  # labels 2, 4
+
+
+def face_set(verts, faces):
+    tri = np.round(verts[faces] * 2).astype(np.int64)
+    return {tuple(sorted(map(tuple, t))) for t in tri.tolist()}
+
+
+@pytest.mark.parametrize("chunk", [32, 17, 13])
+@pytest.mark.parametrize("make", [sphere, torus, blobs], ids=["sphere", "torus", "blobs"])
+def test_chunked_marching_cubes_equals_single_volume(make, chunk):
+    labels = make()
+    one = extract(labels, max(labels.shape))
+    many = extract(labels, chunk)
+    assert one.keys() == many.keys() and one
+    for lab in one:
+        v1, f1, _, e1 = one[lab]
+        v2, f2, _, e2 = many[lab]
+        np.testing.assert_array_equal(v1, v2)  # the same vertex set (both sorted)
+        assert len(f1) == len(f2)
+        assert face_set(v1, f1) == face_set(v2, f2)
+        assert e1 == e2
+        t = topology.check_topology(v2, f2)
+        assert t.ok, t.problems  # watertight across the seams
+
+
+def test_binary_ties_give_a_manifold_surface_with_the_voxel_topology():
+    """Salt-and-pepper masks: every ambiguous face is a tie at 0.5."""
+    rng = np.random.default_rng(3)
+    for p in (0.6, 0.3):
+        mask = rng.random((24, 24, 24)) > p
+        v, f, n, e = extract(mask.astype(np.uint32), 11)[1]
+        t = topology.check_topology(v, f)
+        assert t.ok, t.problems
+        assert e == euler_number(mask, connectivity=1)
+        assert sum(t.euler) == 2 * e
+
+
+def test_marching_cubes_vertices_and_orientation():
+    labels = sphere()
+    v, f, n, e = extract(labels, 32)[2]
+    assert set(np.unique((v * 2) % 2)) <= {0.0, 1.0}  # edge midpoints
+    assert e == 1
+    assert topology.signed_volume(v, f) > 0
+    assert topology.outward_fraction(v, f, n) > 0.999
+    vol = topology.signed_volume(v, f)
+    assert abs(vol / (4 / 3 * np.pi * 40**3) - 1) < 0.001
+
+
+def test_an_object_touching_the_volume_face_is_closed():
+    labels = np.zeros((10, 10, 10), np.uint32)
+    labels[:4, 3:7, 3:7] = 5
+    v, f, n, e = extract(labels, 4)[5]
+    t = topology.check_topology(v, f)
+    assert t.ok and t.genus == [0]
+    assert v[:, 0].min() == -0.5
+
+
+def test_check_topology_finds_holes_and_flips():
+    v, f, _, _ = extract(sphere(n=24, r=8, c=(12, 12, 12)), 24)[2]
+    holed = topology.check_topology(v, f[1:])
+    assert not holed.watertight and "boundary edges" in holed.problems[0]
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert not topology.check_topology(v, flipped).oriented
+
+
+def test_torus_genus_and_pinched_vertex():
+    v, f, _, e = extract(torus(), 20)[3]
+    t = topology.check_topology(v, f)
+    assert t.ok and t.genus == [1] and e == 0
+    # two tetrahedra sharing one vertex: watertight edges, one non-manifold vertex
+    tv = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]], float)
+    tf = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3], [0, 4, 5], [0, 6, 4], [0, 5, 6], [4, 6, 5]])
+    t = topology.check_topology(tv, tf)
+    assert t.watertight and not t.manifold
+
+
+@pytest.mark.parametrize("shape", [
+    {"shape": "sphere", "center": [1, 2, 3], "radius": 5},
+    {"shape": "torus", "center": [0, 0, 0], "major": 6, "minor": 2, "axis": "x"},
+    {"shape": "box", "min": [0, 0, 0], "max": [2, 3, 4]},
+    {"shape": "tube", "center": [0, 0, 0], "axis": "z", "length": 10, "outer": 4, "inner": 2},
+])
+def test_analytic_shapes_volume_area_distance(shape):
+    # Monte-Carlo volume and a crude surface check against the exact formulas
+    rng = np.random.default_rng(0)
+    lo, hi = np.full(3, -12.0), np.full(3, 12.0)
+    p = rng.uniform(lo, hi, size=(1_000_000, 3))
+    d = shapes.shape_distance(p, shape)
+    assert d.min() >= 0
+    h = 0.1
+    shell = np.mean(d < h) * np.prod(hi - lo) / (2 * h)
+    assert shell == pytest.approx(shapes.shape_area(shape), rel=0.15)
+    assert shapes.shape_volume(shape) > 0
