@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 CTFLOW  = $(VENV)/bin/ctflow
 # Debian packages that some tests use (pymeshlab's OpenGL runtime); more join as stages need them
-DEB_PACKAGES ?= libgl1 libopengl0 libglib2.0-0
+DEB_PACKAGES ?= libgl1 libopengl0 libglib2.0-0 calculix-ccx chromium chromium-driver
 
 .PHONY: install system-packages demo test bench lint clean
 
