@@ -289,6 +289,36 @@ def gc(
               f"{report['size_bytes'] / 1e6:.1f} MB")
 
 
+@app.command()
+def dashboard(
+    workflow: WorkflowArg,
+    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="the port on 127.0.0.1")] = 8765,
+    sweep_results: Annotated[list[Path] | None, typer.Option("--sweep", help="a sweep's results.json to show; may repeat")] = None,
+) -> None:
+    """Serve the web dashboard on 127.0.0.1: the graph, live states, previews, corrections, sweeps."""
+    from .dashboard.server import DashboardServer
+
+    server = DashboardServer(workflow, port=port, sweeps=sweep_results or ())
+    _err(f"dashboard of {server.state.config.workflow.name} at {server.url}; press Ctrl-C to stop")
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        _err("dashboard stopped")
+
+
+@app.command()
+def report(
+    workflow: WorkflowArg,
+    out: Annotated[Path, typer.Option("-o", "--output", help="the HTML file to write")] = Path("report.html"),
+    set_: SetOpt = None,
+) -> None:
+    """Write one self-contained HTML report: graph, parameters, slices, histograms, meshes, FE results."""
+    from .report import write_report
+
+    wf = _load(workflow, set_)
+    print(write_report(wf, out))
+
+
 def main() -> None:
     try:
         code = app(standalone_mode=False)

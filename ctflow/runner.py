@@ -405,6 +405,8 @@ def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None,
         if dashboard:
             for v in variants:
                 v.result.dashboard = client.dashboard_link
+                v.record["dask_dashboard"] = client.dashboard_link
+                v.store.write_run(v.record)
             if on_event:
                 on_event("dashboard", {"url": client.dashboard_link})
         built = build()

@@ -225,4 +225,10 @@ def sweep(path: str | Path, params: Mapping[str, Sequence[Any]] | None = None, *
             "failed": result.failed,
         })
     out.seconds = time.perf_counter() - t0
+    # kept in the store too, where the dashboard and the report find it
+    from .store import atomic_write_text, now_iso
+
+    out_dir = Store(base.store_url).root / "sweeps"
+    atomic_write_text(out_dir / f"{Store(base.store_url).new_run_id()}.json",
+                      json.dumps({**out.to_json(), "finished": now_iso()}, indent=1))
     return out

@@ -149,3 +149,66 @@ npyvolume_task = Task(name="npyvolume", version="1", params=NpyParams, output="z
                       fingerprint=_npy_fingerprint)
 npylabels_task = Task(name="npylabels", version="1", params=NpyParams, output="zarr/labels", run=npy_labels,
                       fingerprint=_npy_fingerprint)
+
+
+# fixtures for the dashboard and the report: a segmentation with corrections and histograms,
+# and a small hexahedral mesh with cell data
+
+
+class Corrections(Params):
+    drop: list[int] = Field(default_factory=list, description="labels to remove")
+    merge: list[list[int]] = Field(default_factory=list, description="groups of labels that become one")
+
+
+class ThresholdParams(Params):
+    level: float = 0.5
+    corrections: Corrections = Corrections()
+
+
+def threshold(ctx: StageContext):
+    from scipy import ndimage
+
+    vol = np.asarray(ctx.input().array())
+    labels, n = ndimage.label(vol > ctx.params.level)
+    lut = np.arange(n + 1)
+    for group in ctx.params.corrections.merge:
+        for g in group:
+            lut[lut == lut[g]] = min(group)
+    for g in ctx.params.corrections.drop:
+        lut[lut == lut[g]] = 0
+    labels = lut[labels].astype(np.uint32)
+    ctx.write_array("labels", labels, main=True, image={"axes": ("z", "y", "x"), "scale": (1.0, 1.0, 1.0)})
+    edges = np.linspace(float(vol.min()), float(vol.max()) + 1e-6, 17)
+    ctx.write_array("histograms/edges", edges)
+    ctx.write_array("histograms/before", np.histogram(vol, edges)[0])
+    ctx.write_array("histograms/after", np.histogram(vol[labels > 0], edges)[0])
+    return {"objects": int(len(np.unique(labels)) - 1)}
+
+
+class VoxelHexParams(Params):
+    pass
+
+
+def voxel_hex(ctx: StageContext):
+    import meshio
+
+    labels = np.asarray(ctx.input().array())
+    zyx = np.argwhere(labels > 0)
+    corners = np.array([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)])
+    xyz = zyx[:, ::-1]
+    pts = (xyz[:, None, :] + corners[None]).reshape(-1, 3).astype(float)
+    uniq, inv = np.unique(pts, axis=0, return_inverse=True)
+    cells = inv.reshape(-1, 8)
+    sj = np.linspace(0.5, 1.0, len(cells))
+    von_mises = xyz[:, 2].astype(float) + 0.1 * xyz[:, 0]
+    mesh = meshio.Mesh(uniq, [("hexahedron", cells)],
+                       cell_data={"scaled_jacobian": [sj], "von_mises": [von_mises],
+                                  "label": [labels[tuple(zyx.T)].astype(float)]})
+    ctx.write_meshes({"hex": mesh}, {"convention": "points in voxels (x, y, z)"}, ext=".vtu")
+    return {"cells": int(len(cells)), "min_scaled_jacobian": float(sj.min()) if len(sj) else 0.0}
+
+
+threshold_task = Task(name="threshold", version="1", params=ThresholdParams, inputs={"input": "zarr/volume"},
+                      output="zarr/labels", run=threshold)
+voxelhex_task = Task(name="voxelhex", version="1", params=VoxelHexParams, inputs={"input": "zarr/labels"},
+                     output="mesh/hex", run=voxel_hex, uses_chunks=False)

@@ -1,0 +1,413 @@
+"""The web dashboard: its API on a real store, and the page in a real headless Chromium."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import textwrap
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ctflow import Workflow
+from ctflow.dashboard import previews
+from ctflow.dashboard.server import (
+    CorrectionError,
+    DashboardServer,
+    DashboardState,
+    write_corrections,
+)
+from ctflow.errors import CtflowError
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+WORKFLOW = """\
+# a toy workflow for the dashboard
+[workflow]
+name = "toy-dash"
+store = "store"
+chunks = [8, 16, 16]
+
+[stages.scan]
+task = "npyvolume"
+path = "vol.npy"   # three balls in noise
+
+[stages.seg]
+task = "threshold"
+input = "scan"
+level = 0.5   # half way between air and the balls
+
+[stages.seg.corrections]
+# labels to remove after a look at the slices
+drop = []
+
+[stages.mesh]
+task = "voxelhex"
+input = "seg"
+
+[stages.sum]
+task = "total"
+input = "scan"
+"""
+
+#: (z, y, x, radius) of the balls; ndimage.label numbers them in raster order
+BALLS = [(8, 8, 8, 4), (8, 14, 20, 5), (8, 6, 26, 3)]
+
+
+def phantom(shape=(16, 24, 32)) -> np.ndarray:
+    z, y, x = np.indices(shape)
+    vol = np.zeros(shape, np.float32)
+    for cz, cy, cx, r in BALLS:
+        vol += ((z - cz) ** 2 + (y - cy) ** 2 + (x - cx) ** 2 <= r * r).astype(np.float32)
+    return vol + np.random.default_rng(0).normal(0, 0.05, shape).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    """A computed toy workflow: a volume, its labels (with corrections), a hex mesh, a table."""
+    d = tmp_path_factory.mktemp("dash")
+    np.save(d / "vol.npy", phantom())
+    path = d / "workflow.toml"
+    path.write_text(WORKFLOW)
+    result = Workflow.load(path).run("sync")
+    assert result.ok, result.to_json()
+    return path
+
+
+@pytest.fixture
+def server(toy):
+    srv = DashboardServer(toy, port=0).start()
+    yield srv
+    srv.stop()
+
+
+def get(url: str):
+    with urllib.request.urlopen(url, timeout=10) as r:
+        body = r.read()
+        return r.status, r.headers.get("Content-Type"), body
+
+
+def get_json(url: str):
+    try:
+        return json.loads(get(url)[2])
+    except urllib.error.HTTPError as e:
+        return json.loads(e.read())
+
+
+# ---------------------------------------------------------------- previews on their own
+
+
+def test_slices_are_oriented_and_picked_consistently():
+    import zarr
+
+    data = np.arange(4 * 5 * 6).reshape(4, 5, 6)
+    arr = zarr.create_array(store={}, shape=data.shape, chunks=(2, 5, 6), dtype=data.dtype)
+    arr[...] = data
+    assert previews.read_slice(arr, 0, 1).shape == (5, 6)
+    assert previews.read_slice(arr, 1, 2).shape == (4, 6)
+    assert previews.read_slice(arr, 2, 3).shape == (4, 5)
+    # y and x slices have z upwards: the first row is the last z
+    assert (previews.read_slice(arr, 1, 2)[0] == data[3, 2, :]).all()
+    for axis in range(3):
+        plane = previews.read_slice(arr, axis, 1)
+        rows, cols = plane.shape
+        for r in range(rows):
+            for c in range(cols):
+                voxel = previews.voxel_at(arr.shape, axis, 1, (c + 0.5) / cols, (r + 0.5) / rows)
+                assert data[voxel] == plane[r, c]
+    with pytest.raises(CtflowError, match=r"slice y = 9: must be in \[0, 4\]"):
+        previews.read_slice(arr, 1, 9)
+
+
+def test_hex_boundary_is_the_outer_quads():
+    import meshio
+
+    pts = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1, 2)], float)
+    # two unit hexahedra side by side in x: 10 boundary quads, 20 triangles
+    idx = {tuple(p): i for i, p in enumerate(pts.astype(int).tolist())}
+
+    def hexa(x0):
+        c = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+        return [idx[(x0 + a, b, c_)] for a, b, c_ in c]
+
+    mesh = meshio.Mesh(pts, [("hexahedron", np.array([hexa(0), hexa(1)]))],
+                       cell_data={"scaled_jacobian": [np.array([0.3, 0.9])]})
+    surf = previews.mesh_surface({"label-7": mesh})
+    assert surf["triangles"].shape == (20, 3)
+    sj = surf["fields"]["scaled_jacobian"]["values"]
+    assert sorted(np.unique(sj).tolist()) == pytest.approx([0.3, 0.9])
+    assert (np.abs(sj - 0.3) < 1e-6).sum() == 10  # five quads of each cell
+    assert set(surf["fields"]["label"]["values"].tolist()) == {7.0}
+    # every boundary triangle faces outwards from the pair's centre
+    tri = surf["points"][surf["triangles"]]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    outward = tri.mean(axis=1) - np.array([1.0, 0.5, 0.5])
+    assert ((normal * outward).sum(axis=1) > 0).all()
+    blob = previews.mesh_binary(surf)
+    n = int(np.frombuffer(blob[:4], "<u4")[0])
+    header = json.loads(blob[4:4 + n])
+    assert header["n_triangles"] == 20 and header["n_points"] == 12
+    assert len(blob) == 4 + n + 12 * 3 * 4 + 20 * 3 * 4 + len(header["fields"]) * 20 * 4
+
+
+# ---------------------------------------------------------------- corrections
+
+
+def test_corrections_keep_comments_and_reject_bad_input(tmp_path, toy):
+    path = tmp_path / "workflow.toml"
+    shutil.copy(toy.parent / "vol.npy", tmp_path / "vol.npy")
+    path.write_text(WORKFLOW)
+    version = write_corrections(path, "seg", [3], [[1, 2]])
+    text = path.read_text()
+    assert "# labels to remove after a look at the slices" in text
+    assert "level = 0.5   # half way between air and the balls" in text
+    assert "drop = [3]" in text and "merge = [[1, 2]]" in text
+    assert Workflow.load(path).config.stages["seg"].params.corrections.merge == [[1, 2]]
+    # a page that saw an older version does not overwrite a newer file
+    with pytest.raises(CorrectionError, match="changed on disk"):
+        write_corrections(path, "seg", [], [], version="0" * 16)
+    for drop, merge, match in [([2], [[2, 3]], "label 2 is both dropped and merged"),
+                               ([-1], [], "label numbers are >= 0"),
+                               (["a"], [], "must be a list of label numbers"),
+                               ([], [[4]], "a merge names two or more different labels")]:
+        with pytest.raises(CorrectionError, match=match):
+            write_corrections(path, "seg", drop, merge, version=version)
+    with pytest.raises(CorrectionError, match="stage 'scan' \\(task 'npyvolume'\\) takes no corrections"):
+        write_corrections(path, "scan", [1], [])
+    assert path.read_text() == text
+
+
+# ---------------------------------------------------------------- server and API
+
+
+def test_port_in_use_is_one_clear_line(server, toy, cli):
+    with pytest.raises(CtflowError, match=f"^port {server.port} is in use; choose another with --port$"):
+        DashboardServer(toy, port=server.port)
+    r = cli("dashboard", toy, "--port", str(server.port), timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip() == f"ctflow: port {server.port} is in use; choose another with --port"
+
+
+def test_api_previews_read_from_the_store(server, toy):
+    wf = Workflow.load(toy)
+    base = server.url
+    doc = get_json(base + "api/workflow")
+    assert [s["name"] for s in doc["stages"]] == ["scan", "seg", "mesh", "sum"]
+    seg = get_json(base + "api/stage?stage=seg")
+    assert seg["key"] == wf.key("seg")
+    kinds = [p["type"] for p in seg["previews"]]
+    assert kinds == ["labels", "histogram"]
+    assert seg["previews"][0]["underlay"]["stage"] == "scan"
+    status, ctype, png = get(base + "api/slice.png?stage=scan&axis=1&index=8")
+    assert ctype == "image/png"
+    import io
+
+    from PIL import Image
+
+    assert Image.open(io.BytesIO(png)).size == (32, 16)
+    # the largest ball reaches up to z = 3 first: label 1 in raster order
+    cz, cy, cx, _ = BALLS[1]
+    picked = get_json(base + f"api/pick?stage=seg&axis=0&index={cz}&u={(cx + .5) / 32}&v={(cy + .5) / 24}")
+    assert picked == {"voxel": [cz, cy, cx], "value": 1}
+    labels = get_json(base + "api/slice_labels?stage=seg&axis=0&index=8")["labels"]
+    assert [x["label"] for x in labels] == [1, 2, 3]
+    bad = get_json(base + "api/slice.png?stage=seg&axis=0&index=99")
+    assert bad["error"] == "slice z = 99: must be in [0, 15]"
+    assert get_json(base + "api/stage?stage=nope")["error"].endswith("stages are: scan, seg, mesh, sum")
+    mesh = get_json(base + "api/stage?stage=mesh")
+    fields = {f["name"] for f in mesh["previews"][0]["fields"]}
+    assert {"label", "scaled_jacobian", "von_mises"} <= fields
+    assert get(base + "api/histogram.png?stage=seg&name=histograms")[1] == "image/png"
+    assert mesh["previews"][0]["meshes"][0]["cells"] == {"hexahedron": wf.meta("mesh")["metrics"]["cells"]}
+
+
+def test_live_states_running_failed_and_dask_link(tmp_path, monkeypatch):
+    path = tmp_path / "workflow.toml"
+    marker = tmp_path / "marker"
+    path.write_text(textwrap.dedent(f"""
+        [workflow]
+        name = "live"
+        store = "store"
+        chunks = [4, 8, 8]
+
+        [stages.a]
+        task = "make"
+        shape = [4, 8, 8]
+
+        [stages.slow]
+        task = "sleepy"
+        input = "a"
+        seconds = 20
+        marker = "{marker}"
+
+        [stages.bad]
+        task = "boom"
+        input = "a"
+        message = "no good"
+    """))
+    state = DashboardState(path)
+    assert {s: v["status"] for s, v in state.status_doc()["stages"].items()} == \
+        {"a": "missing", "slow": "missing", "bad": "missing"}
+    wf = Workflow.load(path)
+    t = threading.Thread(target=lambda: wf.run("sync"))
+    t.start()
+    try:
+        deadline = time.monotonic() + 20
+        while state.status_doc()["stages"]["slow"]["status"] != "running":
+            assert time.monotonic() < deadline, state.status_doc()
+            time.sleep(0.05)
+        assert state.status_doc()["running"] is True
+    finally:
+        Path(str(marker) + ".fast").write_text("")
+        t.join(timeout=30)
+    doc = state.status_doc()
+    assert doc["stages"]["slow"]["status"] == "cached"
+    assert doc["stages"]["bad"]["status"] == "failed"
+    assert doc["stages"]["bad"]["error"] == "RuntimeError: no good"
+    assert "dask_dashboard" not in doc
+    # a run on a cluster with --dashboard leaves its dask dashboard's address in the run record
+    monkeypatch.setenv("CTFLOW_WORKERS", "1")
+    Workflow.load(path, {"a.value": 2.0}).run("local", only=["a"], dashboard=True)
+    link = state.status_doc()["dask_dashboard"]
+    assert link["url"].startswith("http://127.0.0.1:") and link["finished"]
+
+
+def test_sweep_results_are_shown(tmp_path):
+    from ctflow.sweep import sweep
+
+    path = tmp_path / "workflow.toml"
+    path.write_text(textwrap.dedent("""
+        [workflow]
+        name = "swept"
+        store = "store"
+        chunks = [4, 8, 8]
+
+        [stages.a]
+        task = "make"
+        shape = [4, 8, 8]
+
+        [stages.b]
+        task = "scale"
+        input = "a"
+
+        [stages.c]
+        task = "total"
+        input = "b"
+    """))
+    sweep(path, {"b.factor": [1.0, 2.0, 3.0]}, scheduler="sync")
+    with DashboardServer(path, port=0) as srv:
+        found = get_json(srv.url + "api/sweeps")["sweeps"]
+        assert len(found) == 1 and Path(found[0]["path"]).parent.name == "sweeps"
+        assert [v["metrics"]["c.sum"] for v in found[0]["doc"]["variants"]] == pytest.approx(
+            [sum(range(256)) * f for f in (1, 2, 3)])
+        assert get(srv.url + "api/sweep.png?id=0")[1] == "image/png"
+
+
+# ---------------------------------------------------------------- the page in Chromium
+
+
+@pytest.fixture
+def browser_page(require):
+    require(Path(CHROMIUM).exists(), "Debian's chromium is not installed (apt-get install chromium chromium-driver)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        require(False, "playwright is not installed (pip install playwright)")
+    profile = tempfile.mkdtemp(prefix="ctflow-chromium-")
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True,
+                                                   args=CHROMIUM_ARGS, viewport={"width": 1400, "height": 1000})
+        page = ctx.new_page()
+        page.errors = []
+        page.on("console", lambda m: page.errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: page.errors.append(str(e)))
+        page.on("response", lambda r: page.errors.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+        yield page
+        ctx.close()
+    shutil.rmtree(profile, ignore_errors=True)
+
+
+def test_page_in_chromium(browser_page, tmp_path):
+    page = browser_page
+    # its own workflow, so that the correction made here leaves the module's one alone
+    np.save(tmp_path / "vol.npy", phantom())
+    path = tmp_path / "workflow.toml"
+    path.write_text(WORKFLOW)
+    wf = Workflow.load(path)
+    assert wf.run("sync").ok
+    with DashboardServer(path, port=0) as srv:
+        page.goto(srv.url)
+        page.wait_for_selector("body[data-ready='1']")
+        shown = page.eval_on_selector_all("#graph .node", "ns => ns.map(n => [n.dataset.stage, n.dataset.status])")
+        assert shown == [[s, "cached"] for s in ("scan", "seg", "mesh", "sum")]
+
+        # a stage's details show its key; its slices load
+        page.click("#graph .node[data-stage='scan']")
+        page.wait_for_function("document.querySelector('#stage-key') && "
+                               "document.querySelector('#stage-key').textContent.length == 64")
+        assert page.text_content("#stage-key") == wf.key("scan")
+        page.wait_for_function("[...document.querySelectorAll('.preview-volume img.base')]"
+                               ".every(i => i.complete && i.naturalWidth > 0)")
+        assert page.eval_on_selector(".preview-volume img.base[data-axis='0']", "i => i.naturalWidth") == 32
+
+        # the 3D view draws the mesh: the canvas is not all background
+        page.click("#graph .node[data-stage='mesh']")
+        page.wait_for_selector(".mesh3d[data-triangles]")
+        page.wait_for_function("Number(document.querySelector('.mesh3d').dataset.rendered) > 0")
+        painted = page.evaluate("""() => {
+            const src = document.querySelector('.mesh3d canvas');
+            const c = document.createElement('canvas'); c.width = src.width; c.height = src.height;
+            const g = c.getContext('2d'); g.drawImage(src, 0, 0);
+            const px = g.getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let i = 0; i < px.length; i += 4)
+                if (Math.abs(px[i] - 0xf4) + Math.abs(px[i + 1] - 0xf5) + Math.abs(px[i + 2] - 0xf7) > 30) n++;
+            return n / (px.length / 4);
+        }""")
+        assert painted > 0.01, painted
+        page.select_option(".colour-by", "scaled_jacobian")
+        page.screenshot(path=str(tmp_path / "mesh.png"))
+
+        # a correction made in the label view: pick label 2, drop it, write the workflow file
+        page.click("#graph .node[data-stage='seg']")
+        page.wait_for_selector(".labels-present .chip[data-label='2']")
+        page.wait_for_function("[...document.querySelectorAll('.preview-labels img')]"
+                               ".every(i => i.complete && i.naturalWidth > 0)")
+        page.click(".labels-present .chip[data-label='2']")
+        assert page.text_content(".corrections .picked") == "2"
+        page.click(".corrections button.drop")
+        page.click(".corrections button.save")
+        page.wait_for_function("document.querySelector('.corrections .msg').textContent.includes('written')")
+        text = path.read_text()
+        assert "drop = [2]" in text
+        assert "# labels to remove after a look at the slices" in text
+        assert "level = 0.5   # half way between air and the balls" in text
+        states = Workflow.load(path).status()
+        assert {s: v["status"] for s, v in states.items()} == \
+            {"scan": "cached", "seg": "stale", "mesh": "stale", "sum": "cached"}
+        # the page follows: seg and mesh turn stale, with the reason
+        page.wait_for_function("document.querySelector(\"#graph .node[data-stage='mesh']\").dataset.status == 'stale'")
+        assert page.get_attribute("#graph .node[data-stage='seg']", "data-status") == "stale"
+        assert "corrections.drop: [] -> [2]" in page.text_content("#graph .node[data-stage='seg'] title")
+
+        # the workflow file changed by someone else: an in-page message and the new graph
+        path.write_text(path.read_text() + '\n[stages.sum2]\ntask = "total"\ninput = "seg"\n')
+        page.wait_for_selector("#graph .node[data-stage='sum2']")
+        assert "changed on disk" in page.text_content("#banner-text")
+        # an invalid file: a message, and the last valid graph stays
+        path.write_text(path.read_text().replace('task = "total"\ninput = "seg"', 'task = "total"\ninput = "nope"'))
+        page.wait_for_function("document.querySelector('#banner-text').textContent.includes('nope')")
+        assert page.is_visible("#graph .node[data-stage='sum2']")
+        page.screenshot(path=str(tmp_path / "page.png"), full_page=True)
+        if os.environ.get("CTFLOW_SCREENSHOTS"):
+            shutil.copy(tmp_path / "page.png", Path(os.environ["CTFLOW_SCREENSHOTS"]) / "dashboard.png")
+            shutil.copy(tmp_path / "mesh.png", Path(os.environ["CTFLOW_SCREENSHOTS"]) / "dashboard-mesh.png")
+    assert page.errors == []
