@@ -24,6 +24,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=512)
     ap.add_argument("--angles", type=int, default=720)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--volume", type=int, default=128, help="edge of the volume for the 1- vs 2-worker run (0: skip)")
     a = ap.parse_args()
     n, k = a.n, a.angles
     theta = np.linspace(0, np.pi, k, endpoint=False)
@@ -50,11 +51,20 @@ def main() -> None:
         astra.data2d.delete([sid, rid])
         return out
 
-    def skimage_iradon():
+    def _iradon(offset, flip):
         from skimage.transform import iradon
 
-        # scikit-image: (n_det, n_angles), degrees, its own orientation
-        return iradon(sino.T, theta=np.degrees(theta) - 90, filter_name="ramp", circle=True)[:, ::-1].T
+        img = iradon(sino.T, theta=np.degrees(theta) + offset, filter_name="ramp", circle=True)
+        return flip(img)
+
+    # scikit-image's angle origin and image axes differ from ours: take the
+    # mapping (of 16 candidates) that fits the phantom best, favouring the peer
+    flips = {"id": lambda m: m, "ud": np.flipud, "lr": np.fliplr, "T": lambda m: m.T}
+    best = min(((off, f) for off in (0, 90, -90, 180) for f in flips),
+               key=lambda c: np.mean((_iradon(c[0], flips[c[1]]) - truth)[mask] ** 2))
+
+    def skimage_iradon():
+        return _iradon(best[0], flips[best[1]])
 
     runs = {"ctflow fbp": lambda: reconstruct_slice(sino, theta, algorithm="fbp"),
             "ctflow gridrec": lambda: reconstruct_slice(sino, theta, algorithm="gridrec"),
@@ -72,6 +82,7 @@ def main() -> None:
             img = fn()
             times.append(time.perf_counter() - t)
         rows[name] = (float(np.median(times)), float(np.sqrt(np.mean((img - truth)[mask] ** 2))))
+    print(f"scikit-image orientation: theta {best[0]:+d} deg, axes {best[1]}")
     ref = rows.get("astra cpu fbp")
     print(f"{n}^2 x {k} angles, median of {a.repeat}")
     print(f"{'method':16s} {'time s':>8s} {'RMSE':>9s} {'t/astra':>8s} {'rmse/astra':>10s}")
@@ -79,6 +90,58 @@ def main() -> None:
         tr = f"{t / ref[0]:8.2f}" if ref else "       -"
         rr = f"{r / ref[1]:10.3f}" if ref else "         -"
         print(f"{name:16s} {t:8.3f} {r:9.5f} {tr} {rr}")
+    if a.volume:
+        volume_speedup(a.volume)
+
+
+def volume_speedup(size: int) -> None:
+    """A full-volume reconstruction (the stage) on a LocalCluster of 1 and of 2 workers."""
+    import os
+    import tempfile
+
+    from ctflow import Workflow
+
+    text = f"""
+[workflow]
+name = "recon-bench"
+store = "store"
+chunks = [16, {size}, {size}]
+
+[stages.scan]
+task = "simulate"
+phantom = "hand"
+shape = [{size}, {size}, {size}]
+geometry = "parallel"
+angles = 360
+
+[stages.prep]
+task = "preprocess"
+input = "scan"
+
+[stages.recon]
+task = "reconstruct"
+input = "prep"
+filter = "shepp-logan"
+cutoff = 0.3
+"""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "wf.toml"
+        path.write_text(text)
+        Workflow.load(path).run("threads", only=["prep"])
+        seconds = {}
+        for workers in (1, 2, 1, 2, 1, 2):
+            os.environ["CTFLOW_WORKERS"] = str(workers)
+            wf = Workflow.load(path)
+            result = wf.run(None, force=["recon"])
+            assert result.ok, result.failed
+            seconds.setdefault(workers, []).append(wf.meta("recon")["seconds"])
+        os.environ.pop("CTFLOW_WORKERS")
+    t1, t2 = (float(np.median(seconds[w])) for w in (1, 2))
+    print()
+    print(f"reconstruct stage, {size}^3 from 360 parallel projections, LocalCluster (median of 3; cluster start excluded)")
+    print(f"{'workers':>8s} {'stage s':>8s}")
+    print(f"{1:>8d} {t1:8.2f}\n{2:>8d} {t2:8.2f}")
+    print(f"speed-up 2 vs 1 worker: {t1 / t2:.2f}")
 
 
 if __name__ == "__main__":

@@ -112,18 +112,29 @@ def run(
 ) -> None:
     """Compute every stage that is not cached."""
     wf = _load(workflow, set_)
+    board = None
+    if dashboard:
+        from .dashboard.server import DashboardServer
+
+        board = DashboardServer(workflow, port=0).start()
+        _err(f"ctflow dashboard: {board.url}")
 
     def keep_open(client) -> None:
-        _err(f"run finished; dask dashboard at {client.dashboard_link}; press Ctrl-C to stop")
+        _err(f"run finished; dask dashboard at {client.dashboard_link}"
+             + (f", ctflow dashboard at {board.url}" if board else "") + "; press Ctrl-C to stop")
         try:
             while True:
                 time.sleep(1)
         except KeyboardInterrupt:
             pass
 
-    with _Progress(wf.stages) as progress:
-        result = wf.run(scheduler, only=only or (), force=force or (), dashboard=dashboard,
-                        on_event=progress, keep_open=keep_open if dashboard else None)
+    try:
+        with _Progress(wf.stages) as progress:
+            result = wf.run(scheduler, only=only or (), force=force or (), dashboard=dashboard,
+                            on_event=progress, keep_open=keep_open if dashboard else None)
+    finally:
+        if board is not None:
+            board.stop()
     if json_:
         _print_json(result.to_json())
     else:

@@ -206,7 +206,8 @@ def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | Non
     memory = int(psutil.virtual_memory().total * 0.8 / n)
     cluster = LocalCluster(
         n_workers=n, threads_per_worker=1, processes=True, memory_limit=memory,
-        dashboard_address="127.0.0.1:0" if dashboard else None, silence_logs=logging.ERROR,
+        # a free port either way: the scheduler serves HTTP even without a dashboard
+        dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
         worker_dashboard_address=None, preload=["ctflow._worker"],
     )
     client = Client(cluster)

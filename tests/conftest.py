@@ -25,7 +25,7 @@ def cluster_address():
     """A real dask.distributed LocalCluster: 2 worker processes, 1 thread each."""
     from distributed import LocalCluster
 
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                            worker_dashboard_address=None, silence_logs=40)
     yield cluster.scheduler_address
     cluster.close()

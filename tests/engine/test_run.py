@@ -311,6 +311,10 @@ def test_dashboard_url_is_served_until_ctrl_c(write_workflow):
         if m:
             break
     assert url and url.startswith("http://127.0.0.1:"), url
+    # ctflow's own dashboard runs beside dask's
+    board = re.search(r"ctflow dashboard at (http://127\.0\.0\.1:\d+/)", line).group(1)
+    with urllib.request.urlopen(board, timeout=30) as r:
+        assert r.status == 200 and b"<html" in r.read().lower()
     # the cluster is still up after the run: its dashboard answers
     with urllib.request.urlopen(url.replace("/status", "/info/main/workers.html"), timeout=30) as r:
         assert r.status == 200
