@@ -145,7 +145,8 @@ def run(
         for col in ("stage", "task", "status", "seconds", "key"):
             table.add_column(col)
         for name, s in result.stages.items():
-            table.add_row(name, s.task, s.status + (f" ({s.error})" if s.error else ""), f"{s.seconds:.2f}", s.key[:12])
+            table.add_row(name, s.task, s.status + (f" ({s.error or s.note})" if s.error or s.note else ""),
+                          f"{s.seconds:.2f}", s.key[:12])
         Console().print(table)
     if not result.ok:
         for name in result.failed:
@@ -223,6 +224,29 @@ def status(workflow: WorkflowArg, set_: SetOpt = None, json_: JsonOpt = False) -
     for name, s in states.items():
         table.add_row(name, s["task"], s["status"], s["key"][:12])
     Console().print(table)
+
+
+@app.command()
+def verify(
+    workflow: WorkflowArg,
+    set_: SetOpt = None,
+    quarantine: Annotated[bool, typer.Option("--quarantine", help="move corrupt entries aside so the next run recomputes them")] = False,
+    json_: JsonOpt = False,
+) -> None:
+    """Check each stage's artifact against the checksums in its meta.json; exit 1 when one is corrupt."""
+    wf = _load(workflow, set_)
+    report = wf.verify(quarantine=quarantine)
+    if json_:
+        _print_json({"workflow": wf.name, "store": str(wf.store.root), "stages": report})
+    else:
+        for name, r in report.items():
+            extra = f": {', '.join(r['files'][:5])}" if r["files"] else ""
+            print(f"{name:<16} {r['status']}{extra}{' (quarantined)' if r.get('quarantined') else ''}")
+    corrupt = [n for n, r in report.items() if r["status"] == "corrupt"]
+    if corrupt:
+        _err(f"corrupt artifacts: {', '.join(corrupt)}" + ("" if quarantine else "; ctflow verify --quarantine, "
+                                                            "or the next run, recomputes them"))
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -21,7 +21,6 @@ import logging
 import os
 import socket
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Mapping
@@ -142,12 +141,15 @@ class StageResult:
     seconds: float
     artifact: str
     error: str | None = None
+    note: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         d = {"task": self.task, "key": self.key, "status": self.status, "seconds": self.seconds,
              "artifact": self.artifact}
         if self.error:
             d["error"] = self.error
+        if self.note:
+            d["note"] = self.note
         return d
 
 
@@ -251,6 +253,7 @@ class _Variant:
     result: RunResult
     done: dict[str, dict[str, Any]] = field(default_factory=dict)
     node_of: dict[str, str] = field(default_factory=dict)
+    notes: dict[str, str] = field(default_factory=dict)
 
 
 def _prepare(config: WorkflowConfig, only: list[str], force: list[str], scheduler: str | None) -> _Variant:
@@ -279,6 +282,45 @@ def _prepare(config: WorkflowConfig, only: list[str], force: list[str], schedule
     store.write_run(record)
     return _Variant(config, plans, list(selected), forced, store, run_id, record,
                     RunResult(config.workflow.name, str(store.root), run_id))
+
+
+def _usable_cache(v: _Variant) -> set[str]:
+    """The selected stages whose cached entries may be used as they are.
+
+    A cached entry is checked by stat (every file there, of its recorded
+    size); one that feeds a stage about to run is checked in full against its
+    checksums, since that stage reads it anyway. A corrupt entry is moved to
+    ``<store>/corrupt/`` and recomputed, and the run says so.
+    """
+    cached: set[str] = set()
+    for s in v.selected:
+        p = v.plans[s]
+        if s in v.forced or not v.store.has(p.task, p.key):
+            continue
+        bad = v.store.quick_check(p.task, p.key)
+        if bad:
+            v.store.quarantine(p.task, p.key, f"missing or resized: {', '.join(bad[:5])}")
+            v.notes[s] = f"recomputed: its cached artifact was corrupt ({bad[0]})"
+            continue
+        cached.add(s)
+    verified: set[str] = set()
+    changed = True
+    while changed:
+        changed = False
+        for s in v.selected:
+            if s in cached:
+                continue
+            for up in v.config.stages[s].inputs.values():
+                if up in cached and up not in verified:
+                    verified.add(up)
+                    p = v.plans[up]
+                    bad = v.store.verify(p.task, p.key)
+                    if bad:
+                        v.store.quarantine(p.task, p.key, f"checksum mismatch: {', '.join(bad[:5])}")
+                        v.notes[up] = f"recomputed: its cached artifact was corrupt ({bad[0]})"
+                        cached.discard(up)
+                        changed = True
+    return cached
 
 
 def run(config: WorkflowConfig, **kwargs: Any) -> RunResult:
@@ -311,9 +353,10 @@ def run_many(
     nodes: dict[str, dict[str, Any]] = {}  # dask key -> {"job", "ups": [dask key | cached result]}
     for v in variants:
         jobs = _jobs(v.config, v.plans, v.run_id, mode, v.forced)
+        cached = _usable_cache(v)
         for s in v.selected:
             p = v.plans[s]
-            if s not in v.forced and v.store.has(p.task, p.key):
+            if s in cached:
                 v.done[s] = {"stage": s, "task": p.task, "key": p.key, "status": "cached", "seconds": 0.0,
                              "artifact": str(v.store.entry_path(p.task, p.key))}
                 if on_event:
@@ -333,15 +376,19 @@ def run_many(
                                keep_open=keep_open)
             for v in variants:
                 for s, dk in v.node_of.items():
-                    v.done[s] = results[dk]
+                    v.done[s] = dict(results[dk])
+                    if s in v.notes:
+                        v.done[s]["note"] = v.notes[s]
     finally:
         for v in variants:
             for s in v.selected:
                 if s in v.done:
                     d = v.done[s]
                     v.result.stages[s] = StageResult(s, d["task"], d["key"], d["status"], d.get("seconds", 0.0),
-                                                     d["artifact"], d.get("error"))
+                                                     d["artifact"], d.get("error"), d.get("note"))
                     v.record["stages"][s]["status"] = d["status"]
+                    if d.get("note"):
+                        v.record["stages"][s]["note"] = d["note"]
             v.record["finished"] = now_iso()
             v.record["status"] = "ok" if v.result.ok and len(v.result.stages) == len(v.selected) else "failed"
             v.store.write_run(v.record)

@@ -40,6 +40,8 @@ META = "meta.json"
 META_FORMAT = "ctflow.meta/1"
 HEARTBEAT_S = 2.0
 STALE_AFTER_S = 30.0
+#: top-level directories of a store that are not tasks
+RESERVED = ("locks", "runs", "progress", "failures", "corrupt", "sweeps")
 
 
 def now_iso() -> str:
@@ -277,7 +279,7 @@ class Store:
         if not self.root.is_dir():
             return
         tasks = [task] if task else sorted(
-            p.name for p in self.root.iterdir() if p.is_dir() and p.name not in ("locks", "runs", "progress", "failures")
+            p.name for p in self.root.iterdir() if p.is_dir() and p.name not in RESERVED
         )
         for t in tasks:
             d = self.root / t
@@ -301,7 +303,44 @@ class Store:
             p = base / rel
             if not p.is_file() or file_sha256(p) != digest.removeprefix("sha256:"):
                 bad.append(rel)
+        bad += self._extra_files(base, meta)
         return bad
+
+    def quick_check(self, task: str, key: str) -> list[str]:
+        """Files missing or of the wrong size (stat only: no data is read)."""
+        meta = self.meta(task, key)
+        if meta is None:
+            return ["meta.json"]
+        base = self.entry_path(task, key)
+        sizes = meta.get("sizes", {})
+        bad = []
+        for rel in meta.get("checksums", {}):
+            try:
+                size = (base / rel).stat().st_size
+            except OSError:
+                bad.append(rel)
+                continue
+            if rel in sizes and size != sizes[rel]:
+                bad.append(rel)
+        return bad
+
+    @staticmethod
+    def _extra_files(base: Path, meta: dict[str, Any]) -> list[str]:
+        known = set(meta.get("checksums", {})) | {META}
+        return sorted(p.relative_to(base).as_posix() for p in base.rglob("*")
+                      if p.is_file() and p.relative_to(base).as_posix() not in known)
+
+    def quarantine(self, task: str, key: str, reason: str) -> Path | None:
+        """Move a corrupt entry out of the way (to ``<store>/corrupt/``), so it is recomputed."""
+        src = self.entry_path(task, key)
+        if not src.exists():
+            return None
+        dest = self.root / "corrupt" / f"{task}-{key}-{uuid.uuid4().hex[:6]}"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.rename(src, dest)
+        atomic_write_text(dest.with_suffix(".json"), json.dumps({"task": task, "key": key, "reason": reason,
+                                                                 "time": now_iso()}))
+        return dest
 
     # writing
     def lock(self, task: str, key: str) -> Lock:
@@ -321,14 +360,14 @@ class Store:
         The caller holds the entry's lock.
         """
         checksums: dict[str, str] = {}
-        size = 0
+        sizes: dict[str, int] = {}
         for p in sorted(tmp.rglob("*")):
             if p.is_file() and p.name != META:
                 rel = p.relative_to(tmp).as_posix()
                 checksums[rel] = "sha256:" + file_sha256(p)
-                size += p.stat().st_size
-        meta = dict(meta, format=META_FORMAT, task=task, key=key, checksums=checksums,
-                    size_bytes=size, committed=now_iso())
+                sizes[rel] = p.stat().st_size
+        meta = dict(meta, format=META_FORMAT, task=task, key=key, checksums=checksums, sizes=sizes,
+                    size_bytes=sum(sizes.values()), committed=now_iso())
         atomic_write_text(tmp / META, json.dumps(meta, indent=1, sort_keys=True))
         _fsync_dir(tmp)
         final = self.entry_path(task, key)
@@ -444,7 +483,7 @@ class Store:
         leftovers = 0
         if self.root.is_dir():
             for d in self.root.iterdir():
-                if not d.is_dir() or d.name in ("locks", "runs", "progress", "failures"):
+                if not d.is_dir() or d.name in RESERVED:
                     continue
                 for p in d.iterdir():
                     if p.name.startswith((".tmp-", ".trash-")):

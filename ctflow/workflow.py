@@ -61,6 +61,26 @@ class Workflow:
         self._check(stage)
         return graph.explain(self.config, stage, self.plans())
 
+    def verify(self, *, quarantine: bool = False) -> dict[str, dict[str, Any]]:
+        """Check every stage's current artifact against the checksums in its meta.json.
+
+        Returns ``{stage: {"status": "ok" | "corrupt" | "missing", "files": [...]}}``;
+        with ``quarantine``, corrupt entries are moved aside so that the next run
+        recomputes them.
+        """
+        out: dict[str, dict[str, Any]] = {}
+        store = self.store
+        for stage, p in self.plans().items():
+            if not store.has(p.task, p.key):
+                out[stage] = {"task": p.task, "key": p.key, "status": "missing", "files": []}
+                continue
+            bad = store.verify(p.task, p.key)
+            out[stage] = {"task": p.task, "key": p.key, "status": "corrupt" if bad else "ok", "files": bad}
+            if bad and quarantine:
+                store.quarantine(p.task, p.key, f"ctflow verify: {', '.join(bad[:5])}")
+                out[stage]["quarantined"] = True
+        return out
+
     def meta(self, stage: str) -> dict[str, Any]:
         """The stage's ``meta.json`` for its current key."""
         self._check(stage)

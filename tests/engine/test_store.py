@@ -187,3 +187,67 @@ def test_gc_keeps_what_kept_runs_use(write_workflow, cli):
     assert report["removed"] == [f"scale/{keys[4.0]}"], report
     proc = cli("gc", path, "--max-size", "lots")
     assert proc.returncode == 2 and "--max-size 'lots': expected a size such as 500M" in proc.stderr
+
+
+CHAIN = """
+[workflow]
+name = "corrupt"
+store = "store"
+chunks = [4, 8, 8]
+
+[stages.a]
+task = "make"
+shape = [8, 16, 16]
+
+[stages.b]
+task = "scale"
+input = "a"
+
+[stages.c]
+task = "total"
+input = "b"
+"""
+
+
+@pytest.mark.parametrize("damage", ["truncate", "delete", "flip"])
+def test_corrupt_artifact_is_detected_and_recomputed(write_workflow, cli, damage):
+    path = write_workflow(CHAIN)
+    wf = Workflow.load(path)
+    wf.run("sync")
+    entry = wf.store.entry_path("make", wf.key("a"))
+    chunk = sorted(p for p in (entry / "data.zarr" / "volume").rglob("*") if p.is_file() and p.name != "zarr.json")[0]
+    if damage == "truncate":
+        chunk.write_bytes(chunk.read_bytes()[:-3])
+    elif damage == "delete":
+        chunk.unlink()
+    else:  # same size, other bytes: only the checksums see it
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        chunk.write_bytes(bytes(data))
+    proc = cli("verify", path, "--json")
+    assert proc.returncode == 1
+    doc = json.loads(proc.stdout)
+    assert doc["stages"]["a"]["status"] == "corrupt" and doc["stages"]["b"]["status"] == "ok"
+    assert "corrupt artifacts: a" in proc.stderr
+    if damage == "flip":
+        # a stat check cannot see it; a stage that reads it verifies it first
+        doc = json.loads(cli("run", path, "--scheduler", "sync", "--json", "--force", "b").stdout)
+    else:
+        doc = json.loads(cli("run", path, "--scheduler", "sync", "--json").stdout)
+    a = doc["stages"]["a"]
+    assert a["status"] == "computed" and "corrupt" in a["note"]
+    assert json.loads(cli("verify", path, "--json").stdout)["stages"]["a"]["status"] == "ok"
+    assert list((wf.store.root / "corrupt").glob("make-*"))
+
+
+def test_verify_quarantine(write_workflow, cli):
+    path = write_workflow(CHAIN)
+    wf = Workflow.load(path)
+    wf.run("sync")
+    table = wf.store.entry_path("total", wf.key("c")) / "table.json"
+    table.write_text(table.read_text().replace("sum", "sun"))
+    proc = cli("verify", path, "--quarantine")
+    assert proc.returncode == 1 and "c                corrupt: table.json (quarantined)" in proc.stdout
+    assert Workflow.load(path).status()["c"]["status"] == "missing"
+    doc = json.loads(cli("run", path, "--scheduler", "sync", "--json").stdout)
+    assert {n: s["status"] for n, s in doc["stages"].items()} == {"a": "cached", "b": "cached", "c": "computed"}
