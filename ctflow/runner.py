@@ -79,8 +79,9 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
             # another run computed it while we waited for the lock
             return {**base, "status": "cached", "seconds": 0.0, "waited": round(lock.waited, 3)}
         started, t0 = now_iso(), time.perf_counter()
-        tmp = store.begin(task_name, key)
+        tmp = None
         try:
+            tmp = store.begin(task_name, key)
             task = get_task(task_name)
             params = task.params.model_validate(job["params"])
             inputs = {}
@@ -115,15 +116,18 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
             store.clear_failure(task_name, key)
             return {**base, "status": "computed", "seconds": round(seconds, 4)}
         except Exception as e:
-            store.abort(tmp)
+            if tmp is not None:
+                store.abort(tmp)
             message = f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__
-            store.record_failure(task_name, key, {
-                "stage": stage, "error": message, "traceback": traceback.format_exc(), "time": now_iso(),
-                "run": job["run_id"], "host": socket.gethostname(),
-            })
+            with contextlib.suppress(OSError):  # a full disk must not hide the stage's own error
+                store.record_failure(task_name, key, {
+                    "stage": stage, "error": message, "traceback": traceback.format_exc(), "time": now_iso(),
+                    "run": job["run_id"], "host": socket.gethostname(),
+                })
             return {**base, "status": "failed", "seconds": round(time.perf_counter() - t0, 4), "error": message}
         except BaseException:
-            store.abort(tmp)
+            if tmp is not None:
+                store.abort(tmp)
             raise
     finally:
         lock.release()
@@ -161,6 +165,7 @@ class RunResult:
     stages: dict[str, StageResult] = field(default_factory=dict)
     seconds: float = 0.0
     dashboard: str | None = None
+    record_error: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -391,7 +396,10 @@ def run_many(
                         v.record["stages"][s]["note"] = d["note"]
             v.record["finished"] = now_iso()
             v.record["status"] = "ok" if v.result.ok and len(v.result.stages) == len(v.selected) else "failed"
-            v.store.write_run(v.record)
+            try:
+                v.store.write_run(v.record)
+            except OSError as e:  # a full disk: the stages' own results still stand
+                v.result.record_error = f"cannot write the run record {v.run_id}: {e.strerror or e}"
             v.store.finish_run(v.run_id)
             v.result.seconds = time.perf_counter() - t0
             if dashboard:

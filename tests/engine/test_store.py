@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -251,3 +252,57 @@ def test_verify_quarantine(write_workflow, cli):
     assert Workflow.load(path).status()["c"]["status"] == "missing"
     doc = json.loads(cli("run", path, "--scheduler", "sync", "--json").stdout)
     assert {n: s["status"] for n, s in doc["stages"].items()} == {"a": "cached", "b": "cached", "c": "computed"}
+
+
+def test_full_disk_is_one_clear_error_and_keeps_what_was_there(write_workflow, tmp_path, cli, require):
+    require(os.geteuid() == 0 and shutil.which("mount") is not None, "mounting a small tmpfs needs root")
+    store = tmp_path / "tiny"
+    store.mkdir()
+    rc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(store)]).returncode
+    require(rc == 0, "mount -t tmpfs is not permitted here")
+    try:
+        path = write_workflow(CHAIN.replace('store = "store"', f'store = "{store}"'))
+        first = json.loads(cli("run", path, "--scheduler", "sync", "--json").stdout)
+        assert {s["status"] for s in first["stages"].values()} == {"computed"}
+        # 64^3 float32 of noise-free ramp is 1 MiB raw per copy; make b need far more than 2 MiB
+        big = cli("run", path, "--scheduler", "sync", "--json", "--set", "a.shape=[128, 128, 128]")
+        assert big.returncode == 1
+        doc = json.loads(big.stdout)
+        failed = [n for n, s in doc["stages"].items() if s["status"] == "failed"]
+        assert failed, doc
+        err = doc["stages"][failed[0]]["error"]
+        assert "No space left on device" in err
+        assert "Traceback" not in big.stderr
+        assert f"stage {failed[0]} " in big.stderr and len([ln for ln in big.stderr.splitlines()
+                                                              if ln.startswith("ctflow:")]) <= 3
+        # no partial entry, no leftovers, and the earlier artifacts intact
+        wf = Workflow.load(path)
+        assert all(s["status"] == "ok" for s in wf.verify().values())
+        for task_dir in store.iterdir():
+            assert not list(task_dir.glob(".tmp-*")), list(task_dir.iterdir())
+    finally:
+        subprocess.run(["umount", str(store)])
+
+
+def test_four_concurrent_runs_with_overlapping_workflows(write_workflow, tmp_path):
+    marker = tmp_path / "m"
+    base = KILL.format(seconds=1, marker=marker)
+    paths = [write_workflow(base, "w0.toml"),
+             write_workflow(base + '\n[stages.extra]\ntask = "scale"\ninput = "a"\nfactor = 3.0\n', "w1.toml"),
+             write_workflow(base + '\n[stages.extra]\ntask = "scale"\ninput = "a"\nfactor = 3.0\n', "w2.toml"),
+             write_workflow(base.replace("shape = [4, 8, 8]", "shape = [4, 8, 8]\nvalue = 1.0"), "w3.toml")]
+    procs = [_popen_run(p, "--scheduler", "threads") for p in paths]
+    docs = []
+    for p in procs:
+        out, err = p.communicate(timeout=180)
+        assert p.returncode == 0, err
+        docs.append(json.loads(out))
+    assert Path(str(marker) + ".count").read_text() == "x", "the slow stage ran more than once"
+    computed: dict[str, int] = {}
+    for d in docs:
+        for s in d["stages"].values():
+            if s["status"] == "computed":
+                computed[s["key"]] = computed.get(s["key"], 0) + 1
+    assert set(computed.values()) == {1}, computed
+    keys = {s["key"] for d in docs for s in d["stages"].values()}
+    assert set(computed) == keys
