@@ -1,14 +1,29 @@
 """Surface benchmark: chunked marching cubes on 2 workers vs scikit-image on the whole volume,
 and ctflow's decimation vs pymeshlab called directly.
 
-Phantom: a ``n³`` labels volume with one label, a sphere of radius ``0.4 n``
-plus a torus, which is how a segmented part fills its scan. The chunked run
-extracts the same surface (same vertices; see the tests) from 64³ chunks on
-a 2-worker LocalCluster (1 thread each) and welds the seams; the baseline is
-``skimage.measure.marching_cubes(mask, 0.5)`` on the whole padded mask, in
-this process. Throughput is the volume's voxels over the median wall time.
+Phantom: a ``n³`` labels volume with one label, a sphere of radius ``0.3 n``
+plus a torus, which is how a segmented part fills its scan. It is stored as
+the stage gets it: a zarr v3 array (uint32, ``--chunk``³ chunks, zstd), and
+both contenders start from the store and do the same work:
 
-Run: ``.venv/bin/python benchmarks/surface.py [--sizes 256 320] [--repeats 3]``.
+* **baseline**: read the whole array, then
+  ``skimage.measure.marching_cubes(pad(labels == 2), LEVEL, method="lewiner")``
+  in this process;
+* **ctflow**: what the ``surface`` stage runs --
+  :func:`~ctflow.tasks.kernels.marching.surface_tasks` on the blocks of
+  :func:`~ctflow.tasks.kernels.marching.block_chunks` (whole stored chunks,
+  at least 128³), each task reading its block and halo from the store, on a
+  2-worker LocalCluster (1 thread each), then the seams welded here. The
+  result is checked to have the baseline's vertex and face counts.
+
+Each is run once to warm up (imports, the workers' first task), then
+``--repeats`` times; throughput is the volume's voxels over the median wall
+time. The ``1 process`` column runs ctflow's blocks one after another in this
+process (no dask), to show how much of the gain is parallelism; the load
+average is printed too, since on a shared machine the 2-worker figure needs
+two idle cores.
+
+Run: ``.venv/bin/python benchmarks/surface.py [--sizes 256 320 384] [--repeats 3]``.
 """
 
 from __future__ import annotations
@@ -38,44 +53,68 @@ def median_time(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
+def write_zarr(labels: np.ndarray, path: str, chunk: int):
+    import zarr
+
+    group = zarr.open_group(path, mode="w", zarr_format=3)
+    arr = group.create_array("labels", shape=labels.shape, chunks=(chunk,) * 3, dtype=np.uint32,
+                             fill_value=0)
+    arr[...] = labels
+    return arr
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[256, 320])
-    ap.add_argument("--chunk", type=int, default=64)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[256, 320, 384])
+    ap.add_argument("--chunk", type=int, default=64, help="stored (zarr) chunk edge")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
-    import dask.array as da
-    from dask import delayed
+    import os
+    import tempfile
+
+    import zarr
+    from ctflow.tasks.kernels import marching
+    from ctflow.tasks.kernels import smoothing as meshlab
     from distributed import Client, LocalCluster
     from skimage.measure import marching_cubes
 
-    from ctflow.tasks.kernels import marching
-    from ctflow.tasks.kernels import smoothing as meshlab
-
+    load_before = os.getloadavg()[0]
     rows = []
+    tmp = tempfile.TemporaryDirectory()
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                       silence_logs=40) as cluster, Client(cluster) as client:
         for n in args.sizes:
-            labels = phantom(n)
-            darr = da.from_array(labels, chunks=args.chunk)
-            darr = client.persist(darr)  # the volume lives on the workers, as a zarr read would put it
+            path = f"{tmp.name}/labels-{n}.zarr"
+            arr = write_zarr(phantom(n), path, args.chunk)
+            source = f"{path}/labels"
+            blocks = marching.block_chunks(arr.shape, arr.chunks)
 
-            def chunked(darr=darr, n=n):
-                blocks = [delayed(marching.extract_block)(darr[r], pad=p, offset=o)
-                          for r, p, o in marching.block_regions((n, n, n), darr.chunks)]
-                return marching.merge_block_results(client.compute(blocks, sync=True))
+            def chunked(source=source, shape=arr.shape, blocks=blocks):
+                tasks = marching.surface_tasks(source, shape, blocks)
+                return marching.merge_block_results(client.compute(tasks, sync=True))
 
-            def whole(labels=labels):
-                return marching_cubes(np.pad(labels == 2, 1).astype(np.float32), 0.5, method="lewiner")
+            def in_process(source=source, shape=arr.shape, blocks=blocks):
+                return marching.merge_block_results(
+                    marching.extract_stored_block(source, r, pad=p, offset=o)
+                    for r, p, o in marching.block_regions(shape, blocks))
 
-            chunked()  # warm the workers' imports
+            def whole(source=source):
+                labels = zarr.open_array(source, mode="r")[...]
+                return marching_cubes(np.pad(labels == 2, 1).astype(np.float32), marching.LEVEL,
+                                      method="lewiner")
+
+            for fn in (chunked, in_process, whole):  # warm-up: imports, the workers' first task
+                fn()
             t_c, res = median_time(chunked, args.repeats)
+            t_p, _ = median_time(in_process, args.repeats)
             t_w, (v, f, _, _) = median_time(whole, args.repeats)
-            assert len(res[2][0]) == len(v), (len(res[2][0]), len(v))
+            assert (len(res[2][0]), len(res[2][1])) == (len(v), len(f)), (len(res[2][0]), len(v))
             vox = n**3 / 1e6
-            rows.append((f"marching cubes {n}³", f"{vox / t_w:.1f} Mvox/s ({t_w:.2f} s)",
-                         f"{vox / t_c:.1f} Mvox/s ({t_c:.2f} s)", t_w / t_c))
+            nblocks = len(blocks[0]) * len(blocks[1]) * len(blocks[2])
+            rows.append((f"marching cubes {n}³ ({nblocks} blocks)", f"{vox / t_w:.1f} Mvox/s ({t_w:.2f} s)",
+                         f"{vox / t_c:.1f} Mvox/s ({t_c:.2f} s)", f"{vox / t_p:.1f} Mvox/s ({t_p:.2f} s)",
+                         t_w / t_c))
             if n == args.sizes[0]:
                 verts, faces = res[2][0].astype(float), res[2][1]
 
@@ -96,13 +135,19 @@ def main() -> None:
     t_d, _ = median_time(direct, args.repeats)
     t_o, (v2, _) = median_time(ours, args.repeats)
     rows.append((f"decimate 70% ({len(verts)} → {len(v2)} vertices)", f"{t_d:.2f} s (pymeshlab)",
-                 f"{t_o:.2f} s (ctflow)", t_d / t_o))
+                 f"{t_o:.2f} s (ctflow)", "", t_d / t_o))
+    tmp.cleanup()
 
-    print(f"{'case':44s} {'baseline':28s} {'ctflow':28s} {'speed-up':>8s}")
-    for case, base, ours_, ratio in rows:
-        print(f"{case:44s} {base:28s} {ours_:28s} {ratio:8.2f}")
-    print(f"medians of {args.repeats}; chunked = {args.chunk}³ chunks on a 2-worker LocalCluster; "
-          f"baseline = skimage.measure.marching_cubes on the whole volume, one process")
+    print(f"{'case':44s} {'baseline':26s} {'ctflow, 2 workers':26s} {'ctflow, 1 process':26s} "
+          f"{'speed-up':>8s}")
+    for case, base, ours_, single, ratio in rows:
+        print(f"{case:44s} {base:26s} {ours_:26s} {single:26s} {ratio:8.2f}")
+    print(f"medians of {args.repeats} after a warm-up; both read the volume from a zarr store "
+          f"({args.chunk}³ chunks); ctflow = blocks of whole chunks >= {marching.MIN_BLOCK}³ on a "
+          f"2-worker LocalCluster (speed-up = baseline time / 2-worker time); baseline = "
+          f"skimage.measure.marching_cubes on the whole volume, one process")
+    print(f"{os.cpu_count()} CPUs; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after "
+          f"(2 workers need 2 idle cores to beat the 1-process column)")
 
 
 if __name__ == "__main__":

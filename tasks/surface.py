@@ -4,7 +4,9 @@ Labels (uint32 ``(z, y, x)``, from a ``zarr/labels`` artifact) become one
 triangle surface per label:
 
 1. **marching cubes** (scikit-image's Lewiner variant) on each label's mask,
-   chunk-parallel: one task per chunk, with a one-voxel overlap on its low side,
+   chunk-parallel: one task per block of whole stored chunks (at least
+   :data:`~ctflow.tasks.kernels.marching.MIN_BLOCK` voxels a side), which reads
+   its block and a one-voxel overlap on its low side straight from the store,
    welded at the seams into the surface that a single-volume extraction gives
    (the same vertices and faces, up to order; see
    :mod:`ctflow.tasks.kernels.marching`). The volume counts as padded with
@@ -56,7 +58,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import ConfigDict, Field, field_validator
 
-from ctflow import Params, StageContext, Task
+from ctflow import Params, StageContext, Task, artifacts
 from ctflow.errors import StageError
 
 from .kernels import marching, topology
@@ -388,12 +390,16 @@ def surface_stage(ctx: StageContext) -> dict[str, Any]:
     inp = ctx.input()
     group = inp.group()
     spacing, origin = _geometry(group)
-    arr = inp.array()
+    name = artifacts.main_array_name(group)
+    arr = group[name]
     if arr.ndim != 3:
         raise StageError(f"stage {ctx.stage!r}: labels must be (z, y, x); got shape {arr.shape}")
     wanted = None if isinstance(p.labels, str) else list(p.labels)
-    blocks = [delayed(marching.extract_block, pure=True)(arr[reg], pad=pad, offset=off, labels=wanted)
-              for reg, pad, off in marching.block_regions(arr.shape, arr.chunks)]
+    # blocks of whole stored chunks, at least MIN_BLOCK a side; each task reads
+    # its block and halo from the store itself
+    source = str(inp.path / artifacts.ZARR_DIR / name)
+    blocks = marching.surface_tasks(source, arr.shape, marching.block_chunks(arr.shape, arr.chunks),
+                                    labels=wanted)
     welded = marching.merge_block_results(ctx.compute(blocks, label="chunks"))
     selected = _check_selection(p, welded, f"stage {ctx.stage!r}")
     truth = {**_upstream_truth(inp), **p.truth}

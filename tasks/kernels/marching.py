@@ -26,6 +26,14 @@ chunk, with the same eight values as in a single-volume extraction, and the
 Lewiner case tables depend on those eight values only: the union of the
 pieces is the single-volume surface. Vertices on a seam are made by both
 chunks; :func:`weld` merges them by their exact position on the grid edge.
+The same argument splits a block into tiles (:data:`TILE` cubes a side):
+tiles that no surface crosses are skipped, and the others' pieces welded.
+
+Parallel extraction (:func:`surface_tasks`): one task per block of
+:func:`block_chunks` (whole stored chunks, at least :data:`MIN_BLOCK` voxels a
+side), which reads its block and halo straight from the zarr store and returns
+compact pieces (float32 vertices, int32 faces); :func:`merge_block_results`
+welds them.
 """
 
 from __future__ import annotations
@@ -44,7 +52,7 @@ LEVEL = 0.5 + 1e-3
 
 #: marching cubes per tile of this many cubes along each axis inside a block;
 #: tiles whose voxels are all inside or all outside the label are skipped
-TILE = 16
+TILE = 24
 
 #: smallest block edge (voxels) of :func:`block_chunks`: big enough that the
 #: scheduler's per-task cost is small next to the work of a block
@@ -54,23 +62,38 @@ Piece = tuple[np.ndarray, np.ndarray, np.ndarray, int]
 
 
 def _label_boxes(block: np.ndarray, wanted: set[int] | None) -> dict[int, tuple[slice, ...]]:
-    """Bounding box of each wanted label ``>= 1`` present in ``block``."""
-    hi_val = int(block.max(initial=0))
-    if hi_val < 1 or (wanted is not None and not any(0 < w <= hi_val for w in wanted)):
+    """Bounding box of each wanted label ``>= 1`` present in ``block``.
+
+    A block with few possible labels (the usual case) is scanned once per
+    label (a comparison and three projections, all vectorised); one with many
+    goes through :func:`scipy.ndimage.find_objects`, one pass for all.
+    """
+    lo_val, hi_val = block.min(), block.max()
+    if hi_val < 1 or lo_val == hi_val:  # one label everywhere: no surface crosses this block
         return {}
-    if hi_val < 1 << 20:
+    hi_val = int(hi_val)
+    if wanted is not None:
+        candidates = sorted(w for w in wanted if 0 < w <= hi_val)
+    elif hi_val <= 8:
+        candidates = list(range(1, hi_val + 1))
+    elif hi_val < 1 << 20:
         from scipy import ndimage
 
         objs = ndimage.find_objects(block if block.dtype.kind in "iu" else block.astype(np.int64))
-        return {lab: sl for lab, sl in enumerate(objs, start=1)
-                if sl is not None and (wanted is None or lab in wanted)}
+        return {lab: sl for lab, sl in enumerate(objs, start=1) if sl is not None}
+    else:
+        candidates = [int(v) for v in np.unique(block) if v >= 1]
     out = {}
-    for lab in np.unique(block).tolist():
-        if lab < 1 or (wanted is not None and lab not in wanted):
-            continue
+    for lab in candidates:
         m = block == lab
-        idx = [np.flatnonzero(m.any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1))]
-        out[int(lab)] = tuple(slice(int(i[0]), int(i[-1]) + 1) for i in idx)
+        iz = np.flatnonzero(m.any(axis=(1, 2)))
+        if len(iz) == 0:
+            continue
+        m = m[iz[0]:iz[-1] + 1]
+        iy = np.flatnonzero(m.any(axis=(0, 2)))
+        ix = np.flatnonzero(m.any(axis=(0, 1)))
+        out[lab] = (slice(int(iz[0]), int(iz[-1]) + 1), slice(int(iy[0]), int(iy[-1]) + 1),
+                    slice(int(ix[0]), int(ix[-1]) + 1))
     return out
 
 
@@ -326,3 +349,132 @@ def extract_block(
     """Pad one region (see :func:`block_regions`) with background and extract its pieces."""
     block = np.pad(np.asarray(region), [tuple(p) for p in pad], mode="constant", constant_values=0)
     return label_surface_pieces(block, offset=offset, labels=labels)
+
+
+def block_chunks(
+    shape: Sequence[int], stored: Sequence[int], *, minimum: int = MIN_BLOCK,
+) -> tuple[tuple[int, ...], ...]:
+    """Chunks (dask's ``.chunks`` form) of the marching-cubes blocks of a stored volume.
+
+    Each block edge is the smallest multiple of the stored chunk edge that is
+    at least ``minimum`` voxels (or the whole axis), so that a block reads
+    whole stored chunks (plus the :data:`HALO` plane of its low neighbours) and
+    a task's work is large next to the scheduler's cost of running it.
+
+    Parameters
+    ----------
+    shape : (3,) ints
+        Shape of the volume.
+    stored : (3,) ints
+        Chunk shape of the stored (zarr) array.
+    minimum : int
+        Smallest block edge, voxels.
+
+    Returns
+    -------
+    tuple of three tuples of int
+
+    Examples
+    --------
+    >>> block_chunks((300, 64, 100), (32, 64, 200))
+    ((128, 128, 44), (64,), (100,))
+    """
+    out = []
+    for n, c in zip(shape, stored, strict=True):
+        n, c = int(n), max(1, int(c))
+        b = min(n, c * -(-int(minimum) // c)) if n else 1
+        out.append(tuple([b] * (n // b) + ([n % b] if n % b else [])) if n else (0,))
+    return tuple(out)
+
+
+def read_region(source, region: Sequence[slice], pad: Sequence[tuple[int, int]]) -> np.ndarray:
+    """One block of a stored volume with its background padding (see :func:`block_regions`).
+
+    Parameters
+    ----------
+    source : str or array-like
+        Path of a zarr array (opened read-only here, in the worker) or anything
+        sliceable into NumPy (a zarr or NumPy array).
+    region : three slices
+    pad : three (before, after) pairs
+
+    Returns
+    -------
+    ndarray
+    """
+    if isinstance(source, str):
+        import zarr
+
+        source = zarr.open_array(source, mode="r")
+    region = tuple(region)
+    inner = tuple(r.stop - r.start for r in region)
+    if not any(a or b for a, b in pad):
+        return np.ascontiguousarray(source[region])
+    out = np.zeros(tuple(s + a + b for s, (a, b) in zip(inner, pad, strict=True)), dtype=source.dtype)
+    out[tuple(slice(a, a + s) for s, (a, _) in zip(inner, pad, strict=True))] = source[region]
+    return out
+
+
+def extract_stored_block(
+    source,
+    region: Sequence[slice],
+    *,
+    pad: Sequence[tuple[int, int]],
+    offset: Sequence[int],
+    labels: Iterable[int] | None = None,
+) -> dict[int, Piece]:
+    """Read one block with its halo straight from the store and extract its pieces.
+
+    The task of one block in :func:`surface_tasks`: it reads only the voxels it
+    needs (no sliced, overlapping dask chunks travel between workers) and
+    returns compact pieces (float32 vertices, int32 faces).
+
+    Parameters
+    ----------
+    source : str or array-like
+        See :func:`read_region`.
+    region, pad, offset
+        One entry of :func:`block_regions`.
+    labels : iterable of int, optional
+        See :func:`label_surface_pieces`.
+
+    Returns
+    -------
+    dict
+        See :func:`label_surface_pieces`.
+    """
+    return label_surface_pieces(read_region(source, region, pad), offset=offset, labels=labels)
+
+
+def surface_tasks(
+    source,
+    shape: Sequence[int],
+    chunks: Sequence[Sequence[int]],
+    *,
+    labels: Iterable[int] | None = None,
+) -> list:
+    """One dask task per block, each reading its block from ``source``.
+
+    Compute them (``StageContext.compute`` in a stage, or a distributed
+    client) and weld their results with :func:`merge_block_results`.
+
+    Parameters
+    ----------
+    source : str or array-like
+        Path of a zarr array (best: each worker opens it) or an array.
+    shape : (3,) ints
+        Shape of the volume.
+    chunks : three sequences of int
+        Block chunks, e.g. from :func:`block_chunks`.
+    labels : iterable of int, optional
+        Labels to extract (default: all ``>= 1``).
+
+    Returns
+    -------
+    list of dask.delayed.Delayed
+    """
+    from dask import delayed
+
+    labels = None if labels is None else [int(v) for v in labels]
+    task = delayed(extract_stored_block, pure=True)
+    return [task(source, r, pad=p, offset=o, labels=labels) for r, p, o in block_regions(shape, chunks)]

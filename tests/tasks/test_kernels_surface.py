@@ -131,3 +131,54 @@ def test_analytic_shapes_volume_area_distance(shape):
     shell = np.mean(d < h) * np.prod(hi - lo) / (2 * h)
     assert shell == pytest.approx(shapes.shape_area(shape), rel=0.15)
     assert shapes.shape_volume(shape) > 0
+
+
+def test_block_chunks_are_whole_stored_chunks_of_at_least_min_block():
+    assert marching.block_chunks((300, 64, 100), (32, 64, 200)) == ((128, 128, 44), (64,), (100,))
+    assert marching.block_chunks((256,) * 3, (64,) * 3) == ((128, 128),) * 3
+    assert marching.block_chunks((256,) * 3, (160,) * 3, minimum=32) == ((160, 96),) * 3
+
+
+@pytest.mark.parametrize("tile", [1, 5, 64])
+def test_tile_size_does_not_change_the_surface(monkeypatch, tile):
+    labels = blobs(seed=1, n=30)
+    one = extract(labels, 30)
+    monkeypatch.setattr(marching, "TILE", tile)
+    other = extract(labels, 11)
+    assert one.keys() == other.keys() and one
+    for lab in one:
+        np.testing.assert_array_equal(one[lab][0], other[lab][0])
+        assert face_set(one[lab][0], one[lab][1]) == face_set(other[lab][0], other[lab][1])
+        assert one[lab][3] == other[lab][3]
+
+
+@pytest.mark.parametrize("block", [32, 17])  # blocks of 32 and 24
+def test_surface_tasks_read_blocks_from_zarr_and_equal_single_volume(tmp_path, block):
+    import dask
+    import zarr
+
+    labels = np.zeros((70, 64, 88), np.uint32)
+    labels[3:67, :, :64] = torus()
+    labels[3:51, 10:58, 40:88][blobs(seed=2)[:, :, :] > 0] = 4  # labels 3 and 4, touching the faces
+    arr = zarr.open_group(str(tmp_path / "g.zarr"), mode="w", zarr_format=3).create_array(
+        "labels", shape=labels.shape, chunks=(8, 8, 8), dtype=np.uint32, fill_value=0)
+    arr[...] = labels
+    one = extract(labels, max(labels.shape))
+    chunks = marching.block_chunks(labels.shape, arr.chunks, minimum=block)
+    assert all(len(c) > 1 for c in chunks)
+    tasks = marching.surface_tasks(str(tmp_path / "g.zarr" / "labels"), labels.shape, chunks)
+    many = marching.merge_block_results(dask.compute(*tasks, scheduler="sync"))
+    assert one.keys() == many.keys() == {3, 4}
+    for lab in one:
+        v1, f1, _, e1 = one[lab]
+        v2, f2, n2, e2 = many[lab]
+        assert v2.dtype == np.float64 and f2.dtype == np.int64
+        np.testing.assert_array_equal(v1, v2)
+        assert face_set(v1, f1) == face_set(v2, f2) and e1 == e2
+        t = topology.check_topology(v2, f2)
+        assert t.ok, t.problems
+        assert topology.outward_fraction(v2, f2, n2) > 0.99
+    only = marching.merge_block_results(dask.compute(*marching.surface_tasks(
+        str(tmp_path / "g.zarr" / "labels"), labels.shape, chunks, labels=[4]), scheduler="sync"))
+    assert only.keys() == {4}
+    np.testing.assert_array_equal(only[4][0], one[4][0])
