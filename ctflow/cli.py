@@ -356,33 +356,52 @@ def report(
     print(write_report(wf, out))
 
 
-def main() -> None:
+def _exit(code: int) -> None:
+    """Exit with ``code``.
+
+    pymeshlab's plugin manager frees Qt plugin objects twice in its exit
+    handlers (a use-after-free that aborts a process that used it, at random),
+    so once it is loaded, and everything is flushed and closed, the process
+    leaves without running C-level exit handlers.
+    """
+    if "pymeshlab" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+def _main() -> int:
     try:
         code = app(standalone_mode=False)
     except CtflowError as e:
         _err(str(e))
-        sys.exit(e.exit_code)
+        return e.exit_code
     except KeyboardInterrupt:
         _err("interrupted")
-        sys.exit(130)
-    except SystemExit:
-        raise
+        return 130
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except Exception as e:  # typer/click usage errors and bugs: still one line
         import click
 
         if isinstance(e, click.exceptions.Exit):
-            sys.exit(e.exit_code)
+            return e.exit_code
         if isinstance(e, click.ClickException):
             _err(e.format_message())
-            sys.exit(2)
+            return 2
         if isinstance(e, click.exceptions.Abort):
             _err("aborted")
-            sys.exit(1)
+            return 1
         if os.environ.get("CTFLOW_DEBUG"):
             raise
         _err(f"internal error: {type(e).__name__}: {e} (set CTFLOW_DEBUG=1 for the traceback)")
-        sys.exit(1)
-    sys.exit(code if isinstance(code, int) else 0)
+        return 1
+    return code if isinstance(code, int) else 0
+
+
+def main() -> None:
+    _exit(_main())
 
 
 if __name__ == "__main__":

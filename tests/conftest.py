@@ -71,3 +71,19 @@ def require():
     Outside CI a missing need skips the test with its reason; in CI it fails.
     """
     return _require
+
+
+_EXIT_STATUS = {"code": 0}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS["code"] = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    """Leave without C-level exit handlers once pymeshlab is loaded (see ctflow.cli._exit):
+    its plugin manager's destructor frees Qt objects twice and can abort the process."""
+    if "pymeshlab" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS["code"])

@@ -67,8 +67,10 @@ def _meshset(verts: np.ndarray, faces: np.ndarray):
 
 
 def _out(ms) -> tuple[np.ndarray, np.ndarray]:
+    # copies: the matrices may view memory that the MeshSet owns and frees
     m = ms.current_mesh()
-    return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(), dtype=np.int64)
+    return (np.array(m.vertex_matrix(), dtype=np.float64, copy=True),
+            np.array(m.face_matrix(), dtype=np.int64, copy=True))
 
 
 def smooth(

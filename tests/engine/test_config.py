@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from ctflow import Workflow
-from ctflow.cli import main
+from ctflow.cli import _main
 
 GOOD = """
 [workflow]
@@ -32,10 +32,9 @@ input = "b"
 
 def invoke(capsys, monkeypatch, *args):
     monkeypatch.setattr(sys, "argv", ["ctflow", *map(str, args)])
-    with pytest.raises(SystemExit) as exc:
-        main()
+    code = _main()  # main() itself ends the process
     out, err = capsys.readouterr()
-    return exc.value.code, out, err
+    return code, out, err
 
 
 BAD = [

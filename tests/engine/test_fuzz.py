@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ctflow.cli import main
+from ctflow.cli import _main
 
 BASE = {
     "workflow": {"name": "fuzz", "store": "store", "chunks": [4, 8, 8]},
@@ -82,10 +82,9 @@ def workflows(draw):
 
 def _invoke(monkeypatch, capsys, *args):
     monkeypatch.setattr(sys, "argv", ["ctflow", *map(str, args)])
-    with pytest.raises(SystemExit) as exc:
-        main()
+    code = _main()  # main() itself ends the process
     out, err = capsys.readouterr()
-    return exc.value.code, out, err
+    return code, out, err
 
 
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
