@@ -107,7 +107,10 @@ def write_meshes(entry: Path, meshes: Mapping[str, Any], sidecar: Mapping[str, A
         for k, blocks in (mesh.cell_sets or {}).items():
             for i, v in enumerate(blocks):
                 arrays[f"cell_sets/{k}/{i}"] = np.asarray(v if v is not None else [], dtype=np.int64)
-        plain = meshio.Mesh(mesh.points, mesh.cells, point_data=dict(mesh.point_data),
+        cells = mesh.cells
+        if ext == ".ply":  # PLY has no 64-bit integers
+            cells = [meshio.CellBlock(c.type, np.asarray(c.data, dtype=np.int32)) for c in mesh.cells]
+        plain = meshio.Mesh(mesh.points, cells, point_data=dict(mesh.point_data),
                             cell_data={k: list(v) for k, v in mesh.cell_data.items()},
                             field_data=dict(mesh.field_data))
         meshio.write(d / fn, plain, binary=True) if ext == ".ply" else meshio.write(d / fn, plain)
