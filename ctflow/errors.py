@@ -39,3 +39,11 @@ class LockTimeout(CtflowError):
     """A lock on a store entry could not be taken in time."""
 
     exit_code = 1
+
+
+class CorrectionError(WorkflowError):
+    """A correction from the dashboard that cannot be written into the workflow file."""
+
+
+class ModelError(CtflowError, ValueError):
+    """A stage's input that cannot be processed as given (an unsolvable model, say): one line, before work."""

@@ -38,7 +38,7 @@ from urllib.parse import parse_qs, urlparse
 
 from .. import artifacts, graph
 from ..config import RESERVED_STAGE_KEYS, _strip_optional, explain_validation, load_workflow
-from ..errors import ArtifactError, CtflowError, WorkflowError
+from ..errors import ArtifactError, CorrectionError, CtflowError, WorkflowError
 from ..render import COLOURS, layers
 from ..store import Lock, Store
 from . import previews
@@ -46,9 +46,6 @@ from . import previews
 STATIC = Path(__file__).parent / "static"
 POLL_S = 1.0
 
-
-class CorrectionError(WorkflowError):
-    """A label correction from the page that cannot be written."""
 
 
 def _sha(data: bytes) -> str:
