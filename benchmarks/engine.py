@@ -87,7 +87,7 @@ def main() -> None:
             nbytes = wf.meta("s00")["size_bytes"]
             logical = 4 * shape[0] * shape[1] * shape[2]
 
-            def key_of_downstream():
+            def key_of_downstream(path=path):
                 Workflow.load(path).key("s01")
 
             med, _ = median_time(key_of_downstream, 31)

@@ -15,7 +15,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tasks"))
 from analytic import ELLIPSES, ellipse_image, parallel_sinogram, scaled  # noqa: E402
-
 from ctflow.tasks.reconstruct import reconstruct_slice  # noqa: E402
 
 

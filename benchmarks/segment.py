@@ -6,8 +6,9 @@ watershed) two ways and prints a table:
 
 * **scikit-image/scipy**: one process, the whole array
   (``skimage.morphology.reconstruction`` for the reconstruction);
-* **ctflow**: the chunk-parallel pipeline (:mod:`ctflow.tasks.kernels.chunked`)
-  on a 2-worker LocalCluster (1 thread each), 64³ chunks.
+* **ctflow**: the chunk-parallel pipeline (:mod:`ctflow.tasks._segment_dask`)
+  on a 2-worker LocalCluster (1 thread each), 64³ chunks, reading the volume
+  from a zarr array as the stage does (the volume is not in the task graph).
 
 Time is the median of ``--repeat`` runs; peak memory is the resident set
 size's peak (sampled every 50 ms), of the process or of each worker.
@@ -40,6 +41,7 @@ def phantom(n: int) -> np.ndarray:
 
 def skimage_pipeline(v: np.ndarray) -> np.ndarray:
     from ctflow.tasks.kernels import thresholds
+    from ctflow.tasks.kernels import watershed as ws
     from scipy import ndimage as ndi
     from skimage.morphology import ball, reconstruction
     from skimage.segmentation import watershed
@@ -49,12 +51,11 @@ def skimage_pipeline(v: np.ndarray) -> np.ndarray:
     edges = thresholds.histogram_edges(float(v.min()), float(v.max()))
     t_env = thresholds.multi_otsu(thresholds.histogram(v, edges), edges)[0]
     env = v > t_env
-    t_obj = thresholds.otsu(thresholds.histogram(grey, edges, where=env), edges)
+    t_obj = thresholds.multi_otsu(thresholds.histogram(grey, edges, where=env), edges)[1]
     obj = ndi.binary_fill_holes(env & (grey > t_obj))
     env = ndi.binary_fill_holes(env)
-    markers, _ = ndi.label(ndi.binary_erosion(obj, structure=ball(1).astype(bool), border_value=1),
-                           structure=np.ones((3, 3, 3)))
-    grad = ndi.maximum_filter(grey, size=3) - ndi.minimum_filter(grey, size=3)
+    markers = ws.markers_3d(obj, ws.SegmentOptions())  # in-plane distance ridges linked along z (scipy, skimage)
+    grad = ndi.maximum_filter(v, size=3) - ndi.minimum_filter(v, size=3)
     regions = watershed(grad, markers, mask=obj)
     return np.where(regions > 0, regions + 1, env).astype(np.uint32)
 
@@ -93,7 +94,8 @@ def main(argv=None) -> None:
     ap.add_argument("--chunk", type=int, default=64)
     args = ap.parse_args(argv)
     import dask.array as da
-    from ctflow.tasks.kernels import chunked, morphology
+    from ctflow.tasks import _segment_dask as chunked
+    from ctflow.tasks.kernels import morphology
     from ctflow.tasks.kernels import watershed as ws
     from distributed import Client, LocalCluster
 
@@ -122,8 +124,13 @@ def main(argv=None) -> None:
         times, peaks = [], []
         for _ in range(args.repeat):
             with tempfile.TemporaryDirectory() as tmp:
-                ex = chunked.Executor(tmp, compute=lambda cs: list(client.compute(cs, sync=True)))
-                dv = da.from_array(v, chunks=args.chunk)
+                import zarr
+
+                src = zarr.create_array(store=f"{tmp}/volume.zarr", shape=v.shape, dtype=v.dtype,
+                                        chunks=(args.chunk,) * 3, zarr_format=3)
+                src[...] = v
+                ex = chunked.Executor(f"{tmp}/scratch", compute=lambda cs: list(client.compute(cs, sync=True)))
+                dv = da.from_zarr(f"{tmp}/volume.zarr")
                 with PeakRSS(pids) as mem:
                     t0 = time.perf_counter()
                     labels, info = chunked.segment(dv, ex, ws.SegmentOptions())

@@ -22,7 +22,7 @@ import importlib.util
 import json
 import math
 import sys
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -154,7 +154,7 @@ def _local_imports(tree: ast.Module, module: str, package_root: str) -> set[str]
     return found
 
 
-@lru_cache(maxsize=None)
+@cache
 def _module_digest(name: str, mtime_ns: int) -> tuple[str, tuple[str, ...], str]:
     path = _module_file(name)
     assert path is not None
