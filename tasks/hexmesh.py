@@ -318,17 +318,80 @@ def _template_mesh(labels, surface, *, spacing, label, element_size, origin, cor
         p_sample, tang = along(s_sample)
         p_st, _ = along(s_st)
         n1, n2 = spine.rotation_minimising_frames(p_sample, tang)
-    # sections: centroid, contours
-    secs = []
+    # sections: centroid, contours; the ends of a rounded (or tapered) object are trimmed
+    # to the stations whose contours are valid, and closed with a butterfly cap
+    mask_f = mask.astype(np.float32)
+    step = 0.5 * float(sp.min())
+    probe_theta = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    secs, errors, areas = [], [], []
     for k in range(len(s_st)):
         where = f"section {k} of {len(s_st)} at {s_st[k] - e0:.2f} mm along the spine"
-        sec, g = spine.sample_section(mask.astype(np.float32), sp, p_sample[k], n1[k], n2[k], half_width=half,
-                                      step=0.5 * float(sp.min()))
-        secs.append((where, *spine.section_contours(sec, g, where=where)))
+        sec, g = spine.sample_section(mask_f, sp, p_sample[k], n1[k], n2[k], half_width=half, step=step)
+        areas.append(float((sec > 0.5).sum()) * step ** 2)
+        try:
+            cuv, outer, inner = spine.section_contours(sec, g, where=where)
+            spine.star_radius(outer, cuv, probe_theta, where=where)
+            if inner is not None:
+                spine.star_radius(inner, cuv, probe_theta, where=where)
+            secs.append((where, cuv, outer, inner))
+            errors.append(None)
+        except spine.SpineError as err:
+            secs.append(None)
+            errors.append(err)
+    areas = np.asarray(areas)
+    med = float(np.median(areas))
+    small = areas < _MIN_AREA_FRACTION * med
+    valid = np.array([e is None for e in errors]) & ~small
+    for k in range(len(s_st)):
+        if errors[k] is not None and not small[k]:
+            raise errors[k]
+    if not valid.any():
+        raise spine.SpineError("no section of the object is large enough to sweep")
+    ka, kb = int(np.argmax(valid)), int(len(valid) - 1 - np.argmax(valid[::-1]))
+    if not valid[ka:kb + 1].all():
+        k = ka + int(np.argmin(valid[ka:kb + 1]))
+        raise spine.SpineError(f"section {k} of {len(s_st)} at {s_st[k] - e0:.2f} mm along the spine holds "
+                               f"{areas[k] / med:.0%} of the median section area (the object necks)")
+    r_med = float(np.sqrt(med / np.pi))
+    caps = {}  # end (0, 1) -> dict(base station, height)
+    for end, kk in ((0, ka), (1, kb)):
+        if (end == 0 and kk == 0) or (end == 1 and kk == len(s_st) - 1):
+            # the end station is valid: a flat end (cut by the scan, or the object's own flat face)
+            # keeps the area of the sections a radius further in; a rounded one does not
+            d_in = np.abs(s_st - s_st[kk])
+            k_in = int(np.argmax(d_in >= r_med)) if (d_in >= r_med).any() else (kb if end == 0 else ka)
+            if areas[kk] >= _FLAT_END_FRACTION * areas[k_in]:
+                continue
+        out_dir = -1.0 if end == 0 else 1.0
+        order = range(kk, kb + 1) if end == 0 else range(kk, ka - 1, -1)
+        chosen = None
+        for k in order:
+            where, cuv, outer, _ = secs[k]
+            centre = p_st[k] + cuv[0] * n1[k] + cuv[1] * n2[k]
+            r_k = float(np.mean(np.hypot(*(outer - cuv).T)))
+            try:
+                hgt = float(_ray_distance(centre, (out_dir * tang[k])[None], surf)[0])
+            except spine.SpineError:  # the station sits at the tip itself
+                continue
+            if hgt >= _CAP_HEIGHT * r_k:
+                chosen = (k, centre, hgt)
+                break
+        if chosen is None or chosen[2] > 2.5 * r_med:
+            raise spine.SpineError(f"end {end} of the object tapers over more than {2.5 * r_med:.2f} mm "
+                                   "and cannot be closed with a cap")
+        caps[end] = {"k": chosen[0], "centre": chosen[1], "height": chosen[2], "dir": out_dir}
+    ka = caps[0]["k"] if 0 in caps else 0
+    kb = caps[1]["k"] if 1 in caps else len(s_st) - 1
+    if kb - ka < 1:
+        raise spine.SpineError("the object is too short between its rounded ends to sweep a template")
+    secs = secs[ka:kb + 1]
+    p_st, tang, n1, n2, s_st = p_st[ka:kb + 1], tang[ka:kb + 1], n1[ka:kb + 1], n2[ka:kb + 1], s_st[ka:kb + 1]
     holes = [s[3] is not None for s in secs]
     if any(holes) and not all(holes):
         raise spine.SpineError("the hole of the tube does not run through every section")
     tube = all(holes)
+    if tube and caps:
+        raise spine.SpineError("a tube with closed ends cannot be swept")
     r_out_mean = float(np.mean([np.mean(np.hypot(*(s[2] - s[1]).T)) for s in secs]))
     if tube:
         r_in_mean = float(np.mean([np.mean(np.hypot(*(s[3] - s[1]).T)) for s in secs]))
@@ -347,39 +410,71 @@ def _template_mesh(labels, surface, *, spacing, label, element_size, origin, cor
         uv = ogrid.place_section(tpl, r_o, r_i) + cuv
         sections[k] = p_st[k] + uv[:, :1] * n1[k] + uv[:, 1:] * n2[k]
     hexes = ogrid.sweep(sections, tpl["quads"])
-    x = sections.reshape(-1, 3)
+    if np.median(hexquality.scaled_jacobian(sections.reshape(-1, 3)[hexes])) < 0:  # left-handed: flip
+        hexes = hexes[:, [4, 5, 6, 7, 0, 1, 2, 3]]
     S, T = sections.shape[:2]
     node_station = np.repeat(np.arange(S), T)
     node_tpl = np.tile(np.arange(T), S)
     side_tpl = np.r_[tpl["outer"], tpl["inner"]]
     is_side = np.isin(node_tpl, side_tpl)
-    is_end = (node_station == 0) | (node_station == S - 1)
+    is_end = ((node_station == 0) & (0 not in caps)) | ((node_station == S - 1) & (1 not in caps))
+    # the caps: new nodes after the swept ones, each with the surface node of its line and its blend
+    pts_list = [sections.reshape(-1, 3)]
+    hex_list = [hexes]
+    n_nodes = S * T
+    cap_outer, cap_w, cap_surface = [], [], []
+    end_sets = {0: np.nonzero(node_station == 0)[0], 1: np.nonzero(node_station == S - 1)[0]}
+    for end, cap in caps.items():
+        kst = 0 if end == 0 else S - 1
+        base_ids = kst * T + np.arange(T)
+        c_pts, c_hex, c_outer, c_w, c_surf, c_top = _butterfly_cap(
+            tpl, base_ids, n_nodes, cap["centre"], n1[kst], n2[kst], cap["dir"] * tang[kst], surf,
+            layers=max(1, int(round(core * cap["height"] / h))))
+        if np.median(hexquality.scaled_jacobian(np.concatenate(pts_list + [c_pts])[c_hex])) < 0:
+            c_hex = c_hex[:, [4, 5, 6, 7, 0, 1, 2, 3]]
+        pts_list.append(c_pts)
+        hex_list.append(c_hex)
+        cap_outer.append(c_outer)
+        cap_w.append(c_w)
+        cap_surface.append(c_surf)
+        end_sets[end] = c_top
+        n_nodes += len(c_pts)
+    x = np.concatenate(pts_list)
+    hexes = np.concatenate(hex_list)
+    n_cap = n_nodes - S * T
+    cap_outer = np.concatenate(cap_outer) if caps else np.zeros(0, np.int64)
+    cap_w = np.concatenate(cap_w) if caps else np.zeros(0)
+    cap_surface = np.concatenate(cap_surface) if caps else np.zeros(0, bool)
+    is_side = np.r_[is_side, cap_surface]
+    is_end = np.r_[is_end, np.zeros(n_cap, bool)]
     on_surface = is_side | is_end
-    sj0 = hexquality.scaled_jacobian(x[hexes])
-    if np.median(sj0) < 0:  # a left-handed frame: flip the layers
-        hexes = hexes[:, [4, 5, 6, 7, 0, 1, 2, 3]]
     # project the boundary, and carry each side node's displacement along its radial line
     proj, _ = surf.closest_points(x[on_surface])
     disp = np.zeros_like(x)
     disp[on_surface] = proj - x[on_surface]
     # end faces stay in their station's plane where the surface is a flat cap with the
     # half-voxel chamfer of a voxel surface at its rim; rounded caps are followed
-    tan_st = np.repeat(tang, T, axis=0)
+    tan_st = np.r_[np.repeat(tang, T, axis=0), np.zeros((n_cap, 3))]
     axial = np.einsum("ij,ij->i", disp, tan_st)
     flat_cap = is_end & (np.abs(axial) <= 0.5 * vox)
     disp[flat_cap] -= axial[flat_cap, None] * tan_st[flat_cap]
-    ring = tpl["ring"][node_tpl]
-    rho = tpl["rho"][node_tpl]
+    ring = np.r_[tpl["ring"][node_tpl], np.full(n_cap, -1)]
+    rho = np.r_[tpl["rho"][node_tpl], np.zeros(n_cap)]
     interior = ~on_surface
+    interior[S * T:] = False
     for k in range(S):
         base = k * T
         d_out = disp[base + tpl["outer"]]  # (4n, 3) by ring index
-        sel = np.nonzero(interior & (node_station == k) & (ring >= 0))[0]
+        sel = np.nonzero(interior[:S * T] & (node_station == k) & (ring[:S * T] >= 0))[0]
         if tube:
             d_in = disp[base + tpl["inner"]]
             disp[sel] = rho[sel, None] * d_out[ring[sel]] + (1 - rho[sel, None]) * d_in[ring[sel]]
         else:
             disp[sel] = rho[sel, None] * d_out[ring[sel]]
+    if n_cap:
+        cap_ids = S * T + np.arange(n_cap)
+        inner_cap = ~cap_surface
+        disp[cap_ids[inner_cap]] = cap_w[inner_cap, None] * disp[cap_outer[inner_cap]]
     x = x + disp
     x = _relax(x, hexes, on_surface, is_side & ~is_end, surf, iterations=relax_iterations)
     sj = hexquality.scaled_jacobian(x[hexes])
@@ -388,9 +483,134 @@ def _template_mesh(labels, surface, *, spacing, label, element_size, origin, cor
         raise spine.SpineError(
             f"the swept template reaches a scaled Jacobian of {sj.min():.3f} (floor {floor}) near "
             f"{np.round(x[hexes[worst]].mean(0) + org, 2).tolist()} mm")
-    sets = {"end0": np.nonzero(node_station == 0)[0], "end1": np.nonzero(node_station == S - 1)[0],
-            "surface": np.nonzero(on_surface)[0]}
+    sets = {"end0": end_sets[0], "end1": end_sets[1], "surface": np.nonzero(on_surface)[0]}
     return _finish(org + x, hexes, np.full(len(hexes), label, np.int64), sets)
+
+
+_MIN_AREA_FRACTION = 0.5  # sections below this fraction of the median area are end caps, not sweep stations
+_CAP_HEIGHT = 0.8  # a cap's base is the outermost valid station at least this many radii below the tip
+_FLAT_END_FRACTION = 0.85  # an end section holding this fraction of the area a radius further in is flat
+
+
+def _ray_distance(origin: np.ndarray, dirs: np.ndarray, surf: hexfit.TriangleSurface) -> np.ndarray:
+    """Distance along each unit direction ``(D, 3)`` from ``origin`` to the first surface crossing (Moller-Trumbore)."""
+    tri = surf._tri
+    a, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    s = origin - a  # (F, 3)
+    qv = np.cross(s, e1)  # (F, 3)
+    out = np.full(len(dirs), np.inf)
+    for i0 in range(0, len(dirs), 256):
+        d = dirs[i0:i0 + 256]
+        pv = np.cross(d[:, None, :], e2[None])  # (D, F, 3)
+        det = np.einsum("dfk,fk->df", pv, e1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / det
+            u = np.einsum("dfk,fk->df", pv, s) * inv
+            v = np.einsum("dk,fk->df", d, qv) * inv
+            t = np.einsum("fk,fk->f", qv, e2)[None] * inv
+        hit = (np.abs(det) > 1e-14) & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9) & (t > 1e-9)
+        out[i0:i0 + 256] = np.where(hit, t, np.inf).min(axis=1)
+    if not np.all(np.isfinite(out)):
+        raise spine.SpineError("a rounded end is not star-shaped about its cap's centre")
+    return out
+
+
+def _square_warp(xy: np.ndarray) -> np.ndarray:
+    """Points of the core square moved so that its boundary nodes sit at the template's ring angles."""
+    x, y = xy[:, 0], xy[:, 1]
+    alpha = np.arctan2(y, x)
+    centre = np.round(alpha / (np.pi / 2)) * (np.pi / 2)
+    f = centre + (np.pi / 4) * np.tan(alpha - centre)
+    rho = np.maximum(np.abs(x), np.abs(y))
+    cf, sf = np.cos(f), np.sin(f)
+    return rho[:, None] * np.stack([cf, sf], axis=1) / np.maximum(np.abs(cf), np.abs(sf))[:, None]
+
+
+def _butterfly_cap(tpl, base_ids, offset, centre, n1, n2, tout, surf, *, layers: int):
+    """A rounded end closed by the O-grid's core and layers wrapped over it (a half-sphere butterfly).
+
+    In reference coordinates the end is the unit half-ball over the station's unit disk: the
+    core square is extruded ``layers`` layers into a half-cube of height ``core``; the ring
+    layers of the section run up its sides and, as a lid of ``m`` layers, over its top. Each
+    reference point ``q`` is mapped to ``centre + R(q/|q|) q`` (``R``: the distance from the
+    cap's centre to the surface along that direction, in the station's frame with ``tout``
+    outward), and layer nodes blend the half-cube's point with its spherical image.
+
+    Returns
+    -------
+    points (N, 3), hexes (H, 8) (global ids, ``offset`` for the first new node), outer (N,) the
+    surface node on each new node's line, w (N,) its blend, on_surface (N,) bool, top (P,) the
+    ids of the end patch (the lid's outer layer).
+    """
+    uv, rho_t, ring_t = tpl["uv"], tpl["rho"], tpl["ring"]
+    T, m, n4 = len(uv), int(tpl["m"]), int(tpl["n_around"])
+    n = n4 // 4
+    nc = (n + 1) ** 2
+    core = float(np.abs(uv[:nc]).max())
+    sq = ogrid._square_ids(tpl)
+    frame = np.stack([n1, n2, tout])  # rows
+
+    def phys(q):
+        dq = q @ frame
+        nrm = np.linalg.norm(dq, axis=1, keepdims=True)
+        return centre + _ray_distance(centre, dq / nrm, surf)[:, None] * dq
+
+    def sphere(q):
+        w2 = _square_warp(q[:, :2])
+        p = np.c_[w2, q[:, 2]]
+        return p / np.linalg.norm(p, axis=1, keepdims=True)
+
+    J = int(layers)
+    pts = []
+    outer, wts, on_surf = [], [], []
+    ids = [np.asarray(base_ids)]
+    hexes = []
+    q_core = np.c_[uv[:nc], np.zeros(nc)]
+    for j in range(1, J + 1):
+        z = core * j / J
+        q = np.empty((T, 3))
+        q[:nc] = np.c_[uv[:nc], np.full(nc, z)]
+        rn = np.arange(nc, T)
+        q[rn] = np.c_[uv[sq[ring_t[rn]]], np.full(len(rn), z)]
+        w = rho_t.copy()
+        w[:nc] = 0.0
+        pq = phys(q)
+        ps = phys(sphere(q))
+        pts.append((1 - w)[:, None] * pq + w[:, None] * ps)
+        st_ids = offset + (j - 1) * T + np.arange(T)
+        ids.append(st_ids)
+        o = st_ids.copy()
+        o[rn] = st_ids[tpl["outer"][ring_t[rn]]]
+        outer.append(o)
+        wts.append(w)
+        on_surf.append(np.isin(np.arange(T), tpl["outer"]))
+        hexes.append(np.concatenate([ids[-2][tpl["quads"]], st_ids[tpl["quads"]]], axis=1))
+    top_ids = ids[-1]
+    ring_core = ring_t[:nc]
+    interior_g = np.nonzero(ring_core < 0)[0]
+    nxt = offset + J * T
+    lid = [top_ids[:nc]]
+    q_top = q_core.copy()
+    q_top[:, 2] = core
+    pq, ps = phys(q_top[interior_g]), phys(sphere(q_top[interior_g]))
+    lid_outer = nxt + (m - 1) * len(interior_g) + np.arange(len(interior_g))
+    cq = tpl["quads"][: n * n]
+    for layer in range(1, m + 1):
+        w = layer / m
+        lay = np.empty(nc, np.int64)
+        bnd = np.nonzero(ring_core >= 0)[0]
+        lay[bnd] = top_ids[nc + (layer - 1) * n4 + ring_core[bnd]]
+        new = nxt + np.arange(len(interior_g))
+        nxt += len(interior_g)
+        lay[interior_g] = new
+        pts.append((1 - w) * pq + w * ps)
+        outer.append(lid_outer)
+        wts.append(np.full(len(interior_g), w))
+        on_surf.append(np.full(len(interior_g), layer == m))
+        hexes.append(np.concatenate([lid[-1][cq], lay[cq]], axis=1))
+        lid.append(lay)
+    return (np.concatenate(pts), np.concatenate(hexes), np.concatenate(outer), np.concatenate(wts),
+            np.concatenate(on_surf), lid[-1])
 
 
 _HEX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))

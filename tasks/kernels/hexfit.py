@@ -73,9 +73,31 @@ class TriangleSurface:
     def closest_points(self, points: np.ndarray, *, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
         """Closest points on the surface ``(P, 3)`` and their distances ``(P,)``."""
         p = np.asarray(points, float)
+        out, best = self._closest(p, min(k, len(self.faces)))
+        # exact: a closer triangle has its centroid within best + rmax; where the k candidates do
+        # not cover that ball (large or sliver triangles of a decimated surface), look wider
         k = min(k, len(self.faces))
-        _, cand = self._tree.query(p, k=k)
+        dk, _ = self._tree.query(p, k=k)
+        need = np.nonzero(dk.reshape(len(p), -1)[:, -1] < best + self._rmax)[0] if k < len(self.faces) else []
+        if len(need):
+            balls = self._tree.query_ball_point(p[need], best[need] + self._rmax)
+            cnt = np.fromiter((len(b) for b in balls), np.int64, len(balls))
+            pi = np.repeat(need, cnt)
+            ti = np.fromiter((i for b in balls for i in b), np.int64, int(cnt.sum()))
+            t = self._tri[ti]
+            q = closest_point_triangles(p[pi], t[:, 0], t[:, 1], t[:, 2])
+            d = np.linalg.norm(q - p[pi], axis=1)
+            order = np.lexsort((d, pi))
+            first = order[np.r_[True, pi[order][1:] != pi[order][:-1]]]
+            sel = d[first] < best[pi[first]]
+            best[pi[first][sel]] = d[first][sel]
+            out[pi[first][sel]] = q[first][sel]
+        return out, best
+
+    def _closest(self, p, k):
+        dk, cand = self._tree.query(p, k=k)
         cand = cand.reshape(len(p), k)
+        dk = dk.reshape(len(p), k)
         best = np.full(len(p), np.inf)
         out = np.zeros_like(p)
         for j in range(k):

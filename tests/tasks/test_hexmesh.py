@@ -311,3 +311,85 @@ def test_stage_template_after_the_surface_stage(tmp_path):
     # the finger-bone bar: within 2% of the labelled volume
     assert out["volume"] == pytest.approx((lab == 2).sum() * 0.125, rel=0.02)
     assert {"end0", "end1", "surface"} <= set(out["point_sets"]) and "label-2" in out["cell_sets"]
+
+
+def test_template_finger_bone_of_the_hand_phantom(tmp_path):
+    """The issue's finger-bone bar on the real chain: simulate -> truth labels -> surface -> template."""
+    from ctflow.registry import known_tasks
+
+    if "surface" not in known_tasks():
+        pytest.skip("the surface stage is not installed yet")
+    (tmp_path / "scan.toml").write_text(textwrap.dedent("""\
+        [workflow]
+        name = "bone"
+        store = ".ctflow"
+        chunks = [32, 96, 96]
+
+        [stages.scan]
+        task = "simulate"
+        phantom = "hand"
+        shape = [96, 96, 96]
+        angles = 4
+        noise = false
+        """))
+    (tmp_path / "mesh.toml").write_text(textwrap.dedent("""\
+        [workflow]
+        name = "bonemesh"
+        store = ".ctflow"
+        chunks = [32, 96, 96]
+
+        [stages.seg]
+        task = "npylabels"
+        path = "bone.npy"
+        spacing = 0.15
+
+        [stages.surf]
+        task = "surface"
+        input = "seg"
+        labels = [3]
+
+        [stages.mesh]
+        task = "hexmesh"
+        inputs = { labels = "seg", surface = "surf" }
+        method = "template"
+        include = [3]
+        """))
+    import json
+    import sys
+
+    # in a child process: pymeshlab aborts at interpreter exit on this machine (see above)
+    code = textwrap.dedent(f"""
+        import json, os, sys
+        import numpy as np
+        from ctflow import Workflow
+        from ctflow.tasks.kernels import hexfit, hexquality
+        scan = Workflow.load({str(tmp_path / "scan.toml")!r})
+        assert scan.run(scheduler="sync").ok
+        lab = scan.artifact("scan")["truth/labels"][...]
+        np.save({str(tmp_path / "bone.npy")!r}, np.where(lab == 3, 3, 0).astype(np.uint32))
+        wf = Workflow.load({str(tmp_path / "mesh.toml")!r})
+        res = wf.run(scheduler="sync")
+        out = {{"ok": res.ok, "error": str(res.stages["mesh"].error)}}
+        if res.ok:
+            m = wf.artifact("mesh")
+            s = wf.artifact("surf")
+            s = s["label-3"] if isinstance(s, dict) else s
+            _, d = hexfit.TriangleSurface(s.points, s.cells_dict["triangle"]).closest_points(
+                m.points[m.point_sets["surface"]], k=len(s.cells_dict["triangle"]))
+            out.update(sj=float(m.cell_data["scaled_jacobian"][0].min()),
+                       volume=float(hexquality.hex_volume(m.points[m.cells_dict["hexahedron"]]).sum()),
+                       label_volume=float((lab == 3).sum() * 0.15 ** 3), dmax=float(d.max()),
+                       end=[len(m.point_sets["end0"]), len(m.point_sets["end1"])])
+        print("RESULT " + json.dumps(out)); sys.stdout.flush(); os._exit(0)
+        """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+                          cwd=tmp_path)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert line, proc.stderr[-2000:]
+    out = json.loads(line[0][7:])
+    assert out["ok"], out["error"]
+    assert out["sj"] >= 0.3
+    # honest: against the label's own voxel volume (voxels x voxel volume), not the surface's
+    assert out["volume"] == pytest.approx(out["label_volume"], rel=0.02)
+    assert out["dmax"] <= 0.25 * 0.15
+    assert min(out["end"]) > 0
