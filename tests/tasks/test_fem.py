@@ -278,7 +278,8 @@ def test_chain_template_mesh_cylinder_stiffness(tmp_path, cli):
 
     if "surface" not in known_tasks():
         pytest.skip("the surface stage is not installed yet")
-    R, L, s = 6, 12, 0.5
+    # R = 10 voxels, as for the voxel prism: at R = 6 the voxelised section itself is 3% short of pi R^2
+    R, L, s = 10, 30, 0.5
     _labels_npy(tmp_path, R, L)
     wf, res = _run(tmp_path, f"""
         [stages.seg]
@@ -319,6 +320,4 @@ def test_chain_template_mesh_cylinder_stiffness(tmp_path, cli):
     ratio_round = abs(k) / (1000.0 * np.pi * (R * s) ** 2 / abs(ends))
     print(f"template cylinder: k / (E A_mesh / L) = {ratio_mesh:.4f}, k / (E pi R^2 / L) = {ratio_round:.4f}")
     assert ratio_mesh == pytest.approx(1.0, abs=0.01)  # the solver is exact on the mesh's own section
-    # the issue asks 2% of E pi R^2 / L; today's template mesh (hexmesh) has 3.2% less section area
-    # than pi R^2 at R = 6 voxels, so the bar here is the mesh's 4%
-    assert ratio_round == pytest.approx(1.0, abs=0.04)
+    assert ratio_round == pytest.approx(1.0, abs=0.02)  # the issue's bar: 2% of E pi R^2 / L
