@@ -8,9 +8,10 @@
     mode = "3d"                 # "2d": slice by slice, as in the study; "3d": 3D neighbourhoods
     method = "morphological"    # or "threshold", the plain baseline
     texture_radius = 3          # voxels
-    threshold = "otsu"          # "otsu" | "valley" | a number in 1/mm
+    threshold = "multi-otsu"    # "multi-otsu" (upper of three classes) | "otsu" | "valley" | a number in 1/mm
     min_size = 100              # voxels
     fill_holes = true
+    neck_depth = 1.0            # voxels (3d): a neck this much narrower than both sides splits two objects
 
     [stages.seg.corrections]
     drop = [7]
@@ -19,7 +20,7 @@
     keep_largest = 5
 
 The pipeline is described in :mod:`ctflow.tasks.kernels.watershed`; its
-chunk-parallel form in :mod:`ctflow.tasks.kernels.chunked`. The output
+chunk-parallel form in :mod:`ctflow.tasks._segment_dask`. The output
 (``zarr/labels``) holds ``labels`` (uint32, 0 air, 1 envelope, 2+ objects by
 decreasing size), ``histograms/{before,after,edges}`` and the group attributes
 ``spacing_mm``, ``origin_mm``, ``thresholds`` and ``label_table``. When the
@@ -40,11 +41,12 @@ from pydantic import Field
 
 from ctflow import Params, StageContext, Task
 
-from .kernels import chunked, morphology
+from . import _segment_dask as chunked
 from .kernels import labels as labelling
+from .kernels import morphology
 from .kernels import watershed as ws
 
-VERSION = "1"
+VERSION = "2"
 
 
 class SplitParams(Params):
@@ -68,14 +70,19 @@ class SegmentParams(Params):
     method: Literal["morphological", "threshold"] = Field(
         "morphological", description="'morphological' (dilation, reconstruction, watershed) or 'threshold'")
     texture_radius: int = Field(3, ge=0, le=32, description="voxels: the grey-scale dilation's radius")
-    threshold: Literal["otsu", "valley"] | float = Field(
-        "otsu", description="objects' threshold on the reconstructed volume: 'otsu', 'valley' or a number in 1/mm")
+    threshold: Literal["multi-otsu", "otsu", "valley"] | float = Field(
+        "multi-otsu", description="objects' threshold on the reconstructed volume inside the envelope: "
+        "'multi-otsu' (the upper of three classes), 'otsu', 'valley' or a number in 1/mm")
     envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
         "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
     min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")
     fill_holes: bool = Field(True, description="fill enclosed cavities of the envelope and of the objects")
     marker_erosion: int = Field(1, ge=0, le=8, description="voxels: erosion of the objects' mask for markers")
     marker_min_size: int = Field(8, ge=1, description="voxels: smaller markers are dropped")
+    neck_depth: float = Field(1.0, gt=0, le=16, description="voxels (3d): a neck at least this much narrower "
+                              "than both sides splits two objects (h of the in-plane distance's h-maxima)")
+    fragment_fraction: float = Field(0.2, ge=0, lt=1, description="3d: linked pieces under this fraction of the "
+                                     "largest object join the object they touch most")
     watershed_halo: int = Field(8, ge=1, le=64, description="voxels of chunk overlap for the 3D watershed")
     corrections: Corrections = Field(default_factory=Corrections, description="drop, merge, split, keep_largest")
 
@@ -84,7 +91,8 @@ class SegmentParams(Params):
         return ws.SegmentOptions(mode=self.mode, method=self.method, texture_radius=self.texture_radius,
                                  threshold=self.threshold, envelope_threshold=env, min_size=self.min_size,
                                  fill_holes=self.fill_holes, marker_erosion=self.marker_erosion,
-                                 marker_min_size=self.marker_min_size)
+                                 marker_min_size=self.marker_min_size, neck_depth=self.neck_depth,
+                                 fragment_fraction=self.fragment_fraction)
 
 
 # ------------------------------------------------------------------ checks shared by the API and the stage
@@ -162,9 +170,10 @@ def _plan_corrections(corr: Corrections, stats: dict, read_patch):
 
 
 def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morphological", texture_radius: int = 3,
-                   threshold: str | float = "otsu", envelope_threshold: str | float = "multi-otsu",
+                   threshold: str | float = "multi-otsu", envelope_threshold: str | float = "multi-otsu",
                    min_size: int = 100, fill_holes: bool = True, marker_erosion: int = 1,
-                   marker_min_size: int = 8, corrections: dict | None = None) -> np.ndarray:
+                   marker_min_size: int = 8, neck_depth: float = 1.0, fragment_fraction: float = 0.2,
+                   corrections: dict | None = None) -> np.ndarray:
     """Segment an in-memory CT volume with the study's morphological watershed.
 
     Parameters
@@ -201,8 +210,8 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
     """
     p = SegmentParams(mode=mode, method=method, texture_radius=texture_radius, threshold=threshold,
                       envelope_threshold=envelope_threshold, min_size=min_size, fill_holes=fill_holes,
-                      marker_erosion=marker_erosion, marker_min_size=marker_min_size,
-                      corrections=corrections or {})
+                      marker_erosion=marker_erosion, marker_min_size=marker_min_size, neck_depth=neck_depth,
+                      fragment_fraction=fragment_fraction, corrections=corrections or {})
     v = np.asarray(volume, dtype=np.float32)
     labels, info = ws.segment_array(v, p.options())
     _check_found(info, p, int((labels >= 2).any()))

@@ -190,7 +190,50 @@ def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
                 size += 1
 
 
-def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d") -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _propagate_dilation_flat(J, I, seeds, before, after):  # noqa: E741
+    """In place: the FIFO phase of :func:`_reconstruct_dilation_flat` from ``seeds`` (flat indices)."""
+    cap = max(1 << 16, 2 * seeds.size)
+    queue = np.empty(cap, dtype=np.int64)
+    size = seeds.size
+    for k in range(size):
+        queue[k] = seeds[k]
+    head = 0
+    while size > 0:
+        p = queue[head]
+        head = (head + 1) % cap
+        size -= 1
+        jp = J[p]
+        for o in before:
+            q = p + o
+            if J[q] < jp and J[q] != I[q]:
+                J[q] = jp if jp < I[q] else I[q]
+                if size == cap:
+                    bigger = np.empty(cap * 2, dtype=np.int64)
+                    for k in range(size):
+                        bigger[k] = queue[(head + k) % cap]
+                    queue = bigger
+                    head = 0
+                    cap *= 2
+                queue[(head + size) % cap] = q
+                size += 1
+        for o in after:
+            q = p + o
+            if J[q] < jp and J[q] != I[q]:
+                J[q] = jp if jp < I[q] else I[q]
+                if size == cap:
+                    bigger = np.empty(cap * 2, dtype=np.int64)
+                    for k in range(size):
+                        bigger[k] = queue[(head + k) % cap]
+                    queue = bigger
+                    head = 0
+                    cap *= 2
+                queue[(head + size) % cap] = q
+                size += 1
+
+
+def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d",
+                           seeds: np.ndarray | None = None) -> np.ndarray:
     """Grey-scale reconstruction by erosion of ``marker`` over ``mask``.
 
     Parameters
@@ -200,6 +243,10 @@ def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = 
     mask : (Z, Y, X) ndarray
         The lower bound (the volume itself).
     mode : "3d" (26-connected) | "2d" (8-connected within each z slice)
+    seeds : (Z, Y, X) bool ndarray, optional
+        For an update: ``marker`` is already reconstructed except that the
+        voxels ``seeds`` have changed (a chunk whose halo was refreshed); only
+        the propagation from them runs, with the same result as a full run.
 
     Returns
     -------
@@ -224,7 +271,11 @@ def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = 
     I = np.pad(-mask.astype(dtype), 1, constant_values=-np.inf)  # noqa: E741
     before, after = _offsets(J.shape, mode)
     Jf = J.ravel()
-    _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
+    if seeds is not None:
+        flat = np.flatnonzero(np.pad(np.asarray(seeds, dtype=bool), 1).ravel()).astype(np.int64)
+        _propagate_dilation_flat(Jf, I.ravel(), flat, before, after)
+    else:
+        _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
     out = -J[1:-1, 1:-1, 1:-1]
     return np.ascontiguousarray(out)
 

@@ -112,13 +112,17 @@ def histogram(values: np.ndarray, edges: np.ndarray, where: np.ndarray | None = 
     return np.histogram(v, bins=edges)[0].astype(np.int64)
 
 
-def pick(threshold: str | float, counts: np.ndarray, edges: np.ndarray) -> float:
-    """``"otsu"``, ``"multi-otsu"`` (the lower of three classes' thresholds), ``"valley"`` or a number."""
+def pick(threshold: str | float, counts: np.ndarray, edges: np.ndarray, *, upper: bool = False) -> float:
+    """``"otsu"``, ``"multi-otsu"``, ``"valley"`` or a number.
+
+    ``"multi-otsu"`` is the lower of the three classes' thresholds (air |
+    material | dense objects), or with ``upper`` the higher one.
+    """
     if isinstance(threshold, str):
         if threshold == "otsu":
             return otsu(counts, edges)
         if threshold == "multi-otsu":
-            return multi_otsu(counts, edges)[0]
+            return multi_otsu(counts, edges)[1 if upper else 0]
         if threshold == "valley":
             return valley(counts, edges)
         raise ValueError(f"threshold {threshold!r}: must be 'otsu', 'multi-otsu', 'valley' or a number")

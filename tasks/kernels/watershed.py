@@ -8,21 +8,32 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    trabeculae, inside a cortical shell) and turns a unimodal bone histogram
    bimodal;
 2. the *envelope* ``E = v > t_env`` (air against material) and the *objects* mask
-   ``O = E & (R > t_obj)`` (``t_obj`` from the histogram of ``R`` inside ``E``);
-   ``t_env`` is by default the lower of the three-class Otsu thresholds of
-   ``v`` (air | tissue or part | bone or insert);
+   ``O = E & (R > t_obj)``; ``t_env`` is by default the lower, ``t_obj`` the
+   upper of the three-class Otsu thresholds (of ``v``; of ``R`` inside ``E``):
+   air | tissue or part | bone or insert, and tissue | partial volume and
+   streaks | bone or insert;
 3. ``fill_holes`` on both masks; envelope components under ``min_size`` go;
-4. markers: the connected components (26-connected; 8 in 2D) of ``O`` eroded
-   by a ball of ``marker_erosion`` voxels, those under ``marker_min_size``
-   voxels dropped: the erosion cuts the thin bridges where two objects touch;
-5. the gradient ``G``: dilation minus erosion of ``R`` over the unit
-   neighbourhood;
-6. a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D);
+4. markers, one per object even where two objects touch (a blurred 1.5-voxel
+   gap leaves no dip in ``v``, only a neck in ``O``): in each slice, the
+   in-plane distance to the background has one dome per object, and a dome
+   standing ``neck_depth`` voxels above its neck seeds an in-plane watershed of
+   the distance (:func:`slice_regions`); regions of nearby slices are linked
+   when each is the other's largest overlap, and a region that straddles two
+   objects is left out (:func:`link_lut`); linked pieces under
+   ``fragment_fraction`` of the largest join the object they touch most
+   (:func:`absorb_lut`). The markers are these objects inside ``O`` eroded by
+   ``marker_erosion`` voxels, those under ``marker_min_size`` dropped;
+5. the gradient ``G``: dilation minus erosion of the *original* ``v`` over the
+   unit neighbourhood (the reconstruction has filled the texture, but its
+   plateaus hide the edges);
+6. a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D):
+   lines on the gradient's crests between the markers;
 7. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
 ``mode="2d"`` does steps 1 and 3–6 slice by slice (footprints are discs in
-the (y, x) plane), then links each slice's regions to the regions they
+the (y, x) plane) with the study's markers (the components of ``O`` eroded by
+``marker_erosion``), then links each slice's regions to the regions they
 overlap in the next slice, as the study did: two objects that touch in any
 slice are merged. ``method="threshold"`` is the plain baseline: the objects
 are the connected components of ``E & (v > t_obj)``.
@@ -51,12 +62,14 @@ class SegmentOptions:
     mode: str = "3d"
     method: str = "morphological"
     texture_radius: int = 3
-    threshold: str | float = "otsu"
+    threshold: str | float = "multi-otsu"
     envelope_threshold: str | float | None = "multi-otsu"
     min_size: int = 100
     fill_holes: bool = True
     marker_erosion: int = 1
     marker_min_size: int = 8
+    neck_depth: float = 1.0
+    fragment_fraction: float = 0.2
 
 
 @dataclass
@@ -202,7 +215,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     t_env = envelope_threshold(v, opts, edges, before)
     env = v > t_env if t_env is not None else np.ones(v.shape, dtype=bool)
     after = thresholds.histogram(grey, edges, where=env)
-    t_obj = thresholds.pick(opts.threshold, after, edges)
+    t_obj = thresholds.pick(opts.threshold, after, edges, upper=True)
     obj = env & (grey > t_obj)
     if opts.fill_holes:
         env = morphology.fill_holes(env, mode=mode)
@@ -214,10 +227,13 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
                        t_envelope=t_env, t_objects=t_obj)
     info.extra["objects_voxels"] = int(obj.sum())
     if method_uses_watershed(opts):
-        markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
-                                       min_size=opts.marker_min_size)
+        if mode == "2d":
+            markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
+                                           min_size=opts.marker_min_size)
+        else:
+            markers = markers_3d(obj, opts)
         info.n_markers = int(len(np.unique(markers)) - 1)
-        grad = morphology.morphological_gradient(grey, mode=mode)
+        grad = morphology.morphological_gradient(v, mode=mode)
         regions = watershed(grad, markers, obj, mode=mode)
         if mode == "2d":
             regions, _ = link_slices(regions)
@@ -229,5 +245,273 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     return labels, info
 
 
+def markers_3d(objects: np.ndarray, opts: SegmentOptions) -> np.ndarray:
+    """3D watershed markers: slice regions cut at necks, linked along z, fragments absorbed, eroded.
+
+    Returns
+    -------
+    (Z, Y, X) int64 markers (numbers need not be consecutive)
+    """
+    regions, n = slice_regions(objects, depth=opts.neck_depth)
+    overlaps, inplane, sizes = region_tables(regions, n=n)
+    lut = link_objects(overlaps, inplane, sizes, fraction=opts.fragment_fraction)
+    return core_markers(lut[regions], objects, erosion=opts.marker_erosion, min_size=opts.marker_min_size)
+
+
+def region_tables(regions: np.ndarray, *, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What linking needs from a block of slice regions (1..n): overlaps between slices (:func:`slice_overlaps`),
+    in-plane contacts (y and x faces between different regions) and sizes ((n + 1,) voxels)."""
+    r = np.asarray(regions)
+    inplane = []
+    for ax in (1, 2):
+        if r.shape[ax] > 1:
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[ax], hi[ax] = slice(0, -1), slice(1, None)
+            inplane.append(_ordered(count_pairs(r[tuple(lo)], r[tuple(hi)])))
+    return slice_overlaps(r), sum_pairs(inplane), np.bincount(r.ravel(), minlength=n + 1)[: n + 1]
+
+
+def link_objects(overlaps: np.ndarray, inplane: np.ndarray, sizes: np.ndarray, *, fraction: float) -> np.ndarray:
+    """The look-up table from slice regions to 3D objects: :func:`link_lut`, then :func:`absorb_lut`.
+
+    Contacts between objects are the regions' contacts (in-plane faces and
+    overlaps with the next slice) mapped through the links, so a chunked caller that sums
+    per-block tables gets the same table as one array.
+    """
+    n = len(sizes) - 1
+    lut, k = link_lut(overlaps, n, sizes)
+    obj_sizes = np.bincount(lut, weights=np.asarray(sizes, dtype=np.float64), minlength=k + 1).astype(np.int64)
+    ov = np.asarray(overlaps, dtype=np.int64).reshape(-1, 4)
+    pairs = np.concatenate([np.asarray(inplane, dtype=np.int64).reshape(-1, 3), ov[ov[:, 0] == 1][:, 1:]])
+    mapped = np.concatenate([lut[pairs[:, :2]], pairs[:, 2:]], axis=1)
+    mapped = mapped[(mapped[:, 0] != mapped[:, 1]) & (mapped[:, 0] > 0) & (mapped[:, 1] > 0)]
+    alut = absorb_lut(obj_sizes, sum_pairs([_ordered(mapped)]), fraction=fraction)
+    return alut[lut]
+
+
+def core_markers(linked: np.ndarray, objects: np.ndarray, *, erosion: int, min_size: int) -> np.ndarray:
+    """``linked`` inside ``objects`` eroded by ``erosion`` voxels; markers under ``min_size`` voxels go."""
+    core = objects
+    if erosion > 0:
+        core = ndi.binary_erosion(objects, structure=morphology.footprint(erosion, "3d"), border_value=1)
+    markers = np.where(core, linked, 0)
+    return drop_small(markers, int(markers.max()), min_size)
+
+
 def method_uses_watershed(opts: SegmentOptions) -> bool:
     return opts.method == "morphological"
+
+
+# ------------------------------------------------------------------ 3D markers: in-plane distance ridges, linked along z
+
+
+def distance_domes(objects: np.ndarray, *, depth: float) -> np.ndarray:
+    """The tops of the in-plane distance transform's domes of at least ``depth`` voxels.
+
+    Each slice's Euclidean distance to the background (voxels) has one dome per
+    object; where two objects touch, their domes meet at a neck. A dome is kept
+    when its top stands ``depth`` voxels above the neck (the h-maxima of the
+    distance, Soille 2003 §6.3.4); its top is the voxels within ``0.9 depth``
+    of the summit. In-plane distances do not vary along an object's axis the way
+    3D distances do (a bone's flared ends are maxima of a 3D distance), which is
+    why the markers are found slice by slice and joined in 3D afterwards.
+
+    Parameters
+    ----------
+    objects : (Z, Y, X) bool ndarray
+    depth : voxels, > 0
+
+    Returns
+    -------
+    (Z, Y, X) bool ndarray, inside ``objects``
+    """
+    obj = np.asarray(objects, dtype=bool)
+    dist = np.zeros(obj.shape, dtype=np.float64)
+    for z in range(obj.shape[0]):
+        if obj[z].any():
+            dist[z] = ndi.distance_transform_edt(obj[z])
+    # h-dome: dist - reconstruction by dilation of (dist - depth) under dist, done by negation
+    lowered = morphology.reconstruct_by_erosion(depth - dist, -dist, mode="2d")
+    dome = dist + lowered
+    return obj & (dome >= 0.1 * depth)
+
+
+def slice_regions(objects: np.ndarray, *, depth: float) -> tuple[np.ndarray, int]:
+    """Cut each slice of ``objects`` at its necks: an in-plane watershed of the distance from its domes.
+
+    Returns
+    -------
+    (regions, n): (Z, Y, X) int64 regions 1..n, numbered slice after slice
+    (a region lies in one slice), and n
+    """
+    from skimage.segmentation import watershed as sk_watershed
+
+    obj = np.asarray(objects, dtype=bool)
+    tops = distance_domes(obj, depth=depth)
+    out = np.zeros(obj.shape, dtype=np.int64)
+    n = 0
+    for z in range(obj.shape[0]):
+        if not tops[z].any():
+            continue
+        seeds, k = ndi.label(tops[z], structure=FULL_2D)
+        dist = ndi.distance_transform_edt(obj[z])
+        reg = sk_watershed(-dist, seeds, mask=obj[z])
+        out[z] = np.where(reg > 0, reg + n, 0)
+        n += k
+    return out, n
+
+
+def count_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Voxel counts of the label pairs facing each other in ``a`` and ``b`` (both > 0): (P, 3) int64 (a, b, count)."""
+    a = np.asarray(a).ravel()
+    b = np.asarray(b).ravel()
+    both = (a > 0) & (b > 0) & (a != b)
+    if not both.any():
+        return np.zeros((0, 3), dtype=np.int64)
+    pairs, counts = np.unique(np.stack([a[both], b[both]], axis=1), axis=0, return_counts=True)
+    return np.concatenate([pairs, counts[:, None]], axis=1).astype(np.int64)
+
+
+def sum_pairs(parts) -> np.ndarray:
+    """Concatenate (P, 3) pair tables and add the counts of equal pairs."""
+    return sum_rows(parts, 3)
+
+
+#: regions are linked to the regions 1, 2 and 3 slices away, so that a chain survives slices where
+#: its region straddles two objects (such a region is left out, see :func:`link_lut`)
+LINK_STEPS = (1, 2, 3)
+
+
+def slice_overlaps(regions: np.ndarray, *, start: int = 0) -> np.ndarray:
+    """Overlaps of regions in slices ``i < j <= i + 3`` (both in this block).
+
+    Returns
+    -------
+    (P, 4) int64 rows (step j - i, region in i, region in j, voxels)
+    """
+    r = np.asarray(regions)
+    parts = []
+    for step in LINK_STEPS:
+        if r.shape[0] > step:
+            p = count_pairs(r[:-step], r[step:])
+            parts.append(np.concatenate([np.full((len(p), 1), step, dtype=np.int64), p], axis=1))
+    return sum_rows(parts, 4)
+
+
+def sum_rows(parts, width: int) -> np.ndarray:
+    """Concatenate tables whose last column is a count and add the counts of equal keys."""
+    parts = [np.asarray(p, dtype=np.int64).reshape(-1, width) for p in parts]
+    allp = np.concatenate(parts) if parts else np.zeros((0, width), dtype=np.int64)
+    if not len(allp):
+        return allp
+    keys, inv = np.unique(allp[:, :-1], axis=0, return_inverse=True)
+    counts = np.bincount(inv.ravel(), weights=allp[:, -1]).astype(np.int64)
+    return np.concatenate([keys, counts[:, None]], axis=1)
+
+
+def contacts(labels: np.ndarray) -> np.ndarray:
+    """Faces between different labels (6-neighbours, both > 0), each pair once as (min, max): (P, 3) int64."""
+    lab = np.asarray(labels)
+    parts = []
+    for ax in range(3):
+        if lab.shape[ax] < 2:
+            continue
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[ax] = slice(0, -1)
+        hi[ax] = slice(1, None)
+        parts.append(count_pairs(lab[tuple(lo)], lab[tuple(hi)]))
+    return sum_pairs([_ordered(p) for p in parts])
+
+
+def _ordered(p: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, dtype=np.int64).reshape(-1, 3).copy()
+    p[:, :2] = np.sort(p[:, :2], axis=1)
+    return p
+
+
+def link_lut(overlaps: np.ndarray, n: int, sizes: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Join slice regions into 3D objects.
+
+    A region that is the largest overlap of two or more regions of the next or
+    the previous slice, each overlapping it with at least half its own area
+    (``sizes``), straddles two objects: it is left out (0). Of the rest,
+    a region and the region it overlaps most 1, 2 or 3 slices on are joined
+    when each is the other's largest overlap at that step (mutual best).
+
+    Parameters
+    ----------
+    overlaps : (P, 4) rows (step, a, b, voxels) from :func:`slice_overlaps`
+    n : the number of regions
+
+    Returns
+    -------
+    (lut, k): (n + 1,) int64 from regions to objects 1..k (0: none), and k
+    """
+    ov = np.asarray(overlaps, dtype=np.int64).reshape(-1, 4)
+    straddles = np.zeros(n + 1, dtype=bool)
+    one = ov[ov[:, 0] == 1]
+    if len(one):
+        for a_col, b_col in ((1, 2), (2, 1)):
+            best = np.zeros(n + 1, dtype=np.int64)
+            np.maximum.at(best, one[:, a_col], one[:, 3])
+            is_best = one[:, 3] == best[one[:, a_col]]
+            if sizes is not None:
+                is_best &= 2 * one[:, 3] >= np.asarray(sizes)[one[:, a_col]]
+            # regions chosen as best by each region on the other side; ties count once
+            src, dst = one[is_best, a_col], one[is_best, b_col]
+            _, first = np.unique(src, return_index=True)
+            votes = np.bincount(dst[first], minlength=n + 1)
+            straddles |= votes >= 2
+    straddles[0] = False
+    ov = ov[~straddles[ov[:, 1]] & ~straddles[ov[:, 2]]]
+    links = []
+    for step in LINK_STEPS:
+        o = ov[ov[:, 0] == step]
+        if not len(o):
+            continue
+        best_up = np.zeros(n + 1, dtype=np.int64)
+        best_down = np.zeros(n + 1, dtype=np.int64)
+        np.maximum.at(best_up, o[:, 1], o[:, 3])
+        np.maximum.at(best_down, o[:, 2], o[:, 3])
+        links.append(o[(o[:, 3] == best_up[o[:, 1]]) & (o[:, 3] == best_down[o[:, 2]])][:, 1:3])
+    links = np.concatenate(links) if links else np.zeros((0, 2), dtype=np.int64)
+    graph = coo_matrix((np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(n + 1, n + 1))
+    _, comp = connected_components(graph, directed=False)
+    lut = np.zeros(n + 1, dtype=np.int64)
+    seen: dict[int, int] = {}
+    for r in range(1, n + 1):
+        if not straddles[r]:
+            lut[r] = seen.setdefault(int(comp[r]), len(seen) + 1)
+    return lut, len(seen)
+
+
+def absorb_lut(sizes: np.ndarray, touching: np.ndarray, *, fraction: float) -> np.ndarray:
+    """Fragments (objects under ``fraction`` of the largest) join the larger object that they touch most.
+
+    Parameters
+    ----------
+    sizes : (k + 1,) voxels of objects 0..k
+    touching : (P, 3) contacts (a, b, faces) between objects
+    fraction : of the largest object's size
+
+    Returns
+    -------
+    (k + 1,) int64 look-up table (objects keep their numbers or take their host's)
+    """
+    sizes = np.asarray(sizes, dtype=np.int64)
+    k = len(sizes) - 1
+    lut = np.arange(k + 1, dtype=np.int64)
+    if k < 2:
+        return lut
+    small = sizes < fraction * sizes[1:].max()
+    small[0] = False
+    best = np.zeros(k + 1, dtype=np.int64)
+    host = np.zeros(k + 1, dtype=np.int64)
+    for a, b, c in np.asarray(touching, dtype=np.int64).reshape(-1, 3):
+        for frag, other in ((a, b), (b, a)):
+            if small[frag] and not small[other] and c > best[frag]:
+                best[frag], host[frag] = c, other
+    lut[host > 0] = host[host > 0]
+    return lut

@@ -6,8 +6,9 @@ import dask
 import dask.array as da
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import chunked, morphology, thresholds
+from ctflow.tasks import _segment_dask as chunked
 from ctflow.tasks.kernels import labels as labelling
+from ctflow.tasks.kernels import morphology, thresholds
 from ctflow.tasks.kernels import watershed as ws
 from scipy import ndimage as ndi
 from segment_phantoms import hand_like, part_like
@@ -113,7 +114,10 @@ def _scores(labels, truth):
 
 def test_hand_3d_separates_every_bone_2d_reported(hand):
     v, truth = hand
-    s3 = _scores(ws.segment_array(v, ws.SegmentOptions(mode="3d"))[0], truth)
+    # this toy phantom (blur 0.6 voxel, marrow filled almost to the cortex) has a two-class histogram:
+    # Otsu's threshold fits it; the default, the upper of three classes, is chosen for the simulator's
+    # reconstructions (see test_segment.py's real-chain tests), where it cuts the small bone's shell here
+    s3 = _scores(ws.segment_array(v, ws.SegmentOptions(mode="3d", threshold="otsu"))[0], truth)
     assert s3["merged"] == 0 and s3["split"] == 0
     assert s3["min_object_dice"] >= 0.95, s3
     assert len(set(s3["best_match"][str(t)] for t in (2, 3, 4))) == 3

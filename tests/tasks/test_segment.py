@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from ctflow.tasks.segment import segment_volume
@@ -148,3 +150,129 @@ def test_mode_2d_and_threshold_baseline_run(wf_path):
         result = Workflow.load(wf_path, overrides=over).run("sync")
         assert result.ok, result.stages["seg"].error
         assert Workflow.load(wf_path, overrides=over).meta("seg")["metrics"]["objects"] >= 2
+
+
+# ------------------------------------------------------------------ the real chain on the simulator's phantoms
+#
+# simulate -> preprocess -> reconstruct (fbp, shepp-logan, cutoff 0.3) -> segment with the shipped
+# defaults, scored by the stage against the scan's truth/labels. Measured with the figures below:
+# hand 64^3 3d: Dice 0.46 / 0.42 / 0.33 / 0.73 / 0.90, three bones merged; 2d: all five merged;
+# industrial 64^3: insert 0.993, part 0.938. At 64^3 the reconstruction (about 3 voxels FWHM) does
+# not resolve the 1.5-voxel gap, nor the 5-voxel bones' shells, so issue 5's bars are not reached
+# there (the xfail tests); at 128^3 every bone gets its own label (Dice 0.84-0.88, none merged).
+
+QUICK = Path(__file__).parents[2] / "workflows" / "quick.toml"
+
+INDUSTRIAL = """
+[workflow]
+name = "industrial-small"
+store = "store"
+chunks = [16, 64, 64]
+
+[stages.scan]
+task = "simulate"
+phantom = "industrial"
+shape = [64, 64, 64]
+voxel_size = 0.1
+seed = 0
+wall_voxels = 1.5
+geometry = "parallel"
+angles = 180
+spectrum = "kramers"
+kvp = 150.0
+filter_al_mm = 1.0
+filter_cu_mm = 0.5
+photons_per_pixel = 12000.0
+
+[stages.prep]
+task = "preprocess"
+input = "scan"
+normalize = true
+bad_pixels = { size = 3 }
+zingers = { threshold = 0.1, size = 3 }
+rings = { method = "sorting", small_size = 21 }
+beam_hardening = { method = "polynomial", order = 3, source = "spectrum", material = "aluminium" }
+
+[stages.recon]
+task = "reconstruct"
+input = "prep"
+algorithm = "fbp"
+filter = "shepp-logan"
+cutoff = 0.3
+
+[stages.seg]
+task = "segment"
+input = "recon"
+"""
+
+
+def _run_seg(path, overrides=None):
+    wf = Workflow.load(path, overrides)
+    result = wf.run("threads", only=["seg"])
+    assert result.ok, {n: s.error for n, s in result.stages.items()}
+    return wf
+
+
+@pytest.fixture(scope="module")
+def hand_chain(tmp_path_factory):
+    """quick.toml as shipped (its store moved to a pytest tmp dir): the hand phantom at 64^3."""
+    tmp = tmp_path_factory.mktemp("hand-chain")
+    path = tmp / "quick.toml"
+    path.write_text(QUICK.read_text().replace('store = ".ctflow"', f'store = "{tmp / "store"}"'))
+    return path
+
+
+@pytest.fixture(scope="module")
+def industrial_chain(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("industrial-chain")
+    path = tmp / "industrial.toml"
+    path.write_text(INDUSTRIAL.replace('store = "store"', f'store = "{tmp / "store"}"'))
+    return path
+
+
+def _score(wf):
+    return wf.meta("seg")["metrics"]["score"]
+
+
+def test_hand_64_3d_real_chain_separates_the_resolved_bones(hand_chain):
+    s = _score(_run_seg(hand_chain))
+    assert s["scored"] and s["truth_objects"] == 5 and s["split"] == 0
+    # bones 4 and 5 (truth 5, 6) lie more than 3 voxels from their neighbours: their own labels
+    assert s["best_match"]["5"] != s["best_match"]["6"] and min(s["best_match"][k] for k in ("5", "6")) >= 2
+    assert s["dice"]["6"] >= 0.85 and s["dice"]["5"] >= 0.65, s
+    assert s["merged"] <= 3, s
+    assert s["dice"]["1"] >= 0.95  # the soft tissue
+
+
+def test_hand_64_2d_real_chain_reports_the_studys_merge(hand_chain):
+    s3 = _score(_run_seg(hand_chain))
+    s2 = _score(_run_seg(hand_chain, {"seg.mode": "2d"}))
+    print(f"\nhand 64^3: 3d {s3['dice']} merged {s3['merged']}; 2d {s2['dice']} merged {s2['merged']}")
+    assert s2["scored"] and s2["merged"] >= s3["merged"] and s2["merged"] >= 2
+
+
+@pytest.mark.xfail(strict=True, reason="64^3 at cutoff 0.3: the 1.5-voxel gap and the 2.5-voxel-radius bones are "
+                   "below the reconstruction's resolution (with the truth's own separation, the best threshold "
+                   "per bone gives Dice 0.83-0.92)")
+def test_hand_64_3d_meets_issue_5_bar(hand_chain):
+    s = _score(_run_seg(hand_chain))
+    assert s["merged"] == 0 and s["split"] == 0 and s["min_object_dice"] >= 0.95, s
+
+
+def test_industrial_small_real_chain(industrial_chain):
+    from scipy import ndimage as ndi
+
+    wf = _run_seg(industrial_chain)
+    s = _score(wf)
+    assert s["scored"] and s["truth_objects"] == 1 and s["merged"] == 0 and s["split"] == 0
+    assert s["dice"]["2"] >= 0.98, s  # the steel insert
+    assert s["dice"]["1"] >= 0.93, s  # the aluminium part (0.98 needs finer voxels: the xfail below)
+    labels = wf.artifact("seg")["labels"][...]
+    # the part with its thin wall is one piece (6-connected)
+    assert ndi.label(labels >= 1)[1] == 1
+
+
+@pytest.mark.xfail(strict=True, reason="64^3 at cutoff 0.3: the part's edges and bores are blurred over about "
+                   "3 voxels; a plain threshold of the reconstruction gives Dice 0.939 at best")
+def test_industrial_small_part_meets_issue_5_bar(industrial_chain):
+    assert _score(_run_seg(industrial_chain))["dice"]["1"] >= 0.98

@@ -1,16 +1,20 @@
-"""The chunk-parallel layer of the segmentation: thin dask wrappers of the kernels.
+"""The chunk-parallel layer of the segment stage: thin dask wrappers of the segmentation kernels.
 
-Unlike the other kernel modules this one speaks dask: it wraps the NumPy
-kernels of :mod:`.morphology` and :mod:`.watershed` so that the stage's result
-equals :func:`.watershed.segment_array`'s on one array:
+It wraps the NumPy kernels of :mod:`.kernels.morphology` and
+:mod:`.kernels.watershed` (which know nothing of dask) so that the stage's
+result equals :func:`.kernels.watershed.segment_array`'s on one array:
 
 * local operators run with ``map_overlap``, ``boundary="none"`` and a halo
   derived from their footprint (:func:`.morphology.halo`): exact;
 * histograms, sizes and tables are per-chunk counts summed (reductions): exact;
 * grey-scale reconstruction iterates a per-chunk reconstruction with a
   one-voxel halo until no chunk changes (:func:`reconstruct_by_erosion`): exact,
-  because every round gives values between the true result and the last
-  round's, and a round without changes is a fixed point;
+  because every value read lies between the true result and the start, and a
+  round without changes is a fixed point. Each round is one compute; only the
+  chunks next to a changed border run again, they only propagate from their
+  refreshed halo, and only changed chunks are written (two zarr buffers);
+* the 3D markers (:func:`markers_3d`) are found on slabs of whole slices and
+  linked with tables summed over slabs and slab faces: exact;
 * connected components label each chunk, then join labels across chunk faces
   with union-find (:func:`components`): exact up to numbering;
 * the watershed floods each chunk plus a halo of ``watershed_halo`` voxels
@@ -35,8 +39,8 @@ from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from . import morphology, thresholds
-from . import watershed as ws
+from .kernels import morphology, thresholds
+from .kernels import watershed as ws
 
 CROSS_3D = ndi.generate_binary_structure(3, 1)
 
@@ -66,14 +70,19 @@ class Executor:
 
         path = str(self.root / f"{name}-{uuid.uuid4().hex[:8]}.zarr")
         chunks = tuple(c[0] for c in arr.chunks)
+        # scratch is written once and read a few times: uncompressed, it costs no codec time
         zarr.create_array(store=path, shape=arr.shape, chunks=chunks, dtype=arr.dtype, fill_value=0,
-                          zarr_format=3)
+                          compressors=None, zarr_format=3)
         regions = _block_regions(arr.chunks)
         writes = [dask.delayed(_write_block)(path, b, r) for b, r in zip(arr.to_delayed().ravel(), regions, strict=True)]
         self.compute(writes)
         out = da.from_zarr(path, chunks=arr.chunks)
         self._paths[out.name] = path
         return out
+
+    def path_of(self, arr: da.Array) -> str | None:
+        """The scratch zarr that ``arr`` reads, when it is a persisted array."""
+        return self._paths.get(arr.name)
 
     def drop(self, arr: da.Array) -> None:
         """Remove a persisted array's scratch files (when nothing reads it any more)."""
@@ -130,17 +139,6 @@ def erosion(mask: da.Array, *, radius: int, mode: str) -> da.Array:
 # ------------------------------------------------------------------ reconstruction
 
 
-def _recon_block(current, mask, *, mode, active, block_info=None):
-    loc = tuple(block_info[0]["chunk-location"]) if block_info else None
-    if active is not None and loc not in active:
-        return current
-    return morphology.reconstruct_by_erosion(current, mask, mode=mode)
-
-
-def _changed(new, old):
-    return np.array([[[bool((new != old).any())]]])
-
-
 def _neighbours(loc, grid, mode):
     ranges = [(0,) if (mode == "2d" and a == 0) else (-1, 0, 1) for a in range(3)]
     for d in itertools.product(*ranges):
@@ -149,35 +147,141 @@ def _neighbours(loc, grid, mode):
             yield q
 
 
+def _box(loc, starts, chunks, depth, shape):
+    """The chunk ``loc``'s region grown by ``depth`` (clipped to the array): (lo, hi) per axis."""
+    lo = [max(0, starts[a][loc[a]] - depth[a]) for a in range(3)]
+    hi = [min(shape[a], starts[a][loc[a]] + chunks[a][loc[a]] + depth[a]) for a in range(3)]
+    return lo, hi
+
+
+def _read_box(paths, latest, lo, hi, starts, chunks):
+    """Read the box [lo, hi) chunk by chunk, each chunk from the buffer that holds its latest version."""
+    import zarr
+
+    arrays = [zarr.open_array(p, mode="r") for p in paths]
+    out = None
+    ranges = []
+    for a in range(3):
+        first = int(np.searchsorted(starts[a], lo[a], side="right") - 1)
+        last = int(np.searchsorted(starts[a], hi[a] - 1, side="right") - 1)
+        ranges.append(range(first, last + 1))
+    for q in itertools.product(*ranges):
+        qlo = [max(lo[a], starts[a][q[a]]) for a in range(3)]
+        qhi = [min(hi[a], starts[a][q[a]] + chunks[a][q[a]]) for a in range(3)]
+        part = arrays[latest.get(q, 0)][tuple(slice(x, y) for x, y in zip(qlo, qhi, strict=True))]
+        if out is None:
+            out = np.empty(tuple(h - x for x, h in zip(lo, hi, strict=True)), dtype=part.dtype)
+        out[tuple(slice(x - l_, y - l_) for x, y, l_ in zip(qlo, qhi, lo, strict=True))] = part
+    return out
+
+
+def _recon_task(loc, *, paths, mask_path, latest, starts, chunks, shape, depth, mode, incremental):
+    """One chunk, one round: reconstruct it with a halo read from the latest buffers; write it if it changed.
+
+    With ``incremental`` the chunk's centre is already reconstructed against
+    its old halo, so only the propagation from the halo runs (Vincent's FIFO
+    phase). The chunk is written to the buffer that its neighbours do not read
+    this round (the other one than its latest), so no read sees a half-written
+    chunk. Returns the chunk, whether it changed and which of its 26 border
+    regions (-1, 0, 1 per axis) changed.
+    """
+    import zarr
+
+    lo, hi = _box(loc, starts, chunks, depth, shape)
+    current = _read_box(paths, latest, lo, hi, starts, chunks)
+    mask = zarr.open_array(mask_path, mode="r")[tuple(slice(x, y) for x, y in zip(lo, hi, strict=True))]
+    c0 = [starts[a][loc[a]] - lo[a] for a in range(3)]
+    centre = tuple(slice(c, c + chunks[a][loc[a]]) for a, c in enumerate(c0))
+    seeds = None
+    if incremental:
+        seeds = np.ones(current.shape, dtype=bool)
+        seeds[centre] = False
+    new = morphology.reconstruct_by_erosion(current, mask, mode=mode, seeds=seeds)
+    moved = new[centre] != current[centre]
+    if not moved.any():
+        return loc, False, ()
+    target = 1 - latest.get(loc, 0)
+    region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + chunks[a][loc[a]]) for a in range(3))
+    zarr.open_array(paths[target], mode="r+")[region] = new[centre]
+    return loc, True, _moved_sides(moved, depth)
+
+
+def _moved_sides(moved, depth):
+    """The directions (dz, dy, dx) of the neighbours whose halo holds a changed voxel."""
+    sides = []
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        if d == (0, 0, 0) or any(d[a] and not depth[a] for a in range(3)):
+            continue
+        box = tuple(slice(None) if d[a] == 0 else (slice(0, depth[a]) if d[a] < 0 else slice(-depth[a], None))
+                    for a in range(3))
+        if moved[box].any():
+            sides.append(d)
+    return tuple(sides)
+
+
+def _latest_block(*, paths, latest, block_info=None):
+    import zarr
+
+    loc = tuple(block_info[None]["chunk-location"])
+    region = tuple(slice(a, b) for a, b in block_info[None]["array-location"])
+    return zarr.open_array(paths[latest.get(loc, 0)], mode="r")[region]
+
+
 def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mode: str,
                            max_rounds: int = 10_000) -> tuple[da.Array, int]:
     """Chunked grey-scale reconstruction by erosion: halo exchanges until nothing changes.
 
+    The state lives in two zarr buffers. Each round is one compute: every
+    active chunk reads itself and a one-voxel halo (from whichever buffer holds
+    each chunk's latest version), reconstructs that box to convergence in
+    memory, and writes its centre only if it changed. A round without changes
+    is the fixed point; only the neighbours of chunks that changed run again.
+    Every value read lies between the result and the start, whatever the
+    order of the tasks, so the result equals the single-array one exactly.
+
     Returns
     -------
-    (result, rounds): the persisted result, equal to the single-array one, and
-    the number of rounds that it took
+    (result, rounds): the result (reading the buffers lazily) and the number of rounds
     """
-    mask = ex.persist("mask", mask)
-    current = ex.persist("recon", da.maximum(marker, mask))
-    grid = current.numblocks
-    active = None  # every chunk in the first round
+    import zarr
+
+    mask_path = ex.path_of(mask)
+    if mask_path is None:
+        mask = ex.persist("mask", mask)
+        mask_path = ex.path_of(mask)
+    first = ex.persist("recon", da.maximum(marker, mask).astype(mask.dtype))
+    paths = [ex.path_of(first), str(ex.root / f"recon-b-{uuid.uuid4().hex[:8]}.zarr")]
+    zarr.create_array(store=paths[1], shape=first.shape, chunks=tuple(c[0] for c in first.chunks),
+                      dtype=first.dtype, fill_value=0, compressors=None, zarr_format=3)
+    chunks = first.chunks
+    starts = [np.concatenate([[0], np.cumsum(c)[:-1]]).astype(int).tolist() for c in chunks]
+    grid = first.numblocks
     depth = morphology.halo(1, mode)
+    latest: dict[tuple[int, ...], int] = {}
+    active = list(np.ndindex(*grid))
     for rounds in range(1, max_rounds + 1):
-        new = da.map_overlap(_recon_block, current, mask, depth=depth, boundary="none", dtype=current.dtype,
-                             mode=mode, active=active,
-                             name=f"reconstruct-round-{uuid.uuid4().hex}")
-        new = ex.persist("recon", new)
-        changed = da.map_blocks(_changed, new, current, dtype=bool, chunks=(1, 1, 1))
-        (flags,) = ex.compute([changed])
-        moved = [tuple(int(i) for i in loc) for loc in np.argwhere(flags)]
-        ex.drop(current)
-        current = new
-        if not moved:
-            return current, rounds
-        active = set()
-        for loc in moved:
-            active.update(_neighbours(loc, grid, mode))
+        tasks = [dask.delayed(_recon_task)(loc, paths=paths, mask_path=mask_path, latest=dict(latest),
+                                           starts=starts, chunks=chunks, shape=first.shape, depth=depth, mode=mode,
+                                           incremental=rounds > 1,
+                                           dask_key_name=f"reconstruct-{rounds}-{'-'.join(map(str, loc))}-"
+                                                         f"{uuid.uuid4().hex[:8]}")
+                 for loc in active]
+        results = [r for r in ex.compute(tasks) if r[1]]
+        for loc, _, _ in results:
+            latest[loc] = 1 - latest.get(loc, 0)
+        if not results:
+            out = da.map_blocks(_latest_block, paths=paths, latest=dict(latest), chunks=chunks,
+                                dtype=first.dtype, name=f"reconstructed-{uuid.uuid4().hex}")
+            return out, rounds
+        # only the neighbours facing a changed border run again (a chunk's own
+        # interior is at its fixed point for the halo it has seen)
+        nxt = set()
+        for loc, _, sides in results:
+            for d in sides:
+                q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
+                if all(0 <= q[a] < grid[a] for a in range(3)):
+                    nxt.add(q)
+        active = sorted(nxt)
     raise RuntimeError(f"grey-scale reconstruction did not converge in {max_rounds} rounds")
 
 
@@ -209,6 +313,10 @@ def histogram(values: da.Array, edges: np.ndarray, ex: Executor, where: da.Array
 
 def _bincount_block(labels, *, n):
     return np.bincount(labels.ravel(), minlength=n + 1)[None, None, None, :]
+
+
+def sizes_of(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
+    return sizes(labels, n, ex)
 
 
 def sizes(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
@@ -351,6 +459,67 @@ def watershed(grad: da.Array, markers: da.Array, mask: da.Array, *, mode: str, h
                           boundary="none", dtype=np.int64, mode=mode, trim=True)
 
 
+# ------------------------------------------------------------------ 3D markers
+
+
+def _slab_regions(objects, *, depth):
+    return ws.slice_regions(objects, depth=depth)[0]
+
+
+def _tables_block(regions, *, n):
+    out = np.empty((1, 1, 1), dtype=object)
+    out[0, 0, 0] = ws.region_tables(regions, n=n)
+    return out
+
+
+def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da.Array, int]:
+    """Chunked :func:`.kernels.watershed.markers_3d`: exact.
+
+    The slice regions are found on slabs of whole slices (the in-plane
+    distance transform is global within a slice); their tables (overlaps,
+    contacts, sizes) are per-slab sums plus the overlaps across slab faces,
+    so the links are those of one array.
+
+    Returns
+    -------
+    (markers, n_markers, k): int64 markers chunked like ``obj``, how many, and the largest number
+    """
+    z = obj.chunks[0][0]
+    slabs = obj.rechunk((z, obj.shape[1], obj.shape[2]))
+    local = slabs.map_blocks(_slab_regions, depth=opts.neck_depth, dtype=np.int64)
+    regions, n = unique_numbering(local, ex)
+    tables = regions.map_blocks(_tables_block, n=n, dtype=object, chunks=(1, 1, 1))
+    bounds = [int(b) for b in np.cumsum(regions.chunks[0])[:-1]]
+    reach = max(ws.LINK_STEPS)
+    windows = [(max(0, b - reach), min(obj.shape[0], b + reach)) for b in bounds]
+    tables, *planes = ex.compute([tables, *[regions[lo:hi] for lo, hi in windows]])
+    parts = list(np.asarray(tables).ravel())
+    across = []
+    prev = 0
+    for b, (lo, _), win in zip(bounds, windows, planes, strict=True):
+        # the pairs (i, j) with prev <= i < b <= j <= i + reach: each pair once, at the first boundary after i
+        for i in range(max(lo, prev), b):
+            for step in ws.LINK_STEPS:
+                j = i + step
+                if b <= j < lo + len(win):
+                    p = ws.count_pairs(win[i - lo], win[j - lo])
+                    across.append(np.concatenate([np.full((len(p), 1), step, dtype=np.int64), p], axis=1))
+        prev = b
+    overlaps = ws.sum_rows([p[0] for p in parts] + across, 4)
+    inplane = ws.sum_pairs([p[1] for p in parts])
+    sizes = np.sum([p[2] for p in parts], axis=0)
+    lut = ws.link_objects(overlaps, inplane, sizes, fraction=opts.fragment_fraction)
+    linked = regions.map_blocks(_apply_lut, lut=lut, dtype=np.int64).rechunk(obj.chunks)
+    core = erosion(obj, radius=opts.marker_erosion, mode="3d")
+    marked = da.where(core, linked, 0)
+    k = int(lut.max())
+    keep = sizes_of(marked, k, ex) >= opts.marker_min_size
+    keep[0] = False
+    mlut = np.where(keep, np.arange(k + 1), 0)
+    markers = ex.persist("markers", marked.map_blocks(_apply_lut, lut=mlut, dtype=np.int64))
+    return markers, int(keep.sum()), k
+
+
 # ------------------------------------------------------------------ the pipeline
 
 
@@ -363,7 +532,7 @@ def _slab_2d(volume, grey, *, t_env, t_obj, opts):
     if ws.method_uses_watershed(opts):
         markers, _ = ws.markers_from_mask(obj, mode="2d", erosion=opts.marker_erosion,
                                           min_size=opts.marker_min_size)
-        grad = morphology.morphological_gradient(grey, mode="2d")
+        grad = morphology.morphological_gradient(volume, mode="2d")
         regions = ws.watershed(grad, markers, obj, mode="2d")
         regions, _ = ws.link_slices(regions)
     else:
@@ -420,7 +589,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     env_raw = volume > t_env if t_env is not None else da.ones(volume.shape, dtype=bool, chunks=volume.chunks)
     env = env_raw
     after_env = histogram(grey, edges, ex, where=env)
-    t_obj = thresholds.pick(opts.threshold, after_env, edges)
+    t_obj = thresholds.pick(opts.threshold, after_env, edges, upper=True)
     info = ws.SegmentInfo(edges=edges, before=before, after=histogram(grey, edges, ex),
                           t_envelope=t_env, t_objects=t_obj)
     info.extra["rounds"] = rounds
@@ -449,16 +618,9 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         (count,) = ex.compute([obj.sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts):
-            core = erosion(obj, radius=opts.marker_erosion, mode=mode)
-            mark, n_mark = components(core, ex)
-            keep = sizes(mark, n_mark, ex) >= opts.marker_min_size
-            keep[0] = False
-            mlut = np.where(keep, np.arange(n_mark + 1), 0)
-            markers = ex.persist("markers", mark.map_blocks(_apply_lut, lut=mlut, dtype=np.int64))
-            info.n_markers = int(keep.sum())
-            grad = gradient(grey, mode=mode)
+            markers, info.n_markers, k = markers_3d(obj, ex, opts)
+            grad = gradient(volume, mode=mode)
             regions = ex.persist("regions", watershed(grad, markers, obj, mode=mode, halo=watershed_halo))
-            k = n_mark
         else:
             regions, k = components(obj, ex)
     lut = ws.size_lut(sizes(regions, k, ex), min_size=opts.min_size)
