@@ -10,6 +10,8 @@ Every function takes and returns plain ``verts (V, 3)`` float64 and
 
 from __future__ import annotations
 
+import functools
+import threading
 from functools import lru_cache
 
 import numpy as np
@@ -36,7 +38,22 @@ class MeshlabMissing(RuntimeError):
     """pymeshlab or one of its filters is not available."""
 
 
+#: pymeshlab is not thread-safe (two threads in its filters crash the process):
+#: every call into it holds this lock
+_MESHLAB_LOCK = threading.RLock()
+
+
+def _one_at_a_time(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with _MESHLAB_LOCK:
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
 @lru_cache(maxsize=1)
+@_one_at_a_time
 def missing_filters() -> tuple[str, ...]:
     """The filters of :data:`FILTERS` that this pymeshlab lacks (all of them without pymeshlab)."""
     try:
@@ -73,6 +90,7 @@ def _out(ms) -> tuple[np.ndarray, np.ndarray]:
             np.array(m.face_matrix(), dtype=np.int64, copy=True))
 
 
+@_one_at_a_time
 def smooth(
     verts: np.ndarray,
     faces: np.ndarray,
@@ -133,6 +151,7 @@ def smooth(
     return v, f
 
 
+@_one_at_a_time
 def clean(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Remove duplicate vertices, zero-area faces and unreferenced vertices (these open holes when decimating)."""
     require_pymeshlab()
@@ -143,6 +162,7 @@ def clean(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return _out(ms)
 
 
+@_one_at_a_time
 def decimate(
     verts: np.ndarray, faces: np.ndarray, *, fraction: float = 0.7, euler: int = 2,
     planar: bool = False,
@@ -183,6 +203,7 @@ def decimate(
     return _out(ms)
 
 
+@_one_at_a_time
 def hausdorff(
     verts_a: np.ndarray, faces_a: np.ndarray, verts_b: np.ndarray, faces_b: np.ndarray,
 ) -> dict[str, float]:
