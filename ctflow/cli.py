@@ -197,8 +197,10 @@ def sweep(
         from rich.console import Console
         from rich.table import Table
 
-        metrics = result.metric_names()
-        table = Table(title=f"sweep of {result.workflow}: {len(result.variants)} variants, {result.seconds:.1f} s")
+        metrics = result.varying_metrics(limit=8)
+        hidden = len(result.metric_names()) - len(metrics)
+        table = Table(title=f"sweep of {result.workflow}: {len(result.variants)} variants, {result.seconds:.1f} s",
+                      caption=f"{hidden} more metrics in --json and -o results.csv" if hidden else None)
         for col in [*result.params, "status", *metrics]:
             table.add_column(col)
         for v in result.variants:

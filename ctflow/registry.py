@@ -84,6 +84,9 @@ class Task:
     #: ``{".inp": write(entry_dir, out_path) -> list[Path]}``: the task's own
     #: exporters, tried before the generic ones of its storage format
     exporters: Mapping[str, Callable[[Any, Any], Any]] = field(default_factory=dict)
+    #: the metrics (dotted names inside the stage's metrics) that summarise it:
+    #: sweeps show these first
+    headline: tuple[str, ...] = ()
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
     description: str = ""

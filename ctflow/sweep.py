@@ -120,6 +120,7 @@ class SweepResult:
     params: dict[str, list[Any]]
     variants: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    headline: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -130,6 +131,18 @@ class SweepResult:
         for v in self.variants:
             names += [k for k in v["metrics"] if k not in names]
         return names
+
+    def varying_metrics(self, limit: int | None = None) -> list[str]:
+        """The metrics whose values differ between variants (the informative ones), in order."""
+        out = []
+        for m in self.metric_names():
+            values = {json.dumps(v["metrics"].get(m), sort_keys=True) for v in self.variants}
+            if len(values) > 1 and not any(m == k or m.endswith("." + k.split(".", 1)[1]) and m.split(".")[0] == k.split(".")[0]
+                                           for k in self.params):
+                out.append(m)
+        first = [m for m in self.headline if m in out]
+        out = first + [m for m in out if m not in first]
+        return out[:limit] if limit else out
 
     def to_json(self) -> dict[str, Any]:
         return {"workflow": self.workflow, "sweep": self.params, "variants": self.variants}
@@ -152,9 +165,10 @@ class SweepResult:
 
         keys = list(self.params)
         x_key, others = keys[0], keys[1:]
-        numeric = [m for m in self.metric_names()
+        numeric = [m for m in self.varying_metrics()
                    if all(isinstance(v["metrics"].get(m), (int, float)) and not isinstance(v["metrics"].get(m), bool)
                           for v in self.variants if m in v["metrics"])]
+        numeric = numeric[:12]
         if not numeric:
             return []
         cols = min(3, len(numeric))
@@ -209,7 +223,8 @@ def sweep(path: str | Path, params: Mapping[str, Sequence[Any]] | None = None, *
     combos = grid(params)
     configs = [load_workflow(path, {**dict(overrides or {}), **combo}, source=source) for combo in combos]
     results = run_many(configs, scheduler=scheduler, on_event=on_event)
-    out = SweepResult(base.workflow.name, {k: list(v) for k, v in params.items()})
+    out = SweepResult(base.workflow.name, {k: list(v) for k, v in params.items()},
+                      headline=[f"{name}.{h}" for name in base.order for h in base.stages[name].task.headline])
     for combo, config, result in zip(combos, configs, results, strict=True):
         store = Store(config.store_url)
         metrics: dict[str, Any] = {}

@@ -360,5 +360,6 @@ task = Task(
     inputs={"input": "zarr/volume"},
     output="zarr/labels",
     run=run,
+    headline=("score.min_object_dice", "score.merged", "score.split", "objects"),
     description="morphological watershed (2D or 3D) with corrections as data, scored against the truth",
 )

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from ctflow.tasks.kernels.filters import FILTERS, fbp_filter, padded_length, ramp_spatial, window
 
 

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy import ndimage
-from skimage.measure import euler_number
-
 from ctflow.tasks.kernels import marching, topology
 from ctflow.tasks.kernels import mesh as shapes
+from scipy import ndimage
+from skimage.measure import euler_number
 
 
 def _chunks(shape, c):

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 from analytic import parallel_sinogram
-
 from ctflow.tasks.kernels import correct, rings
 from ctflow.tasks.reconstruct import reconstruct_slice
 

@@ -10,7 +10,6 @@ from analytic import (
     parallel_sinogram,
     scaled,
 )
-
 from ctflow.tasks.kernels.backproject import parker_weights
 from ctflow.tasks.kernels.fbp import fbp_fan, fdk, find_center
 from ctflow.tasks.reconstruct import reconstruct_slice

@@ -7,12 +7,11 @@ import os
 
 import numpy as np
 import pytest
-
-from ctflow import Workflow
 from ctflow.tasks.kernels import smoothing as meshlab
 from ctflow.tasks.kernels import topology
-
 from test_kernels_surface import sphere, torus
+
+from ctflow import Workflow
 
 if meshlab.missing_filters() and os.environ.get("CI") != "true":
     pytest.skip(f"pymeshlab lacks {', '.join(meshlab.missing_filters())}: {meshlab.INSTALL_HINT}",
