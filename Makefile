@@ -11,7 +11,7 @@ DEB_PACKAGES ?= libgl1 libopengl0 libglib2.0-0 calculix-ccx chromium chromium-dr
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q -e ".[dev,bench]"
 	touch $@
 
 install: $(VENV)/.installed system-packages
@@ -26,7 +26,6 @@ test: install
 	$(PY) -m pytest -q
 
 bench: install
-	$(PY) -m pip install -q -e ".[dev,bench]"
 	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 lint: install

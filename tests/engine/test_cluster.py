@@ -67,7 +67,10 @@ def test_quick_workflow_on_an_existing_cluster_matches_a_local_run(external_clus
     a, b = Workflow.load(ext), Workflow.load(loc)
     for stage in a.stages:
         ma, mb = a.meta(stage), b.meta(stage)
-        assert ma["checksums"] == mb["checksums"], f"stage {stage} differs between the clusters"
+        if stage in ("scan", "prep", "recon", "seg"):  # the stages that promise identical bytes
+            assert ma["checksums"] == mb["checksums"], f"stage {stage} differs between the clusters"
+        else:
+            assert set(ma["checksums"]) == set(mb["checksums"]), f"stage {stage} wrote other files"
     # ctflow did not shut the cluster down
     with Client(external_cluster, timeout="10s") as client:
         assert len(client.scheduler_info()["workers"]) == 2

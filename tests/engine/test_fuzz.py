@@ -72,7 +72,7 @@ def workflows(draw):
             doc[k] = v if k not in ("workflow", "stages") else doc[k]
         elif where == "new":
             doc["stages"][k] = v
-        else:
+        elif isinstance(doc["stages"].get(where), dict):
             if draw(st.booleans()):
                 doc["stages"][where].pop(draw(st.sampled_from(["task", "input", "factor", "shape"])), None)
             doc["stages"][where][k] = v

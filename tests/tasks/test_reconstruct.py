@@ -48,8 +48,12 @@ def test_accuracy_within_1_1_of_astra(algorithm):
     assert _rmse(img, truth, mask) <= 1.1 * ASTRA_RMSE_256_360
 
 
-def test_against_astra_live():
-    astra = pytest.importorskip("astra", reason="astra-toolbox (bench extra) is not installed")
+def test_against_astra_live(require):
+    try:
+        import astra
+    except ImportError:
+        astra = None
+    require(astra is not None, "astra-toolbox (the bench extra, which make install installs) is missing")
     theta, sino, truth, mask = _phantom(128, 180)
     n = 128
     vg = astra.create_vol_geom(n, n)
