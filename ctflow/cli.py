@@ -365,17 +365,10 @@ def report(
 
 
 def _exit(code: int) -> None:
-    """Exit with ``code``.
+    """Exit with ``code``, skipping faulty native exit handlers (see ctflow._native)."""
+    from ._native import leave_if_needed
 
-    pymeshlab's plugin manager frees Qt plugin objects twice in its exit
-    handlers (a use-after-free that aborts a process that used it, at random),
-    so once it is loaded, and everything is flushed and closed, the process
-    leaves without running C-level exit handlers.
-    """
-    if "pymeshlab" in sys.modules:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+    leave_if_needed(code)
     sys.exit(code)
 
 

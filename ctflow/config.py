@@ -233,6 +233,15 @@ def _get(data: Mapping[str, Any], loc: tuple[Any, ...]) -> Any:
 # ---------------------------------------------------------------- overrides
 
 
+def parse_value(raw: str) -> Any:
+    """A command-line value as TOML (``0.35``, ``[1, 2]``, ``"x"``); a bare word is a string."""
+    raw = raw.strip()
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw  # --set recon.filter=hann
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``"recon.cutoff=0.35"`` -> ``("recon.cutoff", 0.35)``; values are TOML."""
     if "=" not in text:
@@ -241,12 +250,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     key = key.strip()
     if not key or "." not in key:
         raise WorkflowError(f"{OVERRIDE_SOURCE} {text!r}: expected STAGE.KEY=VALUE, such as recon.cutoff=0.35")
-    raw = raw.strip()
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw  # a bare word is a string: --set recon.filter=hann
-    return key, value
+    return key, parse_value(raw)
 
 
 def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any],

@@ -43,7 +43,9 @@ class InputArtifact:
         Walks the ``inputs`` recorded in each entry's meta.json, so a stage can
         reach, say, the scan that its volume came from without a slot for it.
         """
-        store_root = self.path.parent.parent
+        from .store import Store
+
+        store = Store(self.path.parent.parent)
         seen: set[str] = set()
         todo = [self]
         while todo:
@@ -55,15 +57,12 @@ class InputArtifact:
             yield art
             for slot, ref in art.meta.get("inputs", {}).items():
                 task, _, key = ref.partition("/")
-                path = store_root / task / key
-                try:
-                    import json
-
-                    meta = json.loads((path / "meta.json").read_text())
-                except (OSError, ValueError):
+                meta = store.meta(task, key)
+                if meta is None:
                     continue
                 todo.append(InputArtifact(slot=slot, stage=meta.get("stage", "?"), task=task, key=key,
-                                          kind=meta.get("kind", ""), path=path, meta=meta))
+                                          kind=meta.get("kind", ""), path=store.entry_path(task, key),
+                                          meta=meta))
 
     def find_upstream(self, kind: str):
         """The nearest artifact (this one included) whose kind fits ``kind``, or None."""
@@ -178,9 +177,7 @@ class StageContext:
             return results
         from dask.callbacks import Callback
 
-        targets = set()
-        for c in collections:
-            targets.update(str(k) for k in c.__dask_keys__()) if hasattr(c, "__dask_keys__") else None
+        targets = {str(k) for c in collections if hasattr(c, "__dask_keys__") for k in c.__dask_keys__()}
         counter = {"n": 0}
 
         def posttask(key, result, dsk, state, worker_id):

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .config import WorkflowConfig
-from .keys import canonical, key_parts, stage_key
+from .keys import canonical, key_of, key_parts
 from .store import Store
 
 
@@ -42,10 +42,8 @@ def plan(config: WorkflowConfig) -> dict[str, StagePlan]:
             extra["chunks"] = list(config.workflow.chunks)
         if task.fingerprint is not None:
             extra["fingerprint"] = canonical(dict(task.fingerprint(spec.params, config.directory)))
-        version = task.code_version()
-        key = stage_key(task.name, version, params, inputs, extra)
-        plans[name] = StagePlan(name, task.name, key, key_parts(task.name, version, params, inputs, extra),
-                                dict(spec.inputs))
+        parts = key_parts(task.name, task.code_version(), params, inputs, extra)
+        plans[name] = StagePlan(name, task.name, key_of(parts), parts, dict(spec.inputs))
     return plans
 
 

@@ -67,7 +67,7 @@ def stage_key(
     extra: dict[str, Any] | None = None,
 ) -> str:
     """The cache key of one stage: see the module docstring."""
-    return hash_struct([KEY_TAG, task, code_version, params, inputs, extra or {}])
+    return key_of(key_parts(task, code_version, params, inputs, extra))
 
 
 def key_parts(
@@ -86,6 +86,12 @@ def key_parts(
         "inputs": dict(sorted(inputs.items())),
         "extra": canonical(extra or {}),
     }
+
+
+def key_of(parts: dict[str, Any]) -> str:
+    """The key that the decoded ``parts`` (of :func:`key_parts`) stand for."""
+    return hash_struct([parts["tag"], parts["task"], parts["code_version"], parts["params"], parts["inputs"],
+                        parts["extra"]])
 
 
 # ---------------------------------------------------------------- code versions

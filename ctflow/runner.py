@@ -300,9 +300,10 @@ def _usable_cache(v: _Variant) -> set[str]:
     cached: set[str] = set()
     for s in v.selected:
         p = v.plans[s]
-        if s in v.forced or not v.store.has(p.task, p.key):
+        meta = None if s in v.forced else v.store.meta(p.task, p.key)
+        if meta is None:
             continue
-        bad = v.store.quick_check(p.task, p.key)
+        bad = v.store.quick_check(p.task, p.key, meta)
         if bad:
             v.store.quarantine(p.task, p.key, f"missing or resized: {', '.join(bad[:5])}")
             v.notes[s] = f"recomputed: its cached artifact was corrupt ({bad[0]})"

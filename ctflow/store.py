@@ -306,9 +306,12 @@ class Store:
         bad += self._extra_files(base, meta)
         return bad
 
-    def quick_check(self, task: str, key: str) -> list[str]:
-        """Files missing or of the wrong size (stat only: no data is read)."""
-        meta = self.meta(task, key)
+    def quick_check(self, task: str, key: str, meta: dict[str, Any] | None = None) -> list[str]:
+        """Files missing or of the wrong size (stat only: no data is read).
+
+        ``meta``: the entry's metadata, when the caller has already read it.
+        """
+        meta = meta if meta is not None else self.meta(task, key)
         if meta is None:
             return ["meta.json"]
         base = self.entry_path(task, key)

@@ -15,25 +15,17 @@ import csv
 import itertools
 import json
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import load_workflow
+from .config import load_workflow, parse_value
 from .errors import WorkflowError
 from .runner import run_many
 from .store import Store
 
 PARAM_SOURCE = "--param"
-
-
-def _toml_value(raw: str) -> Any:
-    try:
-        return tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        return raw.strip()
 
 
 def expand_range(text: str, *, where: str) -> list[float | int]:
@@ -80,7 +72,7 @@ def parse_param(text: str) -> tuple[str, list[Any]]:
     where = f"{PARAM_SOURCE} {key}"
     if raw.count(":") == 2 and not raw.startswith(("[", '"', "'")):
         return key, expand_range(raw, where=where)
-    values = [_toml_value(p) for p in _split_list(raw)]
+    values = [parse_value(p) for p in _split_list(raw)]
     if not values:
         raise WorkflowError(f"{where}: an empty list of values")
     return key, values

@@ -81,9 +81,7 @@ def pytest_sessionfinish(session, exitstatus):
 
 
 def pytest_unconfigure(config):
-    """Leave without C-level exit handlers once pymeshlab is loaded (see ctflow.cli._exit):
-    its plugin manager's destructor frees Qt objects twice and can abort the process."""
-    if "pymeshlab" in sys.modules:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(_EXIT_STATUS["code"])
+    """Leave without faulty native exit handlers, keeping pytest's exit status (see ctflow._native)."""
+    from ctflow._native import leave_if_needed
+
+    leave_if_needed(_EXIT_STATUS["code"])
