@@ -12,8 +12,8 @@ both contenders start from the store and do the same work:
 * **ctflow**: what the ``surface`` stage runs --
   :func:`~ctflow.tasks.kernels.marching.surface_tasks` on the blocks of
   :func:`~ctflow.tasks.kernels.marching.block_chunks` (whole stored chunks,
-  at least 128³), each task reading its block and halo from the store, on a
-  2-worker LocalCluster (1 thread each), then the seams welded here. The
+  at least 128³), each task reading its own block (no halo) from the store, on a
+  2-worker LocalCluster (1 thread each), then the seams triangulated and welded here. The
   result is checked to have the baseline's vertex and face counts.
 
 Each is run once to warm up (imports, the workers' first task), then

@@ -180,7 +180,7 @@ def finish_surface(
     faces : (F, 3) int
         Outward in index space.
     normals : (V, 3) float
-        Outward gradient normals, index space.
+        Outward normals from the voxels (see :func:`.mcubes.march_label`), index space.
     voxel_euler : int
         Euler number of the label's 6-connected voxel object.
     spacing, origin : (3,) floats
@@ -320,7 +320,7 @@ def extract_surfaces(
     wanted = None if isinstance(params.labels, str) else params.labels
     results = [marching.extract_block(labels[reg], pad=pad, offset=off, labels=wanted)
                for reg, pad, off in marching.block_regions(labels.shape, _chunks(labels.shape, chunks))]
-    welded = marching.merge_block_results(results)
+    welded = marching.merge_block_results(results, labels=wanted)
     selected = _check_selection(params, welded, "extract_surfaces")
     out = {}
     for lab in selected:
@@ -396,11 +396,11 @@ def surface_stage(ctx: StageContext) -> dict[str, Any]:
         raise StageError(f"stage {ctx.stage!r}: labels must be (z, y, x); got shape {arr.shape}")
     wanted = None if isinstance(p.labels, str) else list(p.labels)
     # blocks of whole stored chunks, at least MIN_BLOCK a side; each task reads
-    # its block and halo from the store itself
+    # its block from the store itself
     source = str(inp.path / artifacts.ZARR_DIR / name)
     blocks = marching.surface_tasks(source, arr.shape, marching.block_chunks(arr.shape, arr.chunks),
                                     labels=wanted)
-    welded = marching.merge_block_results(ctx.compute(blocks, label="chunks"))
+    welded = marching.merge_block_results(ctx.compute(blocks, label="chunks"), labels=wanted)
     selected = _check_selection(p, welded, f"stage {ctx.stage!r}")
     truth = {**_upstream_truth(inp), **p.truth}
     jobs = []

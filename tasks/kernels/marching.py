@@ -18,41 +18,44 @@ number of the 6-connected voxel object, which :func:`voxel_euler8` computes
 chunk by chunk as a check.
 
 Chunking: a cube of the marching-cubes grid spans voxels ``p`` and ``p + 1``
-along each axis. The cubes whose lower corner lies in a chunk's index range
-belong to that chunk, so a chunk needs its own voxels plus one voxel on its
-*low* side (:data:`HALO`); the last chunk along an axis also needs the padding
-voxel past the volume's end. Every cube is then triangulated by exactly one
-chunk, with the same eight values as in a single-volume extraction, and the
-Lewiner case tables depend on those eight values only: the union of the
-pieces is the single-volume surface. Vertices on a seam are made by both
-chunks; :func:`weld` merges them by their exact position on the grid edge.
-The same argument splits a block into tiles (:data:`TILE` cubes a side):
-tiles that no surface crosses are skipped, and the others' pieces welded.
+along each axis, and the Lewiner case tables depend on its eight values
+only. A block (a whole number of stored chunks, padded with background where
+it touches the volume's faces) triangulates every cube that lies inside it,
+reading nothing but its own chunks. The cubes that straddle two or more
+blocks are the *seams*: each block also returns its six boundary planes, and
+:func:`merge_block_results` assembles the seams from them -- one slab two
+voxels thick per seam, the cubes crossing a z-seam first, then those crossing
+only a y-seam, then those crossing only an x-seam -- and triangulates them
+with the same kernel. Every cube is then triangulated exactly once, with the
+same eight values as in a single-volume extraction: the union of the pieces
+is the single-volume surface. Vertices on a seam are made by both sides;
+:func:`weld` merges them by their exact position on the grid edge.
+The same argument makes the triangulation a table of the 256 corner
+configurations of a binary cube, which :mod:`.mcubes` builds from
+scikit-image once and applies in one compiled pass per label.
 
 Parallel extraction (:func:`surface_tasks`): one task per block of
 :func:`block_chunks` (whole stored chunks, at least :data:`MIN_BLOCK` voxels a
-side), which reads its block and halo straight from the zarr store and returns
-compact pieces (float32 vertices, int32 faces); :func:`merge_block_results`
-welds them.
+side), which reads its block straight from the zarr store -- no halo, so no
+neighbouring chunk is decompressed for one plane -- and returns compact
+pieces (float32 vertices, int32 faces) and its boundary planes;
+:func:`merge_block_results` triangulates the seams and welds.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+import itertools
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-#: voxels of overlap a chunk needs on its low side: a marching cube spans 2 voxels
-HALO = 1
+from . import mcubes
 
 #: iso-level: ties on binary masks resolve as "not joined" (see the module docstring)
 LEVEL = 0.5 + 1e-3
 
 
-
-#: marching cubes per tile of this many cubes along each axis inside a block;
-#: tiles whose voxels are all inside or all outside the label are skipped
-TILE = 24
 
 #: smallest block edge (voxels) of :func:`block_chunks`: big enough that the
 #: scheduler's per-task cost is small next to the work of a block
@@ -62,69 +65,20 @@ Piece = tuple[np.ndarray, np.ndarray, np.ndarray, int]
 
 
 def _label_boxes(block: np.ndarray, wanted: set[int] | None) -> dict[int, tuple[slice, ...]]:
-    """Bounding box of each wanted label ``>= 1`` present in ``block``.
-
-    A block with few possible labels (the usual case) is scanned once per
-    label (a comparison and three projections, all vectorised); one with many
-    goes through :func:`scipy.ndimage.find_objects`, one pass for all.
-    """
+    """Bounding box of each wanted label ``>= 1`` present in ``block`` (one compiled pass)."""
     lo_val, hi_val = block.min(), block.max()
     if hi_val < 1 or lo_val == hi_val:  # one label everywhere: no surface crosses this block
         return {}
-    hi_val = int(hi_val)
-    if wanted is not None:
-        candidates = sorted(w for w in wanted if 0 < w <= hi_val)
-    elif hi_val <= 8:
-        candidates = list(range(1, hi_val + 1))
-    elif hi_val < 1 << 20:
+    top = int(hi_val) if wanted is None else min(int(hi_val), max(wanted, default=0))
+    if top < 1:
+        return {}
+    if top >= 1 << 22:  # labels too large for a table indexed by label: one pass per label
         from scipy import ndimage
 
-        objs = ndimage.find_objects(block if block.dtype.kind in "iu" else block.astype(np.int64))
-        return {lab: sl for lab, sl in enumerate(objs, start=1) if sl is not None}
-    else:
-        candidates = [int(v) for v in np.unique(block) if v >= 1]
-    out = {}
-    for lab in candidates:
-        m = block == lab
-        iz = np.flatnonzero(m.any(axis=(1, 2)))
-        if len(iz) == 0:
-            continue
-        m = m[iz[0]:iz[-1] + 1]
-        iy = np.flatnonzero(m.any(axis=(0, 2)))
-        ix = np.flatnonzero(m.any(axis=(0, 1)))
-        out[lab] = (slice(int(iz[0]), int(iz[-1]) + 1), slice(int(iy[0]), int(iy[-1]) + 1),
-                    slice(int(ix[0]), int(ix[-1]) + 1))
-    return out
-
-
-def _tile_pieces(sub: np.ndarray, marching_cubes) -> tuple[list, list, list, int]:
-    """Marching cubes of one label's cropped mask, tile by tile, skipping uniform tiles."""
-    verts, faces, normals, euler8 = [], [], [], 0
-    n_cubes = [s - 1 for s in sub.shape]
-    starts = [range(0, n, TILE) for n in n_cubes]
-    nv = 0
-    for z0 in starts[0]:
-        for y0 in starts[1]:
-            for x0 in starts[2]:
-                tile = sub[z0:z0 + TILE + 1, y0:y0 + TILE + 1, x0:x0 + TILE + 1]
-                count = np.count_nonzero(tile)
-                if count == 0 or count == tile.size:  # no cube of the tile is crossed
-                    continue
-                v, f, n, _ = marching_cubes(tile.astype(np.float32), LEVEL, method="lewiner")
-                euler8 += voxel_euler8(tile)
-                if len(f) == 0:
-                    continue
-                # every vertex lies on a grid edge: snap it to the edge's midpoint
-                v = np.round(v * 2.0) * 0.5
-                v += np.array((z0, y0, x0), dtype=v.dtype)
-                verts.append(v)
-                # scikit-image winds the faces clockwise seen from the low side
-                # (its normals point to lower values, out of the mask): reverse
-                # them so that the right-hand rule gives outward face normals
-                faces.append(f[:, ::-1] + nv)
-                normals.append(n)
-                nv += len(v)
-    return verts, faces, normals, euler8
+        values = [int(v) for v in np.unique(block) if v >= 1 and (wanted is None or int(v) in wanted)]
+        return {v: ndimage.find_objects((block == v).view(np.uint8))[0] for v in values}
+    boxes = mcubes.label_boxes(block, top)
+    return boxes if wanted is None else {v: b for v, b in boxes.items() if v in wanted}
 
 
 def label_surface_pieces(
@@ -136,14 +90,13 @@ def label_surface_pieces(
     """Marching cubes (Lewiner) of each label's mask in one block.
 
     Each label is cropped to its bounding box in the block (found for all the
-    labels in one pass) and extracted tile by tile (:data:`TILE` cubes a
-    side), skipping the tiles that no surface crosses; the tiles' pieces are
-    welded. The result is the same as one extraction of the whole block.
+    labels in one pass) and extracted by :func:`.mcubes.march_label`, whose
+    triangles are scikit-image's Lewiner triangles of the same cubes.
 
     Parameters
     ----------
     block : (Z, Y, X) ndarray of int
-        Labels, already haloed: its voxel ``(0, 0, 0)`` is voxel ``offset`` of
+        Labels, already padded: its voxel ``(0, 0, 0)`` is voxel ``offset`` of
         the volume (which may be ``-1``: the background padding).
     offset : (3,) ints
         Index of the block's first voxel in the volume, in voxels.
@@ -155,11 +108,12 @@ def label_surface_pieces(
     dict
         ``{label: (verts, faces, normals, euler8)}``: verts ``(V, 3)`` float32
         in volume voxel indices ``(iz, iy, ix)``, at grid-edge midpoints (exact
-        in float32), unique and sorted; faces ``(F, 3)`` int32, wound so that
+        in float32), unique; faces ``(F, 3)`` int32, wound so that
         the face normals point out of the label; normals ``(V, 3)`` float32,
-        outward gradient normals; ``euler8``: eight times the block's share of
-        the 6-connected voxel Euler number (see :func:`voxel_euler8`). Labels
-        whose mask is uniform in the block are left out.
+        outward normals from the voxels (see :func:`.mcubes.march_label`);
+        ``euler8``: eight times the block's share of the 6-connected voxel
+        Euler number (see :func:`voxel_euler8`). Labels whose mask is uniform
+        in the block are left out.
 
     Examples
     --------
@@ -168,29 +122,24 @@ def label_surface_pieces(
     >>> float(v.min()), float(v.max()), len(f), e8 // 8
     (0.5, 2.5, 44, 1)
     """
-    from skimage.measure import marching_cubes
-
     block = np.asarray(block)
     if block.size == 0:
         return {}
     wanted = None if labels is None else {int(v) for v in labels}
     out: dict[int, Piece] = {}
     off = np.asarray(offset, dtype=np.float64)
+    table = _euler_table()
     for lab, box in sorted(_label_boxes(block, wanted).items()):
         # crop to the label's bounding box plus one background voxel: the cubes
         # left out are all background and carry no triangles
         lo = [max(sl.start - 1, 0) for sl in box]
         hi = [min(sl.stop + 1, s) for sl, s in zip(box, block.shape, strict=True)]
-        sub = block[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] == lab
+        sub = block[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         if min(sub.shape) < 2:
             continue
-        verts, faces, normals, euler8 = _tile_pieces(sub, marching_cubes)
-        if not verts:
-            if euler8:
-                out[lab] = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
-                            np.zeros((0, 3), np.float32), euler8)
+        v, f, n, euler8 = mcubes.march_label(sub, lab, level=LEVEL, euler_table=table)
+        if len(f) == 0 and not euler8:
             continue
-        v, f, n, _ = weld([(np.concatenate(verts), np.concatenate(faces), np.concatenate(normals), 0)])
         v = v + (off + np.asarray(lo, dtype=np.float64))
         out[lab] = (v.astype(np.float32), f.astype(np.int32), n.astype(np.float32), euler8)
     return out
@@ -287,12 +236,95 @@ def weld(
     return verts[first], faces, normals[first], euler8 // 8
 
 
+@dataclass
+class BlockResult:
+    """What one block's task returns: its pieces, and what its seams need.
+
+    ``offset`` and ``shape`` place the padded block in the volume (voxel
+    indices, ``-1`` for the background padding at a low face); ``planes`` are
+    its first and last planes along z, y and x, in that order.
+    """
+
+    offset: tuple[int, int, int]
+    shape: tuple[int, int, int]
+    pieces: dict[int, Piece]
+    planes: tuple[np.ndarray, ...]
+
+
+def _planes(block: np.ndarray) -> tuple[np.ndarray, ...]:
+    return tuple(np.ascontiguousarray(p) for p in (
+        block[0], block[-1], block[:, 0], block[:, -1], block[:, :, 0], block[:, :, -1]))
+
+
+def _seam_slabs(results: Sequence[BlockResult]):
+    """The seams between blocks, as ``(slab, offset)``: every straddling cube exactly once.
+
+    A cube straddling a z-seam belongs to that seam's slab (two voxels thick in
+    z, the whole padded y-x extent); one straddling a y-seam but no z-seam to
+    that seam's slab within one z-block; one straddling only an x-seam to that
+    seam's slab within one (z, y) block.
+    """
+    if not results:
+        return
+    starts = [sorted({r.offset[a] for r in results}) for a in range(3)]
+    lo = [s[0] for s in starts]
+    hi = [max(r.offset[a] + r.shape[a] for r in results) for a in range(3)]
+    ends = [starts[a][1:] + [hi[a]] for a in range(3)]
+    dtype = results[0].planes[0].dtype
+
+    def place(slab, slab_off, r, axis, side, plane):
+        # copy block r's boundary plane into the slab: ``side`` 0/1 is the
+        # slab's layer along ``axis``; the plane spans r's extent in the others
+        index = [slice(None)] * 3
+        index[axis] = side
+        for b in range(3):
+            if b != axis:
+                index[b] = slice(r.offset[b] - slab_off[b], r.offset[b] - slab_off[b] + r.shape[b])
+        slab[tuple(index)] = plane
+
+    for axis in range(3):
+        outer = [list(zip(starts[b], ends[b], strict=True)) for b in range(axis)]
+        for seam in starts[axis][1:]:
+            for cell in itertools.product(*outer):
+                off = [c[0] for c in cell] + [seam - 1] + lo[axis + 1:]
+                shape = [c[1] - c[0] for c in cell] + [2] + [hi[b] - lo[b] for b in range(axis + 1, 3)]
+                slab = np.zeros(shape, dtype=dtype)
+                for r in results:
+                    if any(r.offset[b] != cell[b][0] for b in range(axis)):
+                        continue
+                    if r.offset[axis] + r.shape[axis] == seam:
+                        place(slab, off, r, axis, 0, r.planes[2 * axis + 1])
+                    elif r.offset[axis] == seam:
+                        place(slab, off, r, axis, 1, r.planes[2 * axis])
+                yield slab, tuple(off)
+
+
 def merge_block_results(
-    results: Iterable[Mapping[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]]],
+    results: Iterable[BlockResult],
+    *,
+    labels: Iterable[int] | None = None,
 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
-    """Weld every label's pieces from all blocks: ``{label: (verts, faces, normals, voxel_euler)}``."""
+    """Triangulate the seams between the blocks, then weld every label's pieces.
+
+    Parameters
+    ----------
+    results : iterable of BlockResult
+        From :func:`extract_block` or :func:`extract_stored_block`, one per
+        block of one block grid (:func:`block_regions`).
+    labels : iterable of int, optional
+        Labels to extract at the seams (default: all ``>= 1``); pass the
+        blocks' selection.
+
+    Returns
+    -------
+    dict
+        ``{label: (verts, faces, normals, voxel_euler)}``, see :func:`weld`.
+    """
+    results = list(results)
     by_label: dict[int, list] = {}
-    for res in results:
+    pieces = [r.pieces for r in results]
+    pieces += [label_surface_pieces(slab, offset=off, labels=labels) for slab, off in _seam_slabs(results)]
+    for res in pieces:
         for lab, piece in res.items():
             by_label.setdefault(int(lab), []).append(piece)
     return {lab: weld(p) for lab, p in sorted(by_label.items())}
@@ -301,42 +333,40 @@ def merge_block_results(
 def block_regions(
     shape: Sequence[int], chunks: Sequence[Sequence[int]],
 ) -> list[tuple[tuple[slice, ...], tuple[tuple[int, int], ...], tuple[int, ...]]]:
-    """Where each chunk's marching-cubes block comes from.
+    """Where each block comes from, and its background padding.
 
     Parameters
     ----------
     shape : (3,) ints
         Shape of the labels volume, in voxels.
     chunks : three sequences of ints
-        Chunk sizes along each axis (dask's ``.chunks``), summing to ``shape``.
+        Block sizes along each axis (dask's ``.chunks``), summing to ``shape``.
 
     Returns
     -------
     list of (region, pad, offset)
-        ``region``: slices of the volume to read (the chunk plus :data:`HALO`
-        voxel on its low side); ``pad``: background voxels to add before and
-        after along each axis (at the volume's faces); ``offset``: index of the
-        padded block's first voxel in the volume (``-1`` at the low face).
+        ``region``: slices of the volume to read (the block: no halo);
+        ``pad``: background voxels to add before and after along each axis
+        (one at the volume's faces); ``offset``: index of the padded block's
+        first voxel in the volume (``-1`` at the low face).
 
     Examples
     --------
     >>> [(r[0], p[0], o[0]) for r, p, o in block_regions((5, 1, 1), ((3, 2), (1,), (1,)))]
-    [(slice(0, 3, None), (1, 0), -1), (slice(2, 5, None), (0, 1), 2)]
+    [(slice(0, 3, None), (1, 0), -1), (slice(3, 5, None), (0, 1), 3)]
     """
-    import itertools
-
     per_axis = []
     for n, c in zip(shape, chunks, strict=True):
-        edges = np.cumsum((0, *c))
-        axis = []
-        for s, e in itertools.pairwise(edges.tolist()):
-            lo = s - HALO
-            axis.append((slice(max(lo, 0), e), (max(-lo, 0), 1 if e == n else 0), lo))
-        per_axis.append(axis)
-    out = []
-    for combo in itertools.product(*per_axis):
-        out.append((tuple(a[0] for a in combo), tuple(a[1] for a in combo), tuple(a[2] for a in combo)))
-    return out
+        edges = np.cumsum((0, *c)).tolist()
+        per_axis.append([(slice(s, e), (int(s == 0), int(e == n)), s - int(s == 0))
+                         for s, e in itertools.pairwise(edges)])
+    return [(tuple(a[0] for a in combo), tuple(a[1] for a in combo), tuple(a[2] for a in combo))
+            for combo in itertools.product(*per_axis)]
+
+
+def _block_result(block: np.ndarray, offset: Sequence[int], labels: Iterable[int] | None) -> BlockResult:
+    return BlockResult(tuple(int(o) for o in offset), tuple(int(s) for s in block.shape),
+                       label_surface_pieces(block, offset=offset, labels=labels), _planes(block))
 
 
 def extract_block(
@@ -345,10 +375,10 @@ def extract_block(
     pad: Sequence[tuple[int, int]],
     offset: Sequence[int],
     labels: Iterable[int] | None = None,
-) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+) -> BlockResult:
     """Pad one region (see :func:`block_regions`) with background and extract its pieces."""
     block = np.pad(np.asarray(region), [tuple(p) for p in pad], mode="constant", constant_values=0)
-    return label_surface_pieces(block, offset=offset, labels=labels)
+    return _block_result(block, offset, labels)
 
 
 def block_chunks(
@@ -358,7 +388,7 @@ def block_chunks(
 
     Each block edge is the smallest multiple of the stored chunk edge that is
     at least ``minimum`` voxels (or the whole axis), so that a block reads
-    whole stored chunks (plus the :data:`HALO` plane of its low neighbours) and
+    whole stored chunks and
     a task's work is large next to the scheduler's cost of running it.
 
     Parameters
@@ -423,11 +453,11 @@ def extract_stored_block(
     offset: Sequence[int],
     labels: Iterable[int] | None = None,
 ) -> dict[int, Piece]:
-    """Read one block with its halo straight from the store and extract its pieces.
+    """Read one block straight from the store and extract its pieces.
 
-    The task of one block in :func:`surface_tasks`: it reads only the voxels it
-    needs (no sliced, overlapping dask chunks travel between workers) and
-    returns compact pieces (float32 vertices, int32 faces).
+    The task of one block in :func:`surface_tasks`: it reads only its own
+    voxels (no halo, no sliced dask chunks travelling between workers) and
+    returns compact pieces (float32 vertices, int32 faces) and its planes.
 
     Parameters
     ----------
@@ -440,10 +470,9 @@ def extract_stored_block(
 
     Returns
     -------
-    dict
-        See :func:`label_surface_pieces`.
+    BlockResult
     """
-    return label_surface_pieces(read_region(source, region, pad), offset=offset, labels=labels)
+    return _block_result(read_region(source, region, pad), offset, labels)
 
 
 def surface_tasks(
@@ -456,7 +485,8 @@ def surface_tasks(
     """One dask task per block, each reading its block from ``source``.
 
     Compute them (``StageContext.compute`` in a stage, or a distributed
-    client) and weld their results with :func:`merge_block_results`.
+    client) and weld their results with :func:`merge_block_results` (with the
+    same ``labels``).
 
     Parameters
     ----------

@@ -157,8 +157,9 @@ def check_topology(verts: np.ndarray, faces: np.ndarray) -> Topology:
 def outward_fraction(verts: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> float:
     """Area-weighted fraction of faces whose winding agrees with outward vertex normals.
 
-    ``normals (V, 3)`` are outward normals from the data (marching cubes'
-    gradient normals); a consistently outward mesh gives 1.0.
+    ``normals (V, 3)`` are outward normals from the data, not from the
+    winding (marching cubes' in-to-out edge directions); a consistently
+    outward mesh gives 1.0.
     """
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     fn = np.cross(b - a, c - a)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import marching, topology
+from ctflow.tasks.kernels import marching, mcubes, topology
 from ctflow.tasks.kernels import mesh as shapes
 from scipy import ndimage
 from skimage.measure import euler_number
@@ -138,17 +138,39 @@ def test_block_chunks_are_whole_stored_chunks_of_at_least_min_block():
     assert marching.block_chunks((256,) * 3, (160,) * 3, minimum=32) == ((160, 96),) * 3
 
 
-@pytest.mark.parametrize("tile", [1, 5, 64])
-def test_tile_size_does_not_change_the_surface(monkeypatch, tile):
-    labels = blobs(seed=1, n=30)
-    one = extract(labels, 30)
-    monkeypatch.setattr(marching, "TILE", tile)
-    other = extract(labels, 11)
-    assert one.keys() == other.keys() and one
-    for lab in one:
-        np.testing.assert_array_equal(one[lab][0], other[lab][0])
-        assert face_set(one[lab][0], one[lab][1]) == face_set(other[lab][0], other[lab][1])
-        assert one[lab][3] == other[lab][3]
+@pytest.mark.parametrize("seed", [1, 4])
+def test_compiled_kernel_gives_scikit_images_triangles(seed):
+    """The case table applied by numba = scikit-image's Lewiner on the whole padded mask."""
+    from skimage.measure import marching_cubes
+
+    labels = blobs(seed=seed, n=30)
+    for lab in (2, 4):
+        v, f, n, e8 = mcubes.march_label(np.pad(labels, 1), lab, level=marching.LEVEL,
+                                         euler_table=marching._euler_table())
+        sv, sf, sn, _ = marching_cubes(np.pad(labels == lab, 1).astype(np.float32), marching.LEVEL,
+                                       method="lewiner")
+        sv = np.round(sv * 2) / 2
+        assert len(v) == len(np.unique(sv, axis=0)) and len(f) == len(sf)
+        assert face_set(v, f) == face_set(sv, sf)
+        # the same winding: each of our triangles is one of scikit-image's, reversed
+        ours = {tuple(map(tuple, t)) for t in np.rint(v[f] * 2).astype(int).tolist()}
+        theirs = np.rint(sv[sf[:, ::-1]] * 2).astype(int)
+        rotations = [np.roll(theirs, k, axis=1) for k in range(3)]
+        assert all(any(tuple(map(tuple, r[i])) in ours for r in rotations) for i in range(len(sf)))
+        assert e8 == marching.voxel_euler8(np.pad(labels == lab, 1))
+        assert topology.outward_fraction(v, f, n) == 1.0
+
+
+def test_seams_are_triangulated_once_where_blocks_meet():
+    """Blocks of 1 to 3 voxels: nearly every cube straddles a seam, many where 4 or 8 blocks meet."""
+    labels = blobs(seed=5, n=12)
+    one = extract(labels, 12)
+    for chunk in (1, 2, 3):
+        many = extract(labels, chunk)
+        for lab in one:
+            np.testing.assert_array_equal(one[lab][0], many[lab][0])
+            assert face_set(one[lab][0], one[lab][1]) == face_set(many[lab][0], many[lab][1])
+            assert len(one[lab][1]) == len(many[lab][1]) and one[lab][3] == many[lab][3]
 
 
 @pytest.mark.parametrize("block", [32, 17])  # blocks of 32 and 24
@@ -178,6 +200,7 @@ def test_surface_tasks_read_blocks_from_zarr_and_equal_single_volume(tmp_path, b
         assert t.ok, t.problems
         assert topology.outward_fraction(v2, f2, n2) > 0.99
     only = marching.merge_block_results(dask.compute(*marching.surface_tasks(
-        str(tmp_path / "g.zarr" / "labels"), labels.shape, chunks, labels=[4]), scheduler="sync"))
+        str(tmp_path / "g.zarr" / "labels"), labels.shape, chunks, labels=[4]), scheduler="sync"),
+        labels=[4])
     assert only.keys() == {4}
     np.testing.assert_array_equal(only[4][0], one[4][0])
