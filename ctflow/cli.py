@@ -384,14 +384,14 @@ def _main() -> int:
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except Exception as e:  # typer/click usage errors and bugs: still one line
-        import click
-
-        if isinstance(e, click.exceptions.Exit):
+        # typer may bring its own copy of click (typer._click): match either by name
+        names = {c.__name__ for c in type(e).__mro__ if c.__module__.endswith(("click.exceptions", "click"))}
+        if "Exit" in names:
             return e.exit_code
-        if isinstance(e, click.ClickException):
+        if "ClickException" in names:
             _err(e.format_message())
             return 2
-        if isinstance(e, click.exceptions.Abort):
+        if "Abort" in names:
             _err("aborted")
             return 1
         if os.environ.get("CTFLOW_DEBUG"):

@@ -129,3 +129,14 @@ def test_cli_subprocess_prints_no_traceback(write_workflow, cli):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         f"ctflow: {path}: stages.b.factor = 17.0: must be in (0, 10], a factor"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run"], "Missing argument 'workflow'."),
+    (["export", "wf.toml"], "Missing argument 'stage'."),
+    (["run", "--bogus"], "No such option: --bogus"),
+])
+def test_cli_usage_errors_are_one_line_and_exit_2(argv, message, cli):
+    proc = cli(*argv)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"ctflow: {message}"]
