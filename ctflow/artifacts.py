@@ -18,13 +18,14 @@ Three storage formats, named by the first part of a task's output kind:
 from __future__ import annotations
 
 import csv
+import io
 import json
-import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from .errors import ArtifactError
+from .paths import copy_tree, local_copy, local_file
 
 ZARR_DIR = "data.zarr"
 MESH_DIR = "meshes"
@@ -113,10 +114,12 @@ def write_meshes(entry: Path, meshes: Mapping[str, Any], sidecar: Mapping[str, A
         plain = meshio.Mesh(mesh.points, cells, point_data=dict(mesh.point_data),
                             cell_data={k: list(v) for k, v in mesh.cell_data.items()},
                             field_data=dict(mesh.field_data))
-        meshio.write(d / fn, plain, binary=True) if ext == ".ply" else meshio.write(d / fn, plain)
+        with local_file(d / fn) as target:
+            meshio.write(target, plain, binary=True) if ext == ".ply" else meshio.write(target, plain)
         files[name] = f"{MESH_DIR}/{fn}"
         if arrays:
-            np.savez_compressed(d / f"{name}.sets.npz", **arrays)
+            with local_file(d / f"{name}.sets.npz") as target:
+                np.savez_compressed(target, **arrays)
             sets[name] = f"{MESH_DIR}/{name}.sets.npz"
     doc = {"files": files, **({"sets": sets} if sets else {}), **sidecar}
     (entry / MESH_SIDECAR).write_text(json.dumps(doc, indent=1, sort_keys=True))
@@ -133,9 +136,10 @@ def open_meshes(entry: Path) -> dict[str, Any]:
     doc = json.loads(side.read_text())
     out = {}
     for name, rel in doc["files"].items():
-        mesh = meshio.read(entry / rel)
+        with local_copy(entry / rel) as source:
+            mesh = meshio.read(source)
         if name in doc.get("sets", {}):
-            with np.load(entry / doc["sets"][name]) as z:
+            with local_copy(entry / doc["sets"][name]) as source, np.load(source) as z:
                 cell_sets: dict[str, dict[int, Any]] = {}
                 for k in z.files:
                     kind, _, rest = k.partition("/")
@@ -159,11 +163,12 @@ def write_table(entry: Path, table: Mapping[str, Any] | Sequence[Mapping[str, An
         fields: list[str] = []
         for r in rows:
             fields += [k for k in r if k not in fields]
-        with open(entry / TABLE_CSV, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields)
-            w.writeheader()
-            for r in rows:
-                w.writerow({k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()})
+        f = io.StringIO(newline="")
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()})
+        (entry / TABLE_CSV).write_text(f.getvalue())
 
 
 def open_table(entry: Path) -> dict[str, Any]:
@@ -208,7 +213,7 @@ def export_artifact(entry: Path, storage: str, out: Path, *, what: str = "the st
         if ext == ".zarr":
             if out.exists():
                 raise ArtifactError(f"{out}: already exists; choose a new path")
-            shutil.copytree(entry / ZARR_DIR, out)
+            copy_tree(entry / ZARR_DIR, out)
             return [out]
         import numpy as np
 
@@ -241,5 +246,5 @@ def export_artifact(entry: Path, storage: str, out: Path, *, what: str = "the st
         src = entry / TABLE_CSV
         if not src.exists():
             raise ArtifactError(f"{out}: {what}'s table has no rows to write as CSV; use .json")
-        shutil.copyfile(src, out)
+        out.write_bytes(src.read_bytes())
     return [out]

@@ -35,6 +35,7 @@ from typing import Any
 import psutil
 
 from .errors import LockTimeout, StoreError
+from .paths import is_remote, rmtree
 
 META = "meta.json"
 META_FORMAT = "ctflow.meta/1"
@@ -49,7 +50,13 @@ def now_iso() -> str:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, fsync, and rename."""
+    """Write ``text`` to a temporary file beside ``path``, fsync, and rename.
+
+    On an object store one PUT is already atomic: the object is written whole.
+    """
+    if is_remote(path):
+        path.write_text(text)
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     with open(tmp, "w", encoding="utf-8") as f:
@@ -243,16 +250,33 @@ class Entry:
 
 
 class Store:
-    """A store rooted at a local directory (see the module docstring)."""
+    """A store rooted at a local directory (see the module docstring).
+
+    ``Store("s3://bucket/prefix")`` gives an :class:`ctflow.objstore.ObjectStore`
+    instead: the same interface on an object store.
+    """
+
+    def __new__(cls, root: str | Path):
+        if cls is Store and is_remote(root):
+            from .objstore import ObjectStore
+
+            return super().__new__(ObjectStore)
+        return super().__new__(cls)
 
     def __init__(self, root: str | Path):
         root_s = str(root)
         if "://" in root_s and not root_s.startswith("file://"):
+            from .paths import REMOTE_SCHEMES
+
             raise StoreError(
-                f"store {root_s!r}: only local directories are supported by this version; "
-                "give a path such as .ctflow or /data/ctflow-store"
+                f"store {root_s!r}: unknown scheme; give a local directory such as .ctflow or "
+                f"/data/ctflow-store, or an object store: {', '.join(s + '://bucket/prefix' for s in REMOTE_SCHEMES)}"
             )
         self.root = Path(root_s.removeprefix("file://")).expanduser().resolve()
+
+    @property
+    def url(self) -> str:
+        return str(self.root)
 
     # paths
     def entry_path(self, task: str, key: str) -> Path:
@@ -435,7 +459,39 @@ class Store:
         return out
 
     def finish_run(self, run_id: str) -> None:
-        shutil.rmtree(self.progress_dir(run_id), ignore_errors=True)
+        rmtree(self.progress_dir(run_id))
+
+    def _remove_entry(self, task: str, key: str) -> None:
+        """Remove a committed entry (the caller holds its lock): invalid at once, then gone."""
+        path = self.entry_path(task, key)
+        trash = path.with_name(f".trash-{key}-{uuid.uuid4().hex[:8]}")
+        os.rename(path, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def _remove_leftovers(self, dry_run: bool) -> int:
+        """Remove what killed runs left: temporary entries with no live lock, and stale locks."""
+        leftovers = 0
+        if self.root.is_dir():
+            for d in self.root.iterdir():
+                if not d.is_dir() or d.name in RESERVED:
+                    continue
+                for p in d.iterdir():
+                    if p.name.startswith((".tmp-", ".trash-")):
+                        key = p.name.split("-")[1]
+                        lp = self.lock_path(d.name, key)
+                        if not lp.exists() or Lock.is_stale(lp)[0]:
+                            leftovers += 1
+                            if not dry_run:
+                                shutil.rmtree(p, ignore_errors=True)
+            locks = self.root / "locks"
+            if locks.is_dir():
+                for lp in locks.glob("*.lock"):
+                    if Lock.is_stale(lp)[0]:
+                        leftovers += 1
+                        if not dry_run:
+                            with contextlib.suppress(FileNotFoundError):
+                                lp.unlink()
+        return leftovers
 
     # gc
     def gc(self, *, keep_runs: int | None = None, max_size: int | None = None,
@@ -475,35 +531,12 @@ class Store:
                 except LockTimeout:
                     continue
                 try:
-                    trash = e.path.with_name(f".trash-{e.key}-{uuid.uuid4().hex[:8]}")
-                    os.rename(e.path, trash)
-                    shutil.rmtree(trash, ignore_errors=True)
+                    self._remove_entry(e.task, e.key)
                 finally:
                     lock.release()
             removed.append(f"{e.task}/{e.key}")
             freed += e.size
-        # leftovers of killed runs: temporary entries with no live lock, stale locks
-        leftovers = 0
-        if self.root.is_dir():
-            for d in self.root.iterdir():
-                if not d.is_dir() or d.name in RESERVED:
-                    continue
-                for p in d.iterdir():
-                    if p.name.startswith((".tmp-", ".trash-")):
-                        key = p.name.split("-")[1]
-                        lp = self.lock_path(d.name, key)
-                        if not lp.exists() or Lock.is_stale(lp)[0]:
-                            leftovers += 1
-                            if not dry_run:
-                                shutil.rmtree(p, ignore_errors=True)
-            locks = self.root / "locks"
-            if locks.is_dir():
-                for lp in locks.glob("*.lock"):
-                    if Lock.is_stale(lp)[0]:
-                        leftovers += 1
-                        if not dry_run:
-                            with contextlib.suppress(FileNotFoundError):
-                                lp.unlink()
+        leftovers = self._remove_leftovers(dry_run)
         if not dry_run:
             for r in dropped:
                 with contextlib.suppress(FileNotFoundError):

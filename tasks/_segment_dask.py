@@ -27,7 +27,6 @@ so a worker holds a few chunks with their halos, never the volume.
 from __future__ import annotations
 
 import itertools
-import shutil
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -38,6 +37,8 @@ import numpy as np
 from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+
+from ctflow import paths
 
 from .kernels import morphology, thresholds
 from .kernels import watershed as ws
@@ -56,7 +57,7 @@ class Executor:
     """
 
     def __init__(self, root: str | Path, compute: Callable[[list], list] | None = None):
-        self.root = Path(root)
+        self.root = paths.as_path(root) if isinstance(root, str) else root
         self.root.mkdir(parents=True, exist_ok=True)
         self._compute = compute or (lambda cs: list(dask.compute(*cs)))
         self._paths: dict[str, str] = {}
@@ -88,10 +89,10 @@ class Executor:
         """Remove a persisted array's scratch files (when nothing reads it any more)."""
         path = self._paths.pop(arr.name, None)
         if path:
-            shutil.rmtree(path, ignore_errors=True)
+            paths.rmtree(paths.as_path(path))
 
     def cleanup(self) -> None:
-        shutil.rmtree(self.root, ignore_errors=True)
+        paths.rmtree(self.root)
 
 
 def _block_regions(chunks) -> list[tuple[slice, ...]]:

@@ -39,7 +39,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field
 
-from ctflow import Params, StageContext, Task
+from ctflow import Params, StageContext, Task, paths
 from ctflow.errors import StageError
 
 from .kernels import calculix, skfem_solver
@@ -378,21 +378,21 @@ def fem_stage(ctx: StageContext):
         mesh = mesh["hex"]
     _, density = parse_materials(p.materials)
     volume = _volume_for(ctx, density) if density is not None else None
-    workdir = ctx.path / "calculix"
-    workdir.mkdir(parents=True, exist_ok=True)
-    try:
-        result = solve(mesh, materials=p.materials, load=p.load, solver=p.solver, analysis=p.analysis,
-                       modes=p.modes, volume=volume, rtol=p.rtol, timeout=p.timeout, threads=p.threads,
-                       workdir=workdir)
-    except FEModelError as e:
-        raise _fail(ctx, str(e)) from e
-    # keep the deck (for `ctflow export ... .inp`), not ccx's bulky result files
-    deck = ctx.path / DECK
-    if not deck.exists():
-        calculix.write_deck(result.model, deck, analysis=p.analysis, modes=p.modes)
-    for f in workdir.iterdir():
-        if f.name != deck.name:
-            f.unlink()
+    # ccx runs in a local directory (the entry's own, or one uploaded to it)
+    with paths.local_dir(ctx.path / Path(DECK).parent) as workdir:
+        try:
+            result = solve(mesh, materials=p.materials, load=p.load, solver=p.solver, analysis=p.analysis,
+                           modes=p.modes, volume=volume, rtol=p.rtol, timeout=p.timeout, threads=p.threads,
+                           workdir=workdir)
+        except FEModelError as e:
+            raise _fail(ctx, str(e)) from e
+        # keep the deck (for `ctflow export ... .inp`), not ccx's bulky result files
+        deck = workdir / Path(DECK).name
+        if not deck.exists():
+            calculix.write_deck(result.model, deck, analysis=p.analysis, modes=p.modes)
+        for f in workdir.iterdir():
+            if f.name != deck.name:
+                f.unlink()
     summary = result.summary()
     rows = [{**summary, "solver": "skfem"} if result.other is not None else summary]
     if result.other is not None:
@@ -409,12 +409,12 @@ def fem_stage(ctx: StageContext):
 
 def export_deck(entry: Path, out: Path) -> list[Path]:
     """``ctflow export <stage> model.inp``: the CalculiX deck the stage solved (or would solve)."""
-    src = Path(entry) / DECK
+    src = entry / DECK
     if not src.exists():
         from ctflow.errors import ArtifactError
 
         raise ArtifactError(f"{entry}: this fem result keeps no CalculiX deck")
-    shutil.copyfile(src, out)
+    Path(out).write_bytes(src.read_bytes())
     return [Path(out)]
 
 

@@ -742,7 +742,7 @@ def run(ctx: StageContext):
 def _open_hex(entry_dir):
     from ctflow import artifacts
 
-    meshes = artifacts.open_meshes(Path(entry_dir))
+    meshes = artifacts.open_meshes(entry_dir)
     return meshes["hex"] if "hex" in meshes else next(iter(meshes.values()))
 
 
