@@ -268,6 +268,16 @@ def explain(workflow: WorkflowArg, stage: str, set_: SetOpt = None) -> None:
 
 
 @app.command()
+def cluster(workflow: WorkflowArg, set_: SetOpt = None) -> None:
+    """Print the cluster that ``run`` would start from [workflow.cluster]: the batch job script
+    (SLURM, PBS, ...) or the Kubernetes spec. Nothing is submitted."""
+    from .clusters import describe
+
+    wf = _load(workflow, set_)
+    print(describe(wf.config.workflow.cluster))
+
+
+@app.command()
 def show(workflow: WorkflowArg, stage: str, set_: SetOpt = None, json_: JsonOpt = False) -> None:
     """Print a stage's metadata (meta.json)."""
     wf = _load(workflow, set_)

@@ -29,6 +29,21 @@ OVERRIDE_SOURCE = "--set"
 RESERVED_STAGE_KEYS = ("task", "input", "inputs")
 
 
+class ClusterSection(BaseModel):
+    """The ``[workflow.cluster]`` table: the cluster ctflow starts (see :mod:`ctflow.clusters`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: typing.Literal["local", "slurm", "pbs", "sge", "lsf", "htcondor", "kubernetes"] = Field(
+        default="local", description="local (a LocalCluster), a dask-jobqueue batch system, or kubernetes")
+    workers: int | None = Field(default=None, ge=1, description="worker processes (jobs, pods); default: "
+                                "one per CPU for local, 1 otherwise")
+    threads: int = Field(default=1, ge=1, description="threads per worker")
+    memory: str | None = Field(default=None, description="memory per worker, such as '8GiB'")
+    options: dict[str, typing.Any] = Field(default_factory=dict, description="passed to the cluster class "
+                                           "as they are (queue, account, walltime, image, ...)")
+
+
 class WorkflowSection(BaseModel):
     """The ``[workflow]`` table."""
 
@@ -46,6 +61,7 @@ class WorkflowSection(BaseModel):
         default=None,
         description="'local' (a LocalCluster), 'threads', 'sync' or tcp://HOST:PORT",
     )
+    cluster: ClusterSection = Field(default_factory=ClusterSection)
     description: str = ""
 
     @field_validator("chunks")

@@ -193,8 +193,12 @@ def scheduler_mode(scheduler: str | None) -> str:
 
 
 @contextlib.contextmanager
-def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | None = None):
-    """A distributed Client: a new LocalCluster, or one attached to an address."""
+def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | None = None, cluster=None):
+    """A distributed Client: one attached to an address, or on a cluster ctflow starts.
+
+    ``cluster``: the ``[workflow.cluster]`` table (see :mod:`ctflow.clusters`);
+    an address in ``scheduler`` takes precedence over it.
+    """
     from distributed import Client, LocalCluster
 
     if scheduler_mode(scheduler) == "address":
@@ -207,22 +211,39 @@ def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | Non
         finally:
             client.close()
         return
+    if cluster is not None and cluster.kind != "local":
+        from . import clusters
+
+        started = clusters.start(cluster)
+        client = Client(started)
+        try:
+            yield client
+        finally:
+            client.close()
+            started.close()
+        return
     import psutil
 
-    n = n_workers or int(os.environ.get("CTFLOW_WORKERS", 0)) or (os.cpu_count() or 1)
+    n = (n_workers or (cluster.workers if cluster is not None else None)
+         or int(os.environ.get("CTFLOW_WORKERS", 0)) or (os.cpu_count() or 1))
+    threads = cluster.threads if cluster is not None else 1
     memory = int(psutil.virtual_memory().total * 0.8 / n)
-    cluster = LocalCluster(
-        n_workers=n, threads_per_worker=1, processes=True, memory_limit=memory,
+    if cluster is not None and cluster.memory:
+        from dask.utils import parse_bytes
+
+        memory = parse_bytes(cluster.memory)
+    local = LocalCluster(
+        n_workers=n, threads_per_worker=threads, processes=True, memory_limit=memory,
         # a free port either way: the scheduler serves HTTP even without a dashboard
         dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
         worker_dashboard_address=None, preload=["ctflow._worker"],
     )
-    client = Client(cluster)
+    client = Client(local)
     try:
         yield client
     finally:
         client.close()
-        cluster.close()
+        local.close()
 
 
 def _jobs(config: WorkflowConfig, plans: Mapping[str, StagePlan], run_id: str, mode: str,
@@ -458,7 +479,12 @@ def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None,
 
     from distributed import wait
 
-    with open_client(scheduler or "local", dashboard=dashboard) as client:
+    with open_client(scheduler or "local", dashboard=dashboard, cluster=variants[0].config.workflow.cluster) as client:
+        workers = client.scheduler_info().get("workers", {})
+        for v in variants:
+            v.record["cluster"] = {"scheduler": client.scheduler.address, "workers": len(workers),
+                                   "threads": sum(w.get("nthreads", 0) for w in workers.values())}
+            v.store.write_run(v.record)
         if dashboard:
             for v in variants:
                 v.result.dashboard = client.dashboard_link

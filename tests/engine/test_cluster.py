@@ -121,3 +121,92 @@ def test_worker_killed_mid_stage(external_cluster, write_workflow, tmp_path, cli
     assert all(v["status"] == "ok" for v in wf.verify().values())
     with Client(external_cluster, timeout="10s") as client:
         client.wait_for_workers(1, timeout=30)
+
+
+SLURM_TOY = """
+[workflow]
+name = "toy-slurm"
+store = "store"
+chunks = [4, 8, 8]
+
+[workflow.cluster]
+kind = "slurm"
+workers = 2
+threads = 1
+memory = "2GiB"
+options = { queue = "short", walltime = "00:10:00", scheduler_options = { host = "127.0.0.1" } }
+
+[stages.a]
+task = "make"
+shape = [8, 16, 16]
+
+[stages.b]
+task = "scale"
+input = "a"
+factor = 2.0
+"""
+
+# stand-ins for SLURM's commands: a "job" is its script run in its own session
+FAKE_SBATCH = """#!/bin/bash
+job="$(dirname "$0")/job-$$.sh"
+cp "$1" "$job"  # sbatch reads the script before it returns; the caller deletes it then
+setsid bash "$job" > "$job.log" 2>&1 < /dev/null &
+echo "$!" >> "$(dirname "$0")/submitted"
+echo "Submitted batch job $!"
+"""
+FAKE_SCANCEL = """#!/bin/bash
+for job in "$@"; do echo "$job" >> "$(dirname "$0")/cancelled"; kill -TERM -- "-$job" 2>/dev/null || true; done
+"""
+
+
+def test_slurm_cluster_from_the_workflow_table_submits_jobs_and_cancels_them(write_workflow, tmp_path, cli,
+                                                                              require):
+    """[workflow.cluster] kind = "slurm": dask-jobqueue writes the job script and calls sbatch,
+    one dask worker per job; ctflow runs the workflow on them and cancels the jobs when done.
+    SLURM itself cannot run here: sbatch and scancel are stand-ins that run a job's script
+    locally, so everything else -- the script, the workers, the run -- is real."""
+    import importlib.util
+
+    require(importlib.util.find_spec("dask_jobqueue") is not None,
+            "dask-jobqueue is in the dev extra: run make install")
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name, text in (("sbatch", FAKE_SBATCH), ("scancel", FAKE_SCANCEL), ("squeue", "#!/bin/bash\n")):
+        (bin_dir / name).write_text(text)
+        (bin_dir / name).chmod(0o755)
+    path = write_workflow(SLURM_TOY)
+    env = {"PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+
+    script = cli("cluster", path, env=env)
+    assert script.returncode == 0, script.stderr
+    for line in ("#SBATCH -p short", "#SBATCH -t 00:10:00", "#SBATCH --mem=2G", "--nthreads 1",
+                 "--preload ctflow._worker"):
+        assert line in script.stdout, script.stdout
+
+    proc = cli("run", path, "--json", env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    stages = json.loads(proc.stdout)["stages"]
+    assert {n: s["status"] for n, s in stages.items()} == {"a": "computed", "b": "computed"}
+    from ctflow.store import Store
+
+    run = Store(tmp_path / "store").runs()[-1]
+    assert run["cluster"]["scheduler"].startswith("tcp://127.0.0.1:")
+    submitted = (bin_dir / "submitted").read_text().split()
+    assert len(submitted) == 2  # two jobs, one worker each
+    assert sorted((bin_dir / "cancelled").read_text().split()) == sorted(submitted)
+    # the jobs were cancelled: no worker of this run is left
+    import psutil
+
+    time.sleep(1.0)
+    left = [p for p in psutil.process_iter(["cmdline"])
+            if run["cluster"]["scheduler"] in " ".join(p.info["cmdline"] or [])]
+    assert not left, [p.info["cmdline"] for p in left]
+
+
+def test_cluster_table_errors_name_the_key(write_workflow, cli):
+    path = write_workflow(SLURM_TOY.replace('kind = "slurm"', 'kind = "slurmm"'))
+    proc = cli("run", path)
+    assert proc.returncode == 2 and "workflow.cluster.kind" in proc.stderr and "slurm" in proc.stderr
+    path = write_workflow(SLURM_TOY.replace("threads = 1", "threads = 1\ncores = 4"))
+    proc = cli("run", path)
+    assert proc.returncode == 2 and "workflow.cluster.cores" in proc.stderr
