@@ -65,6 +65,17 @@ class Executor:
     def compute(self, collections: Sequence) -> list:
         return self._compute(list(collections))
 
+    def batches(self, collections: Sequence, size: int = 4):
+        """Compute ``collections`` a few at a time, yielding each result in order.
+
+        For results that are consumed one by one (planes at chunk faces, say):
+        their number grows with the volume, so computing them all at once would
+        hold memory in proportion to the volume, not to a chunk.
+        """
+        collections = list(collections)
+        for i in range(0, len(collections), size):
+            yield from self._compute(collections[i:i + size])
+
     def persist(self, name: str, arr: da.Array) -> da.Array:
         """Write ``arr`` to zarr in the scratch directory; return it read back lazily."""
         import zarr
@@ -367,9 +378,8 @@ def face_pairs(labels: da.Array, ex: Executor, *, axes: Sequence[int] = (0, 1, 2
             planes.append((ax, labels[tuple(lo)], labels[tuple(hi)]))
     if not planes:
         return np.zeros((0, 2), dtype=np.int64)
-    values = ex.compute([da.stack([a, b]) for _, a, b in planes])
     pairs = []
-    for (_ax, _, _), ab in zip(planes, values, strict=True):
+    for ab in ex.batches([da.stack([a, b]) for _, a, b in planes]):
         a, b = ab[0], ab[1]
         offsets = itertools.product((-1, 0, 1), repeat=2) if shifts else [(0, 0)]
         for d0, d1 in offsets:
@@ -493,10 +503,11 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
     bounds = [int(b) for b in np.cumsum(regions.chunks[0])[:-1]]
     reach = max(ws.LINK_STEPS)
     windows = [(max(0, b - reach), min(obj.shape[0], b + reach)) for b in bounds]
-    tables, *planes = ex.compute([tables, *[regions[lo:hi] for lo, hi in windows]])
+    (tables,) = ex.compute([tables])
     parts = list(np.asarray(tables).ravel())
     across = []
     prev = 0
+    planes = ex.batches([regions[lo:hi] for lo, hi in windows])
     for b, (lo, _), win in zip(bounds, windows, planes, strict=True):
         # the pairs (i, j) with prev <= i < b <= j <= i + reach: each pair once, at the first boundary after i
         for i in range(max(lo, prev), b):

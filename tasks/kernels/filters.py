@@ -38,6 +38,9 @@ import numpy as np
 FILTERS = ("ramp", "shepp-logan", "cosine", "hamming", "hann", "parzen", "butterworth")
 
 
+#: padded samples filtered at once (bounds the FFT's working memory to about 100 MB)
+FILTER_BATCH = 1 << 22
+
 def padded_length(n_det: int, *, factor: float = 2.0) -> int:
     """The FFT length used for ``n_det`` detector columns: a power of two >= factor * n_det.
 
@@ -173,6 +176,14 @@ def filter_projections(
     if n_pad < n_det:
         raise ValueError(f"n_pad = {n_pad} is shorter than the detector ({n_det} columns)")
     H = fbp_filter(n_pad, filter=filter, cutoff=cutoff, order=order).astype(np.float32)
-    spec = np.fft.rfft(p, n=n_pad, axis=-1)
-    spec *= H
-    return np.fft.irfft(spec, n=n_pad, axis=-1)[..., :n_det].astype(np.float32, copy=False)
+    # a few projection rows at a time: the padded complex spectrum is 8 times the
+    # rows' own size (and more with padding), so the whole block at once would
+    # make the memory of a task grow with the detector, not with the chunk
+    flat = p.reshape(-1, n_det)
+    out = np.empty(flat.shape, dtype=np.float32)
+    step = max(1, FILTER_BATCH // n_pad)
+    for i in range(0, len(flat), step):
+        spec = np.fft.rfft(flat[i:i + step], n=n_pad, axis=-1)
+        spec *= H
+        out[i:i + step] = np.fft.irfft(spec, n=n_pad, axis=-1)[:, :n_det]
+    return out.reshape(p.shape)
