@@ -42,7 +42,7 @@ BAD = [
     ("unknown stage key", GOOD.replace("factor = 2.0", "factr = 2.0"),
      r"stages\.b\.factr = 2\.0: unknown key; accepted keys: factor, mode"),
     ("unknown workflow key", GOOD.replace('store = "store"', 'stor = "store"'),
-     r"workflow\.stor = \"store\": unknown key; accepted keys: chunks, description, name, scheduler, store"),
+     r"workflow\.stor = \"store\": unknown key; accepted keys: chunks, cluster, description, name, scheduler, store"),
     ("wrong type", GOOD.replace("factor = 2.0", 'factor = "big"'),
      r"stages\.b\.factor = \"big\": must be a valid number.*, a factor"),
     ("out of range", GOOD.replace("factor = 2.0", "factor = 17.0"),
