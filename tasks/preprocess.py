@@ -43,6 +43,10 @@ from .kernels import correct, rings
 VERSION = "1"
 
 
+#: bytes of projections (float32) in one block of detector rows, at most; with
+#: 720 angles that is 32 rows up to 273 columns (a 256² scan), and fewer on wider detectors
+BLOCK_BYTES = 24 << 20
+
 class _Step(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -276,7 +280,10 @@ def run(ctx: StageContext) -> dict:
     h = (correct.halo_rows(median_size=p.bad_pixels.size if p.bad_pixels else 1)
          + correct.halo_rows(median_size=p.zingers.size if p.zingers else 1)
          + correct.halo_rows(psf_sigma=p.deconvolve.sigma if p.deconvolve.method == "wiener" else 0.0))
-    rows_per_chunk = int(p.rows_per_chunk or proj.chunksize[1])
+    # a block of rows spans every angle and column: bound its bytes, not only its rows,
+    # so that a task's memory does not grow with the detector
+    row_bytes = n_angles * n_cols * 4
+    rows_per_chunk = int(p.rows_per_chunk or max(1, min(proj.chunksize[1], BLOCK_BYTES // row_bytes)))
 
     def block(r0, r1, coefficients, qc_path):
         a, b = max(0, r0 - h), min(n_rows, r1 + h)

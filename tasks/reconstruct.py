@@ -44,6 +44,10 @@ FilterName = Literal["ramp", "shepp-logan", "cosine", "hamming", "hann", "parzen
 assert set(FilterName.__args__) == set(FILTERS)
 
 
+#: bytes of sinogram rows and slices (float32) in one block, at most: 32 slices of a
+#: 256² volume from 720 angles, and fewer for larger volumes
+BLOCK_BYTES = 34 << 20
+
 class ReconstructParams(Params):
     algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel) or 'fdk' (cone)")
     filter: FilterName = Field("ramp", description="the window applied to the ramp")
@@ -200,7 +204,11 @@ def run(ctx: StageContext) -> dict:
     geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
            "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
     pd = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff}
-    per_chunk = int(p.slices_per_chunk or ctx.default_chunks((nz, ny, nx))[0])
+    # a block of slices reads every angle and column of its rows: bound its bytes
+    # (sinogram rows and slices, float32), so that a task's memory does not grow with the volume
+    slice_bytes = (n_angles * n_det + ny * nx) * 4
+    per_chunk = int(p.slices_per_chunk or max(1, min(ctx.default_chunks((nz, ny, nx))[0],
+                                                     BLOCK_BYTES // slice_bytes)))
     z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
 
     blocks = []
