@@ -46,6 +46,11 @@ from .kernels import watershed as ws
 CROSS_3D = ndi.generate_binary_structure(3, 1)
 
 
+#: bytes of int64 region labels in one slab of whole slices, at most
+#: (32 slices of 256²; 8 slices of 512²)
+SLAB_BYTES = 16 << 20
+
+
 class Executor:
     """Where chunked work is computed and where its intermediates are stored.
 
@@ -495,7 +500,9 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
     -------
     (markers, n_markers, k): int64 markers chunked like ``obj``, how many, and the largest number
     """
-    z = obj.chunks[0][0]
+    # slabs of whole slices, thinner for larger slices: a slab's int64 regions
+    # stay within SLAB_BYTES, so the task's memory does not grow with the volume
+    z = max(1, min(obj.chunks[0][0], SLAB_BYTES // (8 * obj.shape[1] * obj.shape[2])))
     slabs = obj.rechunk((z, obj.shape[1], obj.shape[2]))
     local = slabs.map_blocks(_slab_regions, depth=opts.neck_depth, dtype=np.int64)
     regions, n = unique_numbering(local, ex)

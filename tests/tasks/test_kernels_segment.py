@@ -107,6 +107,17 @@ def test_chunked_pipeline_matches_one_chunk(ex, name, mode):
     assert agreement(lab, ref) >= 0.999 and agreement(ref, lab) >= 0.999
 
 
+def test_thin_slabs_give_the_same_markers(ex, monkeypatch):
+    """Large slices make thinner slabs (SLAB_BYTES): 2 slices a slab, thinner than the links' reach."""
+    v, _ = hand_like(48)
+    opts = ws.SegmentOptions(mode="3d")
+    ref, _ = ws.segment_array(v, opts)
+    monkeypatch.setattr(chunked, "SLAB_BYTES", 2 * 8 * 48 * 48)
+    lab, _ = chunked.segment(da.from_array(v, chunks=24), ex, opts)
+    lab = lab.compute()
+    assert agreement(lab, ref) >= 0.999 and agreement(ref, lab) >= 0.999
+
+
 def _scores(labels, truth):
     n_t, n_s = int(truth.max()), int(labels.max())
     return labelling.score(labelling.contingency_block(truth, labels, n_truth=n_t, n_labels=n_s))
