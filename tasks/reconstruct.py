@@ -58,7 +58,9 @@ class ReconstructParams(Params):
                           "'auto', or none for the scan's own")
     shape: tuple[int, int, int] | None = Field(None, description="volume shape (z, y, x); the scan's by default")
     voxel_mm: float | None = Field(None, gt=0, description="voxel size in mm; the scan's by default")
-    slices_per_chunk: int | None = Field(None, ge=1, description="slices per chunk; the workflow's z chunk by default")
+    slices_per_chunk: int | None = Field(None, ge=1, description="slices per compute block; by default the "
+                                         "workflow's z chunk (fewer for large slices); the volume is stored "
+                                         "in the workflow's chunks")
 
 
 def reconstruct_slice(
@@ -242,7 +244,9 @@ def run(ctx: StageContext) -> dict:
             "cutoff_convention": "fraction of the Nyquist frequency (ASTRA FilterD)",
             "center_col": center, "center_mode": "auto" if p.center == "auto" else (
                 "scan" if p.center is None else "given"), "beam": beam, "unit": "1/mm"}
-    ctx.write_array("volume", volume, chunks=(per_chunk, ny, nx), dtype="float32", main=True,
+    # stored in the workflow's chunks, whatever the compute blocks: the stages
+    # downstream then work on chunks of the same size at every volume size
+    ctx.write_array("volume", volume, chunks=ctx.default_chunks((nz, ny, nx)), dtype="float32", main=True,
                     attrs=info, image={"axes": ("z", "y", "x"), "scale": [voxel] * 3, "translation": origin})
     grp = ctx.group()
     grp.attrs.update({"geometry": g, "reconstruction": info, **({"scanner": attrs["scanner"]}
