@@ -46,6 +46,7 @@ from .store import (
     STALE_AFTER_S,
     Store,
     _process_start,
+    holder_process_gone,
     now_iso,
 )
 
@@ -96,13 +97,9 @@ class ObjectLock:
         if seen is None:
             return False, "gone", None
         info, etag, age = seen
-        if info.get("host") == socket.gethostname():
-            start = _process_start(int(info.get("pid", -1)))
-            if start is None:
-                return True, f"process {info.get('pid')} is gone", etag
-            recorded = info.get("process_start")
-            if recorded is not None and abs(start - recorded) > 1.0:
-                return True, f"process {info.get('pid')} was restarted", etag
+        gone = holder_process_gone(info)
+        if gone:
+            return True, gone, etag
         if age > STALE_AFTER_S:
             return True, f"no renewal for {age:.0f} s", etag
         return False, "held", etag

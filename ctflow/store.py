@@ -108,6 +108,19 @@ def _process_start(pid: int) -> float | None:
         return None
 
 
+def holder_process_gone(info: dict[str, Any]) -> str | None:
+    """Why a lock's holder is known dead (its process on this host is gone or was restarted), or None."""
+    if info.get("host") != socket.gethostname():
+        return None
+    start = _process_start(int(info.get("pid", -1)))
+    if start is None:
+        return f"process {info.get('pid')} is gone"
+    recorded = info.get("process_start")
+    if recorded is not None and abs(start - recorded) > 1.0:
+        return f"process {info.get('pid')} was restarted"
+    return None
+
+
 class Lock:
     """An exclusive lock on one store entry, safe across processes and hosts.
 
@@ -164,13 +177,9 @@ class Lock:
         if info is None:
             # being written right now, or left half-written by a crash
             return (age > 5.0), "unreadable"
-        if info.get("host") == socket.gethostname():
-            start = _process_start(int(info.get("pid", -1)))
-            if start is None:
-                return True, f"process {info.get('pid')} is gone"
-            recorded = info.get("process_start")
-            if recorded is not None and abs(start - recorded) > 1.0:
-                return True, f"process {info.get('pid')} was restarted"
+        gone = holder_process_gone(info)
+        if gone:
+            return True, gone
         if age > STALE_AFTER_S:
             return True, f"no heartbeat for {age:.0f} s"
         return False, "held"
