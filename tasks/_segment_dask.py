@@ -27,6 +27,7 @@ so a worker holds a few chunks with their halos, never the volume.
 from __future__ import annotations
 
 import itertools
+import math
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -81,19 +82,39 @@ class Executor:
         for i in range(0, len(collections), size):
             yield from self._compute(collections[i:i + size])
 
-    def persist(self, name: str, arr: da.Array) -> da.Array:
-        """Write ``arr`` to zarr in the scratch directory; return it read back lazily."""
+    def persist(self, name: str, arr: da.Array, *, chunks: tuple[int, ...] | None = None) -> da.Array:
+        """Write ``arr`` to zarr in the scratch directory; return it read back lazily.
+
+        With ``chunks`` the result is read back in those (regular) chunks
+        instead of ``arr``'s: the zarr chunks are then the common divisors of
+        both, so each of ``arr``'s blocks writes whole zarr chunks and each
+        block read back reads only its own bytes. That is a rechunk through
+        the disk, whose memory is a block's, where ``arr.rechunk(chunks)`` would
+        hold every block of ``arr`` that a row of new blocks touches.
+        """
         import zarr
 
-        path = str(self.root / f"{name}-{uuid.uuid4().hex[:8]}.zarr")
-        chunks = tuple(c[0] for c in arr.chunks)
+        path = str(self.new_path(name))
+        stored = tuple(c[0] for c in arr.chunks)
+        if chunks is not None:
+            stored = tuple(math.gcd(a, b) for a, b in zip(stored, chunks, strict=True))
         # scratch is written once and read a few times: uncompressed, it costs no codec time
-        zarr.create_array(store=path, shape=arr.shape, chunks=chunks, dtype=arr.dtype, fill_value=0,
+        zarr.create_array(store=path, shape=arr.shape, chunks=stored, dtype=arr.dtype, fill_value=0,
                           compressors=None, zarr_format=3)
         regions = _block_regions(arr.chunks)
         writes = [dask.delayed(_write_block)(path, b, r) for b, r in zip(arr.to_delayed().ravel(), regions, strict=True)]
         self.compute(writes)
-        out = da.from_zarr(path, chunks=arr.chunks)
+        out = da.from_zarr(path, chunks=arr.chunks if chunks is None else chunks)
+        self._paths[out.name] = path
+        return out
+
+    def new_path(self, name: str):
+        """A fresh scratch path for a zarr array named after ``name``."""
+        return self.root / f"{name}-{uuid.uuid4().hex[:8]}.zarr"
+
+    def adopt(self, path: str, chunks) -> da.Array:
+        """A scratch zarr written by tasks of the caller's own, read back lazily (and dropped with the rest)."""
+        out = da.from_zarr(path, chunks=chunks)
         self._paths[out.name] = path
         return out
 
@@ -387,16 +408,33 @@ def face_pairs(labels: da.Array, ex: Executor, *, axes: Sequence[int] = (0, 1, 2
     for ab in ex.batches([da.stack([a, b]) for _, a, b in planes]):
         a, b = ab[0], ab[1]
         offsets = itertools.product((-1, 0, 1), repeat=2) if shifts else [(0, 0)]
+        plane = []
         for d0, d1 in offsets:
             sa = tuple(slice(max(0, -d), a.shape[k] - max(0, d)) for k, d in enumerate((d0, d1)))
             sb = tuple(slice(max(0, d), a.shape[k] + min(0, d)) for k, d in enumerate((d0, d1)))
             pa, pb = a[sa], b[sb]
             both = (pa > 0) & (pb > 0)
             if both.any():
-                pairs.append(np.stack([pa[both], pb[both]], axis=1))
+                plane.append(distinct_pairs(pa[both], pb[both]))
+        # a face of a large component repeats one pair for every voxel: keep each pair once per
+        # face, so that what is held grows with the pairs, not with the faces' area
+        if plane:
+            pairs.append(distinct_pairs(*np.concatenate(plane).T))
     if not pairs:
         return np.zeros((0, 2), dtype=np.int64)
-    return np.unique(np.concatenate(pairs), axis=0)
+    return distinct_pairs(*np.concatenate(pairs).T)
+
+
+def distinct_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The distinct rows of ``(a, b)`` (labels >= 0), sorted: (P, 2) int64."""
+    a = np.asarray(a, dtype=np.int64).ravel()
+    b = np.asarray(b, dtype=np.int64).ravel()
+    if not len(a):
+        return np.zeros((0, 2), dtype=np.int64)
+    if max(int(a.max()), int(b.max())) < 2**31:
+        key = np.unique((a << 32) | b)
+        return np.stack([key >> 32, key & 0xFFFFFFFF], axis=1)
+    return np.unique(np.stack([a, b], axis=1), axis=0)
 
 
 def union_lut(n: int, pairs: np.ndarray) -> tuple[np.ndarray, int]:
@@ -465,14 +503,58 @@ def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
 # ------------------------------------------------------------------ watershed
 
 
-def _ws_block(grad, markers, mask, *, mode):
-    return ws.watershed(grad, markers, mask, mode=mode)
+def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mode):
+    """One chunk: the gradient and the watershed of its box grown by ``halo``; its centre written to ``out``.
+
+    Everything is read from the scratch zarrs and the result written there, so
+    the task holds one box and the graph has no edges between chunks (a
+    ``map_overlap`` of the gradient and then of the watershed keeps a row of
+    neighbouring gradient blocks alive per block, a row that grows with the
+    volume's cross-section).
+    """
+    import zarr
+
+    lo, hi = _box(loc, starts, chunks, halo, shape)
+    # the gradient's own halo of one voxel, clipped at the array's faces as map_overlap's boundary="none" is
+    glo = [max(0, a - 1) for a in lo]
+    ghi = [min(n, b + 1) for b, n in zip(hi, shape, strict=True)]
+    v = zarr.open_array(volume, mode="r")[tuple(slice(a, b) for a, b in zip(glo, ghi, strict=True))]
+    inner = tuple(slice(a - g, b - g) for a, b, g in zip(lo, hi, glo, strict=True))
+    grad = morphology.morphological_gradient(v, mode=mode)[inner]
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    m = zarr.open_array(markers, mode="r")[box]
+    o = zarr.open_array(mask, mode="r")[box]
+    regions = ws.watershed(grad, m, o, mode=mode)
+    centre = tuple(slice(starts[a][loc[a]] - lo[a], starts[a][loc[a]] - lo[a] + chunks[a][loc[a]]) for a in range(3))
+    region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + chunks[a][loc[a]]) for a in range(3))
+    zarr.open_array(out, mode="r+")[region] = regions[centre]
+    return 1
 
 
-def watershed(grad: da.Array, markers: da.Array, mask: da.Array, *, mode: str, halo: int) -> da.Array:
-    """Marker-controlled watershed per chunk plus ``halo`` voxels, from global markers."""
-    return da.map_overlap(_ws_block, grad, markers, mask, depth=(0, halo, halo) if mode == "2d" else halo,
-                          boundary="none", dtype=np.int64, mode=mode, trim=True)
+def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor, *, mode: str,
+              halo: int) -> da.Array:
+    """Marker-controlled watershed of the gradient of ``volume``, per chunk plus ``halo`` voxels, from global markers.
+
+    ``volume``, ``markers`` and ``mask`` must be persisted by ``ex`` with the
+    same chunks; the result is too. In 2D mode the halo is in-plane only.
+    """
+    sources = [ex.path_of(a) for a in (volume, markers, mask)]
+    if None in sources or not (volume.chunks == markers.chunks == mask.chunks):
+        raise ValueError("watershed: volume, markers and mask must be persisted arrays with the same chunks")
+    out = str(ex.new_path("regions"))
+    import zarr
+
+    zarr.create_array(store=out, shape=volume.shape, chunks=tuple(c[0] for c in volume.chunks), dtype=np.int64,
+                      fill_value=0, compressors=None, zarr_format=3)
+    chunks = volume.chunks
+    starts = [np.concatenate([[0], np.cumsum(c)[:-1]]).astype(int).tolist() for c in chunks]
+    depth = (0, halo, halo) if mode == "2d" else (halo, halo, halo)
+    tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], mask=sources[2], out=out,
+                                    starts=starts, chunks=chunks, shape=volume.shape, halo=depth, mode=mode,
+                                    dask_key_name=f"watershed-{'-'.join(map(str, loc))}-{uuid.uuid4().hex[:8]}")
+             for loc in np.ndindex(*volume.numblocks)]
+    ex.compute(tasks)
+    return ex.adopt(out, chunks)
 
 
 # ------------------------------------------------------------------ 3D markers
@@ -528,7 +610,9 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
     inplane = ws.sum_pairs([p[1] for p in parts])
     sizes = np.sum([p[2] for p in parts], axis=0)
     lut = ws.link_objects(overlaps, inplane, sizes, fraction=opts.fragment_fraction)
-    linked = regions.map_blocks(_apply_lut, lut=lut, dtype=np.int64).rechunk(obj.chunks)
+    # back to obj's chunks through the disk: a rechunk of slabs would hold a row of them per chunk
+    linked = ex.persist("linked", regions.map_blocks(_apply_lut, lut=lut, dtype=np.int64),
+                        chunks=tuple(c[0] for c in obj.chunks))
     core = erosion(obj, radius=opts.marker_erosion, mode="3d")
     marked = da.where(core, linked, 0)
     k = int(lut.max())
@@ -562,6 +646,10 @@ def _slab_2d(volume, grey, *, t_env, t_obj, opts):
 def _recon_2d(volume, *, radius):
     return morphology.reconstruct_by_erosion(morphology.grey_dilation(volume, radius=radius, mode="2d"),
                                              volume, mode="2d")
+
+
+def _peel_block(regions, volume, envelope, *, level):
+    return ws.peel(regions, volume, envelope, level=level)
 
 
 def _final_block(regions, env, *, lut):
@@ -630,16 +718,21 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         (count,) = ex.compute([(regions > 0).sum()])
         info.extra["objects_voxels"] = int(count)
     else:
-        obj = env_raw & (grey > t_obj)
+        t_ext = ws.extent_level(opts, after_env, edges, t_obj)
+        info.extra["t_extent"] = t_ext
+        obj = env_raw & (grey > (t_obj if t_ext is None else t_ext))
         if opts.fill_holes:
             obj = fill_holes(obj, ex, mode=mode)
         obj = ex.persist("objects", obj)
-        (count,) = ex.compute([obj.sum()])
+        (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
-            grad = gradient(volume, mode=mode)
-            regions = ex.persist("regions", watershed(grad, markers, obj, mode=mode, halo=watershed_halo))
+            regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
+            if t_ext is not None:
+                regions = ex.persist("peeled", da.map_overlap(
+                    _peel_block, regions, volume, env, depth=ws.PEEL_DEPTH, boundary="none", dtype=np.int64,
+                    level=t_obj))
         else:
             regions, k = components(obj, ex)
     lut = ws.size_lut(sizes(regions, k, ex), min_size=opts.min_size)

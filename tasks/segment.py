@@ -73,6 +73,11 @@ class SegmentParams(Params):
     threshold: Literal["multi-otsu", "otsu", "valley"] | float = Field(
         "multi-otsu", description="objects' threshold on the reconstructed volume inside the envelope: "
         "'multi-otsu' (the upper of three classes), 'otsu', 'valley' or a number in 1/mm")
+    extent_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
+        "multi-otsu", description="3d watershed: the reconstructed volume above this (at most 'threshold') is "
+        "the objects' extent, cavities filled by the reconstruction included; within 2 voxels of the envelope, "
+        "voxels below 'threshold' are then peeled off: 'multi-otsu' (the lower of three classes), 'otsu', "
+        "'valley', a number in 1/mm, or 'none' (the extent is the objects' threshold)")
     envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
         "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
     min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")
@@ -92,7 +97,8 @@ class SegmentParams(Params):
                                  threshold=self.threshold, envelope_threshold=env, min_size=self.min_size,
                                  fill_holes=self.fill_holes, marker_erosion=self.marker_erosion,
                                  marker_min_size=self.marker_min_size, neck_depth=self.neck_depth,
-                                 fragment_fraction=self.fragment_fraction)
+                                 fragment_fraction=self.fragment_fraction,
+                                 extent_threshold=None if self.extent_threshold == "none" else self.extent_threshold)
 
 
 # ------------------------------------------------------------------ checks shared by the API and the stage
@@ -173,7 +179,7 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
                    threshold: str | float = "multi-otsu", envelope_threshold: str | float = "multi-otsu",
                    min_size: int = 100, fill_holes: bool = True, marker_erosion: int = 1,
                    marker_min_size: int = 8, neck_depth: float = 1.0, fragment_fraction: float = 0.2,
-                   corrections: dict | None = None) -> np.ndarray:
+                   extent_threshold: str | float = "multi-otsu", corrections: dict | None = None) -> np.ndarray:
     """Segment an in-memory CT volume with the study's morphological watershed.
 
     Parameters
@@ -184,8 +190,9 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
     mode : "3d" | "2d"
     method : "morphological" | "threshold"
     texture_radius : voxels, the grey-scale dilation's radius
-    threshold, envelope_threshold : "otsu", "valley" (and "multi-otsu",
-        "none" for the envelope) or a number in the volume's unit
+    threshold, envelope_threshold, extent_threshold : "otsu", "valley",
+        "multi-otsu" (and "none" for the envelope and the extent) or a number
+        in the volume's unit
     min_size : voxels; fill_holes : bool
     marker_erosion, marker_min_size : voxels
     corrections : ``{"drop": [...], "merge": [[...]], "split": [{"label": 2,
@@ -211,7 +218,8 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
     p = SegmentParams(mode=mode, method=method, texture_radius=texture_radius, threshold=threshold,
                       envelope_threshold=envelope_threshold, min_size=min_size, fill_holes=fill_holes,
                       marker_erosion=marker_erosion, marker_min_size=marker_min_size, neck_depth=neck_depth,
-                      fragment_fraction=fragment_fraction, corrections=corrections or {})
+                      fragment_fraction=fragment_fraction, extent_threshold=extent_threshold,
+                      corrections=corrections or {})
     v = np.asarray(volume, dtype=np.float32)
     labels, info = ws.segment_array(v, p.options())
     _check_found(info, p, int((labels >= 2).any()))

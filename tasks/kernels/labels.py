@@ -176,6 +176,8 @@ def split_patch(labels: np.ndarray, gradient: np.ndarray, split: Split, *, origi
             raise ValueError(f"{key}.seeds[{j}] = {list(seed)}: not inside label {split.label}{was}")
         markers[loc] = split.label if j == 0 else first_new + j - 1
     pieces = sk_watershed(gradient, markers, mask=inside)
+    # parts of the label that no seed reaches (not connected to one inside the patch) keep the label
+    pieces = np.where(pieces > 0, pieces, split.label)
     return np.where(inside, pieces, labels).astype(np.int64)
 
 

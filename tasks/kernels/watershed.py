@@ -7,11 +7,16 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    fills the dark texture enclosed by bright structure (marrow between
    trabeculae, inside a cortical shell) and turns a unimodal bone histogram
    bimodal;
-2. the *envelope* ``E = v > t_env`` (air against material) and the *objects* mask
-   ``O = E & (R > t_obj)``; ``t_env`` is by default the lower, ``t_obj`` the
-   upper of the three-class Otsu thresholds (of ``v``; of ``R`` inside ``E``):
-   air | tissue or part | bone or insert, and tissue | partial volume and
-   streaks | bone or insert;
+2. the *envelope* ``E = v > t_env`` (air against material) and the objects'
+   *extent* ``O = E & (R > t_ext)``; ``t_env`` is by default the lower of the
+   three-class Otsu thresholds of ``v`` (air | tissue or part | bone or
+   insert); of those of ``R`` inside ``E`` (tissue | marrow that the
+   reconstruction lifted, partial volume | bone or insert) ``t_ext`` is the
+   lower and ``t_obj`` the upper. The extent takes in the filled marrow even
+   where a thin, blurred end cap leaves the cortex open (binary hole filling
+   fails there), at the cost of the partial-volume voxels around the surface:
+   step 7 peels those. With ``extent_threshold=None`` the extent is
+   ``E & (R > t_obj)`` and nothing is peeled;
 3. ``fill_holes`` on both masks; envelope components under ``min_size`` go;
 4. markers, one per object even where two objects touch (a blurred 1.5-voxel
    gap leaves no dip in ``v``, only a neck in ``O``): in each slice, the
@@ -28,7 +33,9 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    plateaus hide the edges);
 6. a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D):
    lines on the gradient's crests between the markers;
-7. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
+7. the surface (:func:`peel`): within two voxels of the envelope, object
+   voxels under ``t_obj``, the half height between tissue and bone, go;
+8. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
 ``mode="2d"`` does steps 1 and 3–6 slice by slice (footprints are discs in
@@ -70,6 +77,7 @@ class SegmentOptions:
     marker_min_size: int = 8
     neck_depth: float = 1.0
     fragment_fraction: float = 0.2
+    extent_threshold: str | float | None = "multi-otsu"
 
 
 @dataclass
@@ -225,7 +233,14 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         env = drop_small(lab, n, opts.min_size) > 0
     info = SegmentInfo(edges=edges, before=before, after=thresholds.histogram(grey, edges),
                        t_envelope=t_env, t_objects=t_obj)
-    info.extra["objects_voxels"] = int(obj.sum())
+    t_ext = extent_level(opts, after, edges, t_obj)
+    info.extra["t_extent"] = t_ext
+    if t_ext is not None:
+        obj = env & (grey > t_ext)
+        if opts.fill_holes:
+            obj = morphology.fill_holes(obj, mode=mode)
+    # what the objects' threshold finds (the extent alone does not make an object)
+    info.extra["objects_voxels"] = int((obj & (grey > t_obj)).sum())
     if method_uses_watershed(opts):
         if mode == "2d":
             markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
@@ -235,6 +250,8 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         info.n_markers = int(len(np.unique(markers)) - 1)
         grad = morphology.morphological_gradient(v, mode=mode)
         regions = watershed(grad, markers, obj, mode=mode)
+        if t_ext is not None:
+            regions = peel(regions, v, env, level=t_obj)
         if mode == "2d":
             regions, _ = link_slices(regions)
     else:
@@ -243,6 +260,44 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     labels = lut[regions]
     labels = np.where(labels > 0, labels, np.where(env, 1, 0)).astype(np.uint32)
     return labels, info
+
+
+def extent_level(opts: SegmentOptions, after: np.ndarray, edges: np.ndarray, t_obj: float) -> float | None:
+    """The objects' extent threshold on the reconstructed volume (3D watershed only), at most ``t_obj``.
+
+    ``None`` (option ``None``, 2D mode or the threshold method): the objects'
+    threshold is their extent, and nothing is peeled.
+    """
+    if opts.extent_threshold is None or opts.mode == "2d" or not method_uses_watershed(opts):
+        return None
+    return min(thresholds.pick(opts.extent_threshold, after, edges), t_obj)
+
+
+#: voxels: how deep :func:`peel` reaches into the objects from the envelope
+PEEL_DEPTH = 2
+
+
+def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level: float,
+         depth: int = PEEL_DEPTH) -> np.ndarray:
+    """Drop the objects' voxels within ``depth`` voxels (6-connected) of the envelope where ``volume < level``.
+
+    The objects' extent comes from the lower threshold, which takes in the
+    cavities that the reconstruction filled, but at a blurred surface it
+    also takes the partial-volume voxels outside it. Near the envelope
+    (tissue around a bone, metal around an insert) a voxel belongs to the
+    object when it reaches the objects' threshold ``level``, the half height
+    between the two classes. Surfaces towards air, where the half height is
+    lower, and between two objects are kept; deeper voxels (marrow) too.
+
+    Parameters
+    ----------
+    regions : (Z, Y, X) int labels, 0 outside the objects
+    volume : (Z, Y, X) float, the attenuation
+    envelope : (Z, Y, X) bool
+    """
+    obj = regions > 0
+    near = ndi.binary_dilation(envelope & ~obj, structure=ndi.generate_binary_structure(3, 1), iterations=depth)
+    return np.where(obj & near & (volume < level), 0, regions)
 
 
 def markers_3d(objects: np.ndarray, opts: SegmentOptions) -> np.ndarray:

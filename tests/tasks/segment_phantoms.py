@@ -83,3 +83,23 @@ def part_like(n: int = 48, *, noise: float = 0.002, seed: int = 1):
     truth[insert & part] = 2
     vol = ndi.gaussian_filter(mu, 0.5) + rng.normal(0, noise, shape)
     return vol.astype(np.float32), truth
+
+
+def bone_tube(n: int = 48, *, blur: float = 1.2, noise: float = 0.002, seed: int = 0):
+    """A hollow bone in tissue whose end caps are one voxel thick: (volume, truth).
+
+    Blurred, the caps stay below the objects' threshold, so the cortex at
+    that threshold is an open tube and binary hole filling leaves the marrow
+    (as dark as the tissue) out, as in the simulator's hands at 256^3.
+    """
+    z, y, x = np.indices((n, n, n), dtype=np.float32)
+    c = (n - 1) / 2
+    r = np.hypot(y - c, x - c)
+    bone = (r <= 0.19 * n) & (np.abs(z - c) <= n / 3)
+    marrow = (r <= 0.19 * n - 1.5) & (np.abs(z - c) <= n / 3 - 1)
+    tissue = (np.abs(y - c) < 0.42 * n) & (np.abs(x - c) < 0.42 * n) & (np.abs(z - c) < 0.44 * n)
+    mu = np.where(tissue, 0.04, 0.0)
+    mu = np.where(bone & ~marrow, 0.20, mu).astype(np.float32)
+    vol = ndi.gaussian_filter(mu, blur) + np.random.default_rng(seed).normal(0, noise, mu.shape)
+    truth = np.where(bone, 2, np.where(tissue, 1, 0)).astype(np.uint32)
+    return vol.astype(np.float32), truth

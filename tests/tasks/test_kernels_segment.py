@@ -11,7 +11,7 @@ from ctflow.tasks.kernels import labels as labelling
 from ctflow.tasks.kernels import morphology, thresholds
 from ctflow.tasks.kernels import watershed as ws
 from scipy import ndimage as ndi
-from segment_phantoms import hand_like, part_like
+from segment_phantoms import bone_tube, hand_like, part_like
 from skimage.morphology import reconstruction
 
 
@@ -87,8 +87,9 @@ def test_chunked_watershed_agrees_with_single_array(hand, ex):
     markers, _ = ws.markers_from_mask(obj, mode="3d", erosion=1, min_size=8)
     grad = morphology.morphological_gradient(grey)
     ref = ws.watershed(grad, markers, obj)
-    out = chunked.watershed(da.from_array(grad, chunks=16), da.from_array(markers, chunks=16),
-                            da.from_array(obj, chunks=16), mode="3d", halo=8).compute()
+    grey_c, markers_c, obj_c = (ex.persist(name, da.from_array(a, chunks=16))
+                                for name, a in (("grey", grey), ("markers", markers), ("objects", obj)))
+    out = chunked.watershed(grey_c, markers_c, obj_c, ex, mode="3d", halo=8).compute()
     frac = float((out == ref).mean())
     assert frac >= 0.999, f"chunked watershed agrees on {100 * frac:.4f} % of voxels"
 
@@ -210,3 +211,43 @@ def test_correction_lut():
         labelling.correction_lut(sizes, merge=[[3, 9]])
     with pytest.raises(ValueError, match=r"corrections.drop\[0\] = 7"):
         labelling.correction_lut(sizes, drop=[7])
+
+
+def test_extent_takes_in_the_marrow_behind_thin_end_caps():
+    """The lower threshold closes a cortex whose blurred end caps miss the objects' threshold; the peel
+    then puts the surface back at the half height: the whole bone, where the objects' threshold alone
+    gives its open tube."""
+    v, truth = bone_tube(48)
+    new = _scores(ws.segment_array(v, ws.SegmentOptions(min_size=50))[0], truth)
+    old = _scores(ws.segment_array(v, ws.SegmentOptions(min_size=50, extent_threshold=None))[0], truth)
+    assert new["dice"]["2"] >= 0.97 and new["split"] == 0, new
+    assert old["dice"]["2"] < 0.5, old
+
+
+def test_peel_keeps_faces_towards_air_and_between_objects():
+    regions = np.zeros((1, 1, 8), dtype=np.int64)
+    regions[0, 0, 1:7] = [2, 2, 2, 3, 3, 3]
+    volume = np.full(regions.shape, 0.05, dtype=np.float32)
+    envelope = np.zeros(regions.shape, dtype=bool)
+    envelope[0, 0, 7] = True  # tissue on the right only; air on the left
+    out = ws.peel(regions, volume, envelope, level=0.1, depth=2)
+    # two voxels go on the tissue side, none on the air side, none between the objects
+    np.testing.assert_array_equal(out[0, 0], [0, 2, 2, 2, 3, 0, 0, 0])
+
+
+def test_distinct_pairs_matches_numpy():
+    rng = np.random.default_rng(3)
+    a, b = rng.integers(0, 6, 500), rng.integers(0, 6, 500)
+    np.testing.assert_array_equal(chunked.distinct_pairs(a, b), np.unique(np.stack([a, b], 1), axis=0))
+    big = np.array([2**40, 5, 2**40]), np.array([1, 2**33, 1])
+    np.testing.assert_array_equal(chunked.distinct_pairs(*big), [[5, 2**33], [2**40, 1]])
+
+
+def test_persist_in_other_chunks_goes_through_the_disk(ex):
+    import zarr
+
+    x = da.from_array(np.arange(12 * 20 * 20).reshape(12, 20, 20), chunks=(4, 20, 20))
+    y = ex.persist("slabs", x, chunks=(6, 10, 10))
+    assert y.chunks == ((6, 6), (10, 10), (10, 10))
+    assert zarr.open_array(ex.path_of(y), mode="r").chunks == (2, 10, 10)
+    np.testing.assert_array_equal(y.compute(), x.compute())
