@@ -500,6 +500,21 @@ def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
     return da.map_blocks(_fill_block, mask, bg, keep_bg=outside, dtype=bool)
 
 
+def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
+    """Chunked :func:`.kernels.watershed.fill_slices` on slabs of whole slices (both arrays persisted by ``ex``).
+
+    The slabs are read straight from the scratch zarrs and the result goes
+    back to the chunks of ``extent`` through the disk; a slab holds at most
+    :data:`SLAB_BYTES` of int64 hole labels.
+    """
+    z = max(1, min(extent.chunks[0][0], SLAB_BYTES // (8 * extent.shape[1] * extent.shape[2])))
+    slabs = (z, extent.shape[1], extent.shape[2])
+    e = da.from_zarr(ex.path_of(extent), chunks=slabs)
+    v = da.from_zarr(ex.path_of(envelope), chunks=slabs)
+    filled = da.map_blocks(ws.fill_slices, e, v, dtype=bool)
+    return ex.persist("extent", filled, chunks=tuple(c[0] for c in extent.chunks))
+
+
 # ------------------------------------------------------------------ watershed
 
 
@@ -724,6 +739,8 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         if opts.fill_holes:
             obj = fill_holes(obj, ex, mode=mode)
         obj = ex.persist("objects", obj)
+        if t_ext is not None and opts.fill_holes:
+            obj = fill_slices(obj, env, ex)
         (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts):

@@ -238,7 +238,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     if t_ext is not None:
         obj = env & (grey > t_ext)
         if opts.fill_holes:
-            obj = morphology.fill_holes(obj, mode=mode)
+            obj = fill_slices(morphology.fill_holes(obj, mode=mode), env)
     # what the objects' threshold finds (the extent alone does not make an object)
     info.extra["objects_voxels"] = int((obj & (grey > t_obj)).sum())
     if method_uses_watershed(opts):
@@ -271,6 +271,26 @@ def extent_level(opts: SegmentOptions, after: np.ndarray, edges: np.ndarray, t_o
     if opts.extent_threshold is None or opts.mode == "2d" or not method_uses_watershed(opts):
         return None
     return min(thresholds.pick(opts.extent_threshold, after, edges), t_obj)
+
+
+def fill_slices(extent: np.ndarray, envelope: np.ndarray) -> np.ndarray:
+    """``extent`` with the holes of each (y, x) slice filled that are envelope throughout.
+
+    A bone's flared end can leave its marrow open to the tissue in 3D, through
+    a cap too thin to survive the blur, yet each slice's cortex is a closed
+    ring: the marrow inside the ring is object. A hole that holds any air (a
+    bore through a part, with its blurred rim) stays a hole.
+
+    Parameters
+    ----------
+    extent, envelope : (Z, Y, X) bool ndarrays
+    """
+    holes = morphology.fill_holes(extent, mode="2d") & ~extent
+    if not holes.any():
+        return extent
+    lab, _ = components(holes, mode="2d")
+    airy = np.unique(lab[holes & ~envelope])
+    return extent | (holes & ~np.isin(lab, airy[airy > 0]))
 
 
 #: voxels: how deep :func:`peel` reaches into the objects from the envelope

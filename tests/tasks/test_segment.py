@@ -156,12 +156,14 @@ def test_mode_2d_and_threshold_baseline_run(wf_path):
 #
 # simulate -> preprocess -> reconstruct (fbp, shepp-logan, cutoff 0.3) -> segment with the shipped
 # defaults, scored by the stage against the scan's truth/labels. Measured with the figures below:
-# hand 64^3 3d: Dice 0.46 / 0.42 / 0.33 / 0.73 / 0.90, three bones merged; 2d: all five merged;
+# hand 64^3 3d: Dice 0.77 / 0.42 / 0.52 / 0.76 / 0.89, two bones merged; 2d: all five merged;
 # industrial 64^3: insert 0.993, part 0.938. At 64^3 the reconstruction (about 3 voxels FWHM) does
 # not resolve the 1.5-voxel gap, nor the 5-voxel bones' shells, so issue 5's bars are not reached
-# there (the xfail tests); at 128^3 every bone gets its own label (Dice 0.84-0.88, none merged).
+# there (the xfail tests); at 128^3 every bone gets its own label (Dice 0.89-0.91, none merged), and
+# at hand.toml's 256^3 the bar is met (0.97-0.98; test_hand_256_3d_meets_issue_5_bar).
 
 QUICK = Path(__file__).parents[2] / "workflows" / "quick.toml"
+HAND = Path(__file__).parents[2] / "workflows" / "hand.toml"
 
 INDUSTRIAL = """
 [workflow]
@@ -257,6 +259,18 @@ def test_hand_64_2d_real_chain_reports_the_studys_merge(hand_chain):
 def test_hand_64_3d_meets_issue_5_bar(hand_chain):
     s = _score(_run_seg(hand_chain))
     assert s["merged"] == 0 and s["split"] == 0 and s["min_object_dice"] >= 0.95, s
+
+
+def test_hand_256_3d_meets_issue_5_bar(tmp_path):
+    """hand.toml's 256^3 hand from the scan on, parallel beam with 360 angles to keep the test short
+    (the shipped fan beam with 720 gives the same figures to 0.01): every bone its own label, Dice >= 0.95."""
+    path = tmp_path / "hand.toml"
+    path.write_text(HAND.read_text().replace('store = ".ctflow"', f'store = "{tmp_path / "store"}"'))
+    s = _score(_run_seg(path, {"scan.geometry": "parallel", "scan.angles": 360}))
+    assert s["scored"] and s["truth_objects"] == 5 and s["merged"] == 0 and s["split"] == 0, s
+    assert len({s["best_match"][str(t)] for t in range(2, 7)}) == 5
+    assert s["min_object_dice"] >= 0.95, s
+    assert s["dice"]["1"] >= 0.98  # the soft tissue
 
 
 def test_industrial_small_real_chain(industrial_chain):
