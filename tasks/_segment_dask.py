@@ -663,6 +663,47 @@ def _recon_2d(volume, *, radius):
                                              volume, mode="2d")
 
 
+def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> da.Array:
+    """Chunked :func:`.kernels.watershed.drop_fragments`: exact.
+
+    Each chunk's pieces (face-connected voxels of one label) are numbered over
+    the array, pieces of the same label that face each other across chunk
+    faces are joined (union-find), and the joined pieces under ``min_size``
+    voxels go.
+    """
+    local = regions.map_blocks(_pieces_block, dtype=np.int64)
+    pieces, n = unique_numbering(local, ex)
+    (tables,) = ex.compute([da.map_blocks(_piece_labels_block, pieces, regions, dtype=object, chunks=(1, 1, 1))])
+    label_of = np.zeros(n + 1, dtype=np.int64)
+    for ids, labels in np.asarray(tables).ravel():
+        label_of[ids] = labels
+    pairs = face_pairs(pieces, ex, shifts=False)
+    pairs = pairs[label_of[pairs[:, 0]] == label_of[pairs[:, 1]]] if len(pairs) else pairs
+    lut, k = union_lut(n, pairs)
+    joined = np.bincount(lut, weights=sizes(pieces, n, ex), minlength=k + 1)
+    keep = joined[lut] >= min_size
+    keep[0] = False
+    return ex.persist("kept", da.map_blocks(_keep_block, regions, pieces, keep=keep, dtype=np.int64))
+
+
+def _pieces_block(regions):
+    from skimage.measure import label
+
+    return label(regions, background=0, connectivity=1).astype(np.int64)
+
+
+def _piece_labels_block(pieces, regions):
+    both = np.unique(np.stack([pieces.ravel(), regions.ravel()], axis=1), axis=0)
+    both = both[both[:, 0] > 0]
+    out = np.empty((1, 1, 1), dtype=object)
+    out[0, 0, 0] = (both[:, 0], both[:, 1])
+    return out
+
+
+def _keep_block(regions, pieces, *, keep):
+    return np.where(keep[pieces], regions, 0)
+
+
 def _peel_block(regions, volume, envelope, *, level):
     return ws.peel(regions, volume, envelope, level=level)
 
@@ -750,6 +791,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 regions = ex.persist("peeled", da.map_overlap(
                     _peel_block, regions, volume, env, depth=ws.PEEL_DEPTH, boundary="none", dtype=np.int64,
                     level=t_obj))
+                regions = drop_fragments(regions, ex, min_size=opts.min_size)
         else:
             regions, k = components(obj, ex)
     lut = ws.size_lut(sizes(regions, k, ex), min_size=opts.min_size)

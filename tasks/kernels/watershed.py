@@ -251,7 +251,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         grad = morphology.morphological_gradient(v, mode=mode)
         regions = watershed(grad, markers, obj, mode=mode)
         if t_ext is not None:
-            regions = peel(regions, v, env, level=t_obj)
+            regions = drop_fragments(peel(regions, v, env, level=t_obj), min_size=opts.min_size)
         if mode == "2d":
             regions, _ = link_slices(regions)
     else:
@@ -318,6 +318,22 @@ def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level
     obj = regions > 0
     near = ndi.binary_dilation(envelope & ~obj, structure=ndi.generate_binary_structure(3, 1), iterations=depth)
     return np.where(obj & near & (volume < level), 0, regions)
+
+
+def drop_fragments(regions: np.ndarray, *, min_size: int) -> np.ndarray:
+    """Set to 0 the pieces of each object (face-connected voxels of one label) under ``min_size`` voxels.
+
+    What the peel cuts loose, or leaves hanging by an edge or a corner, would
+    be a floating part in a hexahedral mesh of that object, whose elements
+    connect through faces.
+    """
+    from skimage.measure import label
+
+    pieces = label(regions, background=0, connectivity=1)
+    sizes = np.bincount(pieces.ravel())
+    keep = sizes >= min_size
+    keep[0] = False
+    return np.where(keep[pieces], regions, 0)
 
 
 def markers_3d(objects: np.ndarray, opts: SegmentOptions) -> np.ndarray:

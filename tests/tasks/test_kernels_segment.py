@@ -251,3 +251,19 @@ def test_persist_in_other_chunks_goes_through_the_disk(ex):
     assert y.chunks == ((6, 6), (10, 10), (10, 10))
     assert zarr.open_array(ex.path_of(y), mode="r").chunks == (2, 10, 10)
     np.testing.assert_array_equal(y.compute(), x.compute())
+
+
+def test_drop_fragments_per_label_face_connected_and_chunked(ex):
+    regions = np.zeros((6, 12, 12), dtype=np.int64)
+    regions[1:5, 1:6, 1:6] = 2          # a bone
+    regions[1:5, 6:11, 1:6] = 3         # its neighbour, face to face
+    regions[2, 7, 7] = 2                # a voxel of 2 inside 3: no face with the rest of 2
+    regions[0, 0, 0] = 2                # one hanging by a corner only
+    out = ws.drop_fragments(regions, min_size=8)
+    assert out[2, 7, 7] == 0 and out[0, 0, 0] == 0
+    assert (out[1:5, 1:6, 1:6] == 2).all() and (out == 3).sum() == (regions == 3).sum() - 0
+    rng = np.random.default_rng(5)
+    noisy = np.where(rng.random((20, 24, 22)) < 0.7, rng.integers(1, 4, (20, 24, 22)), 0)
+    ref = ws.drop_fragments(noisy, min_size=5)
+    got = chunked.drop_fragments(da.from_array(noisy, chunks=(7, 8, 9)), ex, min_size=5).compute()
+    np.testing.assert_array_equal(got, ref)
