@@ -1,8 +1,8 @@
 """Benchmark of the segment stage's pipeline on a 256³ volume (issue 5).
 
 Runs the same morphological pipeline (grey-scale dilation, reconstruction by
-erosion, thresholds, hole filling, markers, gradient, marker-controlled
-watershed) two ways and prints a table:
+erosion, thresholds, hole filling in 3D and per slice, markers, gradient,
+marker-controlled watershed, the surface peel) two ways and prints a table:
 
 * **scikit-image/scipy**: one process, the whole array
   (``skimage.morphology.reconstruction`` for the reconstruction);
@@ -51,12 +51,16 @@ def skimage_pipeline(v: np.ndarray) -> np.ndarray:
     edges = thresholds.histogram_edges(float(v.min()), float(v.max()))
     t_env = thresholds.multi_otsu(thresholds.histogram(v, edges), edges)[0]
     env = v > t_env
-    t_obj = thresholds.multi_otsu(thresholds.histogram(grey, edges, where=env), edges)[1]
-    obj = ndi.binary_fill_holes(env & (grey > t_obj))
+    t_ext, t_obj = thresholds.multi_otsu(thresholds.histogram(grey, edges, where=env), edges)
     env = ndi.binary_fill_holes(env)
+    # the extent (cavities that the reconstruction filled included), its 3D holes, then the slices' holes
+    # that hold no air
+    obj = ndi.binary_fill_holes(env & (grey > t_ext))
+    obj = ws.fill_slices(obj, env)
     markers = ws.markers_3d(obj, ws.SegmentOptions())  # in-plane distance ridges linked along z (scipy, skimage)
     grad = ndi.maximum_filter(v, size=3) - ndi.minimum_filter(v, size=3)
     regions = watershed(grad, markers, mask=obj)
+    regions = ws.peel(regions, v, env, level=t_obj)  # surfaces at the half height
     return np.where(regions > 0, regions + 1, env).astype(np.uint32)
 
 
