@@ -92,15 +92,10 @@ class Executor:
         the disk, whose memory is a block's, where ``arr.rechunk(chunks)`` would
         hold every block of ``arr`` that a row of new blocks touches.
         """
-        import zarr
-
-        path = str(self.new_path(name))
         stored = tuple(c[0] for c in arr.chunks)
         if chunks is not None:
             stored = tuple(math.gcd(a, b) for a, b in zip(stored, chunks, strict=True))
-        # scratch is written once and read a few times: uncompressed, it costs no codec time
-        zarr.create_array(store=path, shape=arr.shape, chunks=stored, dtype=arr.dtype, fill_value=0,
-                          compressors=None, zarr_format=3)
+        path = self.create(name, arr.shape, stored, arr.dtype)
         regions = _block_regions(arr.chunks)
         writes = [dask.delayed(_write_block)(path, b, r) for b, r in zip(arr.to_delayed().ravel(), regions, strict=True)]
         self.compute(writes)
@@ -108,9 +103,15 @@ class Executor:
         self._paths[out.name] = path
         return out
 
-    def new_path(self, name: str):
-        """A fresh scratch path for a zarr array named after ``name``."""
-        return self.root / f"{name}-{uuid.uuid4().hex[:8]}.zarr"
+    def create(self, name: str, shape, chunks, dtype) -> str:
+        """A new, empty scratch zarr array named after ``name`` (filled with 0): its path."""
+        import zarr
+
+        path = str(self.root / f"{name}-{uuid.uuid4().hex[:8]}.zarr")
+        # scratch is written once and read a few times: uncompressed, it costs no codec time
+        zarr.create_array(store=path, shape=shape, chunks=tuple(chunks), dtype=dtype, fill_value=0,
+                          compressors=None, zarr_format=3)
+        return path
 
     def adopt(self, path: str, chunks) -> da.Array:
         """A scratch zarr written by tasks of the caller's own, read back lazily (and dropped with the rest)."""
@@ -183,6 +184,11 @@ def _neighbours(loc, grid, mode):
         q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
         if all(0 <= q[a] < grid[a] for a in range(3)):
             yield q
+
+
+def _chunk_starts(chunks) -> list[list[int]]:
+    """The first index of every chunk along each axis."""
+    return [np.concatenate([[0], np.cumsum(c)[:-1]]).astype(int).tolist() for c in chunks]
 
 
 def _box(loc, starts, chunks, depth, shape):
@@ -281,18 +287,14 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
     -------
     (result, rounds): the result (reading the buffers lazily) and the number of rounds
     """
-    import zarr
-
     mask_path = ex.path_of(mask)
     if mask_path is None:
         mask = ex.persist("mask", mask)
         mask_path = ex.path_of(mask)
     first = ex.persist("recon", da.maximum(marker, mask).astype(mask.dtype))
-    paths = [ex.path_of(first), str(ex.root / f"recon-b-{uuid.uuid4().hex[:8]}.zarr")]
-    zarr.create_array(store=paths[1], shape=first.shape, chunks=tuple(c[0] for c in first.chunks),
-                      dtype=first.dtype, fill_value=0, compressors=None, zarr_format=3)
+    paths = [ex.path_of(first), ex.create("recon-b", first.shape, (c[0] for c in first.chunks), first.dtype)]
     chunks = first.chunks
-    starts = [np.concatenate([[0], np.cumsum(c)[:-1]]).astype(int).tolist() for c in chunks]
+    starts = _chunk_starts(chunks)
     grid = first.numblocks
     depth = morphology.halo(1, mode)
     latest: dict[tuple[int, ...], int] = {}
@@ -500,6 +502,16 @@ def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
     return da.map_blocks(_fill_block, mask, bg, keep_bg=outside, dtype=bool)
 
 
+def slabs_of(arr: da.Array, ex: Executor) -> da.Array:
+    """``arr`` in slabs of whole slices, at most :data:`SLAB_BYTES` of int64 per slab (thinner for larger
+    slices, so that a task's memory does not grow with the volume), read straight from its scratch zarr
+    when ``ex`` persisted it (a rechunk would hold every chunk that a row of slabs touches)."""
+    z = max(1, min(arr.chunks[0][0], SLAB_BYTES // (8 * arr.shape[1] * arr.shape[2])))
+    slabs = (z, arr.shape[1], arr.shape[2])
+    path = ex.path_of(arr)
+    return arr.rechunk(slabs) if path is None else da.from_zarr(path, chunks=slabs)
+
+
 def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
     """Chunked :func:`.kernels.watershed.fill_slices` on slabs of whole slices (both arrays persisted by ``ex``).
 
@@ -507,11 +519,7 @@ def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
     back to the chunks of ``extent`` through the disk; a slab holds at most
     :data:`SLAB_BYTES` of int64 hole labels.
     """
-    z = max(1, min(extent.chunks[0][0], SLAB_BYTES // (8 * extent.shape[1] * extent.shape[2])))
-    slabs = (z, extent.shape[1], extent.shape[2])
-    e = da.from_zarr(ex.path_of(extent), chunks=slabs)
-    v = da.from_zarr(ex.path_of(envelope), chunks=slabs)
-    filled = da.map_blocks(ws.fill_slices, e, v, dtype=bool)
+    filled = da.map_blocks(ws.fill_slices, slabs_of(extent, ex), slabs_of(envelope, ex), dtype=bool)
     return ex.persist("extent", filled, chunks=tuple(c[0] for c in extent.chunks))
 
 
@@ -556,13 +564,9 @@ def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor,
     sources = [ex.path_of(a) for a in (volume, markers, mask)]
     if None in sources or not (volume.chunks == markers.chunks == mask.chunks):
         raise ValueError("watershed: volume, markers and mask must be persisted arrays with the same chunks")
-    out = str(ex.new_path("regions"))
-    import zarr
-
-    zarr.create_array(store=out, shape=volume.shape, chunks=tuple(c[0] for c in volume.chunks), dtype=np.int64,
-                      fill_value=0, compressors=None, zarr_format=3)
+    out = ex.create("regions", volume.shape, (c[0] for c in volume.chunks), np.int64)
     chunks = volume.chunks
-    starts = [np.concatenate([[0], np.cumsum(c)[:-1]]).astype(int).tolist() for c in chunks]
+    starts = _chunk_starts(chunks)
     depth = (0, halo, halo) if mode == "2d" else (halo, halo, halo)
     tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], mask=sources[2], out=out,
                                     starts=starts, chunks=chunks, shape=volume.shape, halo=depth, mode=mode,
@@ -597,11 +601,7 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
     -------
     (markers, n_markers, k): int64 markers chunked like ``obj``, how many, and the largest number
     """
-    # slabs of whole slices, thinner for larger slices: a slab's int64 regions
-    # stay within SLAB_BYTES, so the task's memory does not grow with the volume
-    z = max(1, min(obj.chunks[0][0], SLAB_BYTES // (8 * obj.shape[1] * obj.shape[2])))
-    slabs = obj.rechunk((z, obj.shape[1], obj.shape[2]))
-    local = slabs.map_blocks(_slab_regions, depth=opts.neck_depth, dtype=np.int64)
+    local = slabs_of(obj, ex).map_blocks(_slab_regions, depth=opts.neck_depth, dtype=np.int64)
     regions, n = unique_numbering(local, ex)
     tables = regions.map_blocks(_tables_block, n=n, dtype=object, chunks=(1, 1, 1))
     bounds = [int(b) for b in np.cumsum(regions.chunks[0])[:-1]]
@@ -693,7 +693,7 @@ def _pieces_block(regions):
 
 
 def _piece_labels_block(pieces, regions):
-    both = np.unique(np.stack([pieces.ravel(), regions.ravel()], axis=1), axis=0)
+    both = distinct_pairs(pieces, regions)
     both = both[both[:, 0] > 0]
     out = np.empty((1, 1, 1), dtype=object)
     out[0, 0, 0] = (both[:, 0], both[:, 1])

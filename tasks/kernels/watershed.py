@@ -224,21 +224,19 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     env = v > t_env if t_env is not None else np.ones(v.shape, dtype=bool)
     after = thresholds.histogram(grey, edges, where=env)
     t_obj = thresholds.pick(opts.threshold, after, edges, upper=True)
-    obj = env & (grey > t_obj)
+    t_ext = extent_level(opts, after, edges, t_obj)
+    obj = env & (grey > (t_obj if t_ext is None else t_ext))
     if opts.fill_holes:
         env = morphology.fill_holes(env, mode=mode)
         obj = morphology.fill_holes(obj, mode=mode)
     if t_env is not None:
         lab, n = components(env, mode="3d")
         env = drop_small(lab, n, opts.min_size) > 0
+    if t_ext is not None and opts.fill_holes:
+        obj = fill_slices(obj, env)
     info = SegmentInfo(edges=edges, before=before, after=thresholds.histogram(grey, edges),
                        t_envelope=t_env, t_objects=t_obj)
-    t_ext = extent_level(opts, after, edges, t_obj)
     info.extra["t_extent"] = t_ext
-    if t_ext is not None:
-        obj = env & (grey > t_ext)
-        if opts.fill_holes:
-            obj = fill_slices(morphology.fill_holes(obj, mode=mode), env)
     # what the objects' threshold finds (the extent alone does not make an object)
     info.extra["objects_voxels"] = int((obj & (grey > t_obj)).sum())
     if method_uses_watershed(opts):
