@@ -8,11 +8,15 @@ Smoothing is hierarchical: the nodes of the outer surface (a label against air
 or an excluded label) and those of material interfaces (two included labels)
 are smoothed separately, each with the neighbours along its own boundary
 quads (Taubin's lambda|mu scheme, which barely shrinks); nodes on both, and
-pinned nodes, stay put. Nodes of large flat voxel faces (a face region that
-survives a 2-D opening of ``flat_width`` elements) move only within their plane,
-so that machined faces stay flat. Interior nodes are then relaxed by Laplacian
-steps with the boundary fixed. Finally every element whose scaled Jacobian is
-below the floor has its nodes' displacements halved, repeatedly, back to the
+pinned nodes, stay put. Large planar faces, in any orientation, are found
+first (:func:`planar_regions`: a digitised plane is a staircase whose corners
+lie in a thin slab) and their nodes are put on the fitted planes, edges on the
+planes' intersections and corners on their common points, so that machined
+faces stay flat and their edges sharp; those nodes then stay. Interior nodes
+are relaxed by Laplacian steps with the boundary fixed. Finally, every element
+whose scaled Jacobian is below the floor is repaired: its planar nodes are
+lifted off their plane along the normal by gradient steps, as little as the
+floor needs, and its other nodes have their displacements shrunk, back to the
 voxel grid if need be, so the floor always holds (a voxel element has SJ 1).
 """
 
@@ -26,6 +30,16 @@ from .hexquality import scaled_jacobian
 
 TAUBIN_LAMBDA = 0.6307
 TAUBIN_MU = -0.6732
+#: a voxel face belongs to a plane's staircase when its normal has at least this component along the plane's
+FACING = 0.05
+#: the factor by which back-off shrinks a bad element's displacements, per round
+BACKOFF = 0.8
+#: voxels added to a plane's slab while its region grows (the last pass adds only the tolerance)
+LOOSE = 0.5
+#: a region whose fitted quadric bulges by more than this many voxels is curved, not planar
+CURVED = 0.3
+#: voxels: how far the surface three quads beyond a planar region must be from its plane (an edge)
+EDGE = 1.2
 
 
 def block_labels(labels: np.ndarray, *, include: Sequence[int], coarsen: int = 1) -> np.ndarray:
@@ -138,68 +152,227 @@ def _quad_edges(quads: np.ndarray) -> np.ndarray:
     return np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]], quads[:, [3, 0]]])
 
 
-def _laplace_step(x: np.ndarray, adj, deg: np.ndarray, movable: np.ndarray, factor: float,
-                  constraint: np.ndarray) -> np.ndarray:
+def _laplace_step(x: np.ndarray, adj, deg: np.ndarray, movable: np.ndarray, factor: float) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = (adj @ x) / np.maximum(deg, 1)[:, None]
-    step = (mean - x) * factor * constraint
+    step = (mean - x) * factor
     step[~movable] = 0.0
     return x + step
 
 
-def _plane_structure(axis: int) -> np.ndarray:
-    """4-connectivity within planes normal to ``axis`` (x 0, y 1, z 2) of a (z, y, x) grid."""
-    st = np.zeros((3, 3, 3), bool)
-    c = [1, 1, 1]
-    st[1, 1, 1] = True
-    for a in range(3):
-        if a == 2 - axis:
-            continue
-        for d in (0, 2):
-            c2 = list(c)
-            c2[a] = d
-            st[tuple(c2)] = True
-    return st
+def _quad_adjacency(quads: np.ndarray, n_points: int):
+    """Quads that share an edge: a (Q, Q) CSR matrix."""
+    from scipy.sparse import coo_matrix
+
+    e = np.sort(_quad_edges(quads), axis=1)
+    key = e[:, 0] * np.int64(n_points) + e[:, 1]
+    owner = np.tile(np.arange(len(quads)), 4)
+    order = np.argsort(key, kind="stable")
+    same = key[order][1:] == key[order][:-1]
+    a, b = owner[order][:-1][same], owner[order][1:][same]  # a chain through every group of an edge
+    nq = len(quads)
+    return coo_matrix((np.ones(2 * len(a)), (np.r_[a, b], np.r_[b, a])), shape=(nq, nq)).tocsr()
 
 
-def flat_face_constraint(quads: dict, n_points: int, *, flat_width: int) -> np.ndarray:
-    """A per-node, per-axis multiplier (N, 3): 0 along the normal of large flat faces.
+def _component_of(adj, mask: np.ndarray, seed: int) -> np.ndarray:
+    """The quads of ``mask`` connected to ``seed`` through ``mask``."""
+    from scipy.sparse.csgraph import connected_components
 
-    A boundary quad is *flat* where it lies in a coplanar region of outer quads
-    with the same normal that contains a ``flat_width`` x ``flat_width`` square
-    of quads (a 2-D binary opening); staircase treads of curved faces are
-    narrower and stay free.
+    idx = np.nonzero(mask)[0]
+    _, comp = connected_components(adj[idx][:, idx], directed=False)
+    return idx[comp == comp[np.searchsorted(idx, seed)]]
+
+
+def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side: np.ndarray, *,
+                   flat_width: int, angle: float = 8.0, tolerance: float = 0.2):
+    """Large planar faces of a voxel boundary, whatever their orientation.
+
+    A digitised plane is a staircase of voxel faces whose corners lie in a slab
+    of thickness ``|n|_1`` (for a unit normal ``n``) about the plane. Quad
+    normals are averaged over ``flat_width`` steps of the quad graph, and a
+    seed region is grown through quads whose averaged normal is within
+    ``angle`` degrees of the region's mean. Its plane is then refined: the
+    region becomes the connected quads that face the plane's way and whose
+    corners lie in its slab, widened by :data:`LOOSE` voxel while it grows,
+    the plane is refitted to it, and a last pass uses the slab plus
+    ``tolerance``. A region is kept when it is at least ``flat_width`` voxels
+    across in both directions. Curved surfaces give regions that are too thin
+    or too thick for their slab, and stay free.
+
+    Parameters
+    ----------
+    points : (N, 3) node coordinates (voxel units)
+    quads : (Q, 4) node ids; ``axis`` and ``side`` (Q,) their outward normals (0 x, 1 y, 2 z; 0 -, 1 +)
+
+    Returns
+    -------
+    planes : list of ``(normal (3,), offset)`` with ``normal . x = offset`` on the plane
+    owner : (Q,) the plane of each quad, -1 where none
     """
-    from scipy import ndimage
+    nq = len(quads)
+    owner = np.full(nq, -1, np.int64)
+    planes: list[tuple[np.ndarray, float]] = []
+    if nq == 0 or flat_width <= 0:
+        return planes, owner
+    x = np.asarray(points, float)
+    raw = np.zeros((nq, 3))
+    raw[np.arange(nq), axis] = np.where(side == 1, 1.0, -1.0)
+    adj = _quad_adjacency(quads, len(x))
+    smooth = raw.copy()
+    for _ in range(int(flat_width)):
+        smooth = adj @ smooth + smooth
+        smooth /= np.maximum(np.linalg.norm(smooth, axis=1, keepdims=True), 1e-12)
+    cos_a = np.cos(np.radians(angle))
+    untried = np.ones(nq, bool)
+    for seed in range(nq):
+        if not untried[seed]:
+            continue
+        ref = smooth[seed]
+        for _ in range(3):  # the region's mean normal, re-estimated
+            mask = untried & (smooth @ ref >= cos_a) & (raw @ ref > FACING)
+            mask[seed] = True
+            region = _component_of(adj, mask, seed)
+            ref = smooth[region].sum(axis=0)
+            ref /= np.linalg.norm(ref)
+        untried[region] = False
+        # a part of a staircase (some of its steps' phases) is biased, but must be plane-like already
+        plane = _fit_plane(x[np.unique(quads[region])], ref, flat_width=flat_width / 2, tolerance=LOOSE)
+        if plane is None:
+            continue
+        region, plane = _refine(adj, x, quads, raw, owner < 0, region, plane, tolerance)
+        if region is None or _fit_plane(x[np.unique(quads[region])], plane[0], flat_width=flat_width,
+                                        tolerance=tolerance, curved=CURVED) is None:
+            continue
+        if not _ends_at_edges(adj, x, quads, region, plane):
+            continue
+        owner[region] = len(planes)
+        untried[region] = False
+        planes.append(plane)
+    return planes, owner
 
-    cons = np.ones((n_points, 3))
-    if flat_width <= 0:
-        return cons
-    outer = quads["kind"] == 0
-    for axis in range(3):
-        for side in (0, 1):
-            sel = np.nonzero(outer & (quads["axis"] == axis) & (quads["side"] == side))[0]
-            if len(sel) == 0:
-                continue
-            # quad -> integer plane coordinates through its first node's position key
-            q = quads["quads"][sel]
-            key = quads["_pos"][q].min(axis=1)  # (Q, 3) integer corner coords (x, y, z)
-            lo = key.min(axis=0)
-            idx = key - lo
-            shape = idx.max(axis=0) + 1
-            grid = np.zeros(tuple(shape[::-1]), bool)  # (z, y, x)
-            grid[idx[:, 2], idx[:, 1], idx[:, 0]] = True
-            st = np.ones((flat_width,) * 3, bool)
-            sl = [slice(None)] * 3
-            sl[2 - axis] = slice(0, 1)
-            st = st[tuple(sl)]
-            opened = ndimage.binary_opening(grid, structure=st)
-            # the whole coplanar connected region of a flat patch is flat
-            comp, _ = ndimage.label(grid, structure=_plane_structure(axis))
-            flat_comp = np.unique(comp[opened])
-            flat = np.isin(comp[idx[:, 2], idx[:, 1], idx[:, 0]], flat_comp[flat_comp > 0])
-            cons[np.unique(q[flat]), axis] = 0.0
-    return cons
+
+def _ends_at_edges(adj, x, quads, region, plane, hops: int = 3) -> bool:
+    """Whether the surface turns away from the plane beyond the region (by 30 degrees or more, typically).
+
+    A machined face ends at edges; the flat run at the top of a digitised
+    cylinder ends where the curve goes on. Measured on the quads ``hops``
+    steps outside the region: the median distance of their centres from the
+    plane must reach :data:`EDGE` voxels.
+    """
+    inside = np.zeros(len(quads), bool)
+    inside[region] = True
+    ring = inside
+    for _ in range(hops):
+        prev = ring
+        ring = ring | (np.asarray(adj @ ring.astype(float)).ravel() > 0)
+    outer = ring & ~prev
+    if not outer.any():
+        return True
+    n, d = plane
+    return float(np.median(np.abs(x[quads[outer]].mean(axis=1) @ n - d))) >= EDGE
+
+
+def _refine(adj, x, quads, raw, available, region, plane, tolerance, rounds: int = 10):
+    """Grow ``region`` to the quads in its plane's slab (wide, then exact), refitting the plane each time.
+
+    Returns ``(region, plane)``, or ``(None, plane)`` when the slab loses the region.
+    """
+    for _ in range(rounds):
+        new = _slab_component(adj, x, quads, raw, available, region, plane, LOOSE)
+        if new is None:
+            return None, plane
+        plane = _fit_plane(x[np.unique(quads[new])], plane[0], flat_width=0, tolerance=np.inf)
+        if np.array_equal(new, region):
+            break
+        region = new
+    new = _slab_component(adj, x, quads, raw, available, region, plane, tolerance)
+    if new is None:
+        return None, plane
+    return new, _fit_plane(x[np.unique(quads[new])], plane[0], flat_width=0, tolerance=np.inf)
+
+
+def _slab_component(adj, x, quads, raw, available, region, plane, tolerance):
+    """The connected quads that face ``plane``'s way with corners in its slab, where they overlap ``region`` most."""
+    from scipy.sparse.csgraph import connected_components
+
+    n, d = plane
+    near = available & (raw @ n > FACING) & (np.abs(x[quads] @ n - d).max(axis=1) <= _slab(n, tolerance))
+    if not near[region].any():
+        return None
+    idx = np.nonzero(near)[0]
+    _, comp = connected_components(adj[idx][:, idx], directed=False)
+    return idx[comp == np.bincount(comp[np.isin(idx, region)]).argmax()]
+
+
+def _slab(normal: np.ndarray, tolerance: float) -> float:
+    return 0.5 * np.abs(normal).sum() + tolerance
+
+
+def _fit_plane(pts: np.ndarray, ref: np.ndarray, *, flat_width: float, tolerance: float, curved: float = np.inf):
+    if len(pts) < 3:
+        return None
+    c = pts.mean(axis=0)
+    _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
+    n = vt[2] if vt[2] @ ref >= 0 else -vt[2]
+    r = (pts - c) @ n
+    # both in-plane extents (a filled rectangle of side a has variance a^2 / 12)
+    if np.sqrt(12.0 * sv[1] ** 2 / len(pts)) < flat_width:
+        return None
+    if np.abs(r).max() > _slab(n, tolerance):
+        return None
+    if np.isfinite(curved) and _bulge((pts - c) @ vt[0], (pts - c) @ vt[1], r) > curved:
+        return None
+    return n, float(n @ c)
+
+
+def _bulge(u, v, r) -> float:
+    """The range over the points of the quadratic part of a least-squares quadric ``r(u, v)``.
+
+    A staircase's saw-tooth averages out; a cylinder of radius R over a width
+    w bulges by about w^2 / (8 R).
+    """
+    a = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=1)
+    coef, *_ = np.linalg.lstsq(a, r, rcond=None)
+    quad = a[:, 3:] @ coef[3:]
+    return float(quad.max() - quad.min())
+
+
+def plane_constraints(points: np.ndarray, planes, owner: np.ndarray, quads: np.ndarray, *, rcond: float = 0.15):
+    """Each planar node's position on its planes.
+
+    A node of one plane goes to its closest point on it; a node of two to the
+    closest point of their intersection line (an edge); a node of three or
+    more to the point closest to all (a corner). Nearly parallel planes
+    (singular values under ``rcond`` of the largest) count as one.
+
+    Returns
+    -------
+    nodes : (M,) node ids
+    target : (M, 3) their positions on their planes
+    normal : (M, 3) the plane's unit normal for nodes of one plane, 0 for edges and corners
+    """
+    x = np.asarray(points, float)
+    if not planes:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    normals = np.array([p[0] for p in planes])
+    offsets = np.array([p[1] for p in planes])
+    per_plane = [np.unique(quads[owner == k]) for k in range(len(planes))]
+    node = np.concatenate(per_plane)
+    plane = np.concatenate([np.full(len(v), k) for k, v in enumerate(per_plane)])
+    order = np.lexsort((plane, node))
+    node, plane = node[order], plane[order]
+    uniq, start, count = np.unique(node, return_index=True, return_counts=True)
+    target = x[uniq].copy()
+    normal = np.zeros((len(uniq), 3))
+    one = count == 1
+    normal[one] = normals[plane[start[one]]]
+    d1 = offsets[plane[start[one]]]
+    target[one] += normal[one] * (d1 - np.einsum("ij,ij->i", normal[one], target[one]))[:, None]
+    for i in np.nonzero(~one)[0]:
+        ks = plane[start[i]:start[i] + count[i]]
+        nk = normals[ks]
+        target[i] += np.linalg.pinv(nk, rcond=rcond) @ (offsets[ks] - nk @ target[i])
+    return uniq, target, normal
 
 
 def smooth_voxel_mesh(
@@ -213,7 +386,7 @@ def smooth_voxel_mesh(
     flat_width: int = 8,
     relax_iterations: int | None = None,
     min_scaled_jacobian: float = 0.3,
-    backoff_steps: int = 12,
+    backoff_steps: int = 30,
 ) -> tuple[np.ndarray, dict]:
     """Hierarchical boundary smoothing with interior relaxation and quality back-off.
 
@@ -225,20 +398,22 @@ def smooth_voxel_mesh(
     iterations : smoothing passes (a Taubin pass is one lambda and one mu step)
     method : ``"taubin"``, ``"laplace"`` or ``"none"``
     pinned : node ids that must not move
-    flat_width : see :func:`flat_face_constraint`; 0 disables it
+    flat_width : planar faces at least this many voxels across in both directions are flattened
+        (:func:`planar_regions`); 0 disables it
     min_scaled_jacobian : the floor that every element keeps
 
     Returns
     -------
     points : (N, 3) smoothed
-    info : dict with ``backed_off`` (nodes pulled back) and ``backoff_rounds``
+    info : dict with ``backed_off`` (nodes pulled back or lifted), ``backoff_rounds``, and
+        ``planes_outer`` / ``planes_interface`` (planar faces found)
     """
     if method not in ("taubin", "laplace", "none"):
         raise ValueError(f"smoothing method {method!r}: pick one of taubin, laplace, none")
     x0 = np.asarray(points, float)
     x = x0.copy()
     n = len(x)
-    info = {"backed_off": 0, "backoff_rounds": 0}
+    info = {"backed_off": 0, "backoff_rounds": 0, "planes_outer": 0, "planes_interface": 0}
     if method == "none" or iterations <= 0 or len(quads["quads"]) == 0:
         return x, info
     q = quads["quads"]
@@ -248,7 +423,19 @@ def smooth_voxel_mesh(
     on_inter[q[quads["kind"] == 1].ravel()] = True
     fixed = on_outer & on_inter
     fixed[np.asarray(list(pinned), np.int64)] = True
-    cons = flat_face_constraint(quads, n, flat_width=flat_width)
+    # large planar faces (any orientation): their nodes go onto the fitted planes, edges onto the planes'
+    # intersections, corners onto their common point, and stay there (moving them within the plane
+    # would spread the stairs' short risers, and the floor would then need more lift off the plane)
+    normal = np.zeros((n, 3))
+    for kind in (0, 1):
+        sel = quads["kind"] == kind
+        planes, owner = planar_regions(x0, q[sel], quads["axis"][sel], quads["side"][sel], flat_width=flat_width)
+        nodes, target, nrm = plane_constraints(x0, planes, owner, q[sel])
+        nodes, target, nrm = nodes[~fixed[nodes]], target[~fixed[nodes]], nrm[~fixed[nodes]]
+        x[nodes] = target
+        normal[nodes] = nrm
+        fixed[nodes] = True
+        info[("planes_outer", "planes_interface")[kind]] = len(planes)
     levels = []
     for kind, on in ((0, on_outer), (1, on_inter)):
         sel = quads["kind"] == kind
@@ -261,28 +448,74 @@ def smooth_voxel_mesh(
     for _ in range(int(iterations)):
         for factor in steps:
             for adj, deg, movable in levels:
-                x = _laplace_step(x, adj, deg, movable, factor, cons)
+                x = _laplace_step(x, adj, deg, movable, factor)
     # interior relaxation, boundary fixed
     interior = ~(on_outer | on_inter)
     adj_h = _adjacency(n, np.concatenate([hexes[:, [a, b]] for a, b in
                                           ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
                                            (0, 4), (1, 5), (2, 6), (3, 7))]))
     deg_h = np.asarray(adj_h.sum(axis=1)).ravel()
-    ones = np.ones((n, 3))
     for _ in range(int(relax_iterations if relax_iterations is not None else iterations)):
-        x = _laplace_step(x, adj_h, deg_h, interior, 0.5, ones)
-    # back-off: halve the displacement of every node of a bad element, then revert
+        x = _laplace_step(x, adj_h, deg_h, interior, 0.5)
+    # back-off. A node of one planar face first leaves its plane along the normal, as little as the
+    # floor needs: a hexahedron with three corners on one straight line is flat, so a staircase
+    # flattened completely has such elements at its steps. Those nodes are lifted by gradient steps
+    # on the element's scaled Jacobian; every other node of a bad element has its displacement
+    # shrunk, and after ``backoff_steps`` rounds in bad elements it goes back to the voxel grid.
+    from scipy.sparse import csr_matrix
+
+    liftable = np.linalg.norm(normal, axis=1) > 0
     disp = x - x0
-    halvings = np.zeros(n, np.int64)
+    shrunk = np.zeros(n, np.int64)
+    incidence = csr_matrix((np.ones(hexes.size, bool), (hexes.ravel(), np.repeat(np.arange(len(hexes)), 8))),
+                           shape=(n, len(hexes)))
+    sj = scaled_jacobian(x[hexes])
     for r in range(100 * backoff_steps):
-        sj = scaled_jacobian((x0 + disp)[hexes])
+        if r:  # only elements with a node that moved
+            touched = np.unique(incidence[nodes].indices)
+            sj[touched] = scaled_jacobian((x0 + disp)[hexes[touched]])
         bad = sj < min_scaled_jacobian
         if not bad.any():
             break
         info["backoff_rounds"] = r + 1
         nodes = np.unique(hexes[bad])
-        halvings[nodes] += 1
-        disp[nodes] *= 0.5
-        disp[halvings >= backoff_steps] = 0.0
-    info["backed_off"] = int((halvings > 0).sum())
+        shrunk[nodes] += 1
+        lift = liftable & (shrunk < backoff_steps // 2)
+        disp += _lift(x0 + disp, hexes[bad], sj[bad], normal, lift, target=min_scaled_jacobian + 0.005)
+        other = nodes[~lift[nodes]]
+        disp[other] *= BACKOFF
+        disp[shrunk >= backoff_steps] = 0.0
+    info["backed_off"] = int((shrunk > 0).sum())
     return x0 + disp, info
+
+
+def _lift(x, hexes, sj, normal, lift, *, target, eps=1e-3, largest=0.02):
+    """A gradient step on the scaled Jacobian of each bad element, moving its ``lift`` nodes along ``normal``.
+
+    Each element asks its liftable nodes to move so that its SJ would reach
+    ``target`` to first order (at most ``largest`` per node); a node in several
+    bad elements takes the mean of their asks.
+    """
+    corners = x[hexes]
+    grads = np.zeros(hexes.shape)
+    for j in range(8):
+        moved = corners.copy()
+        moved[:, j] += eps * normal[hexes[:, j]]
+        grads[:, j] = (scaled_jacobian(moved) - sj) / eps
+    movable = lift[hexes]
+    grads *= movable
+    # volume-neutral: the element's liftable nodes move by zero in the mean (the angle depends on their
+    # differences only), so lifting does not shrink or swell the faces
+    k = movable.sum(axis=1)
+    several = k >= 2
+    grads[several] -= (grads[several].sum(axis=1) / k[several])[:, None] * movable[several]
+    norm2 = (grads ** 2).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ask = np.where(norm2[:, None] > 0, (target - sj)[:, None] / norm2[:, None] * grads, 0.0)
+    ask = np.clip(ask, -largest, largest)
+    total = np.zeros(len(x))
+    count = np.zeros(len(x))
+    np.add.at(total, hexes.ravel(), ask.ravel())
+    np.add.at(count, hexes.ravel(), movable.ravel().astype(float))
+    step = np.where(count > 0, total / np.maximum(count, 1), 0.0)
+    return step[:, None] * normal

@@ -9,7 +9,9 @@ import textwrap
 import numpy as np
 import pytest
 from ctflow.tasks import hexmesh as hm
-from ctflow.tasks.kernels import hexfit, hexquality
+from ctflow.tasks.kernels import hexfit, hexquality, voxelhex
+from industrial_faces import flatness
+from industrial_faces import labels as industrial_labels
 
 from ctflow import Workflow
 
@@ -95,6 +97,43 @@ def test_voxel_industrial_block_faces_stay_flat_and_coarsen():
     assert m.cell_data["scaled_jacobian"][0].min() >= 0.3
     c = hm.voxel_mesh(lab, spacing=(1, 1, 1), coarsen=2, smoothing="none")
     assert len(c.cells_dict["hexahedron"]) * 8 == pytest.approx((lab == 2).sum(), rel=0.1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])  # the block turned by 10.0 and 23.7 degrees about z
+def test_voxel_industrial_part_turned_faces_stay_flat(seed):
+    ph, lab = industrial_labels(64, seed=seed)
+    m = hm.voxel_mesh(lab, spacing=(1, 1, 1), include=[2, 3])
+    faces = flatness(ph, m.points, m.point_sets["surface"], margin=1.0)
+    for name, f in faces.items():
+        assert f["nodes"] > 100, (name, f)
+        assert f["flatness"] <= 0.1, (name, f)  # the bar; a voxel staircase is 0.5-0.6
+        assert abs(f["offset"]) <= 0.5, (name, f)
+    sj = m.cell_data["scaled_jacobian"][0]
+    assert sj.min() >= 0.3
+    assert volume(m) == pytest.approx(np.isin(lab, [2, 3]).sum(), rel=0.005)
+    raw = hm.voxel_mesh(lab, spacing=(1, 1, 1), include=[2, 3], smoothing="none")
+    assert max(f["flatness"] for f in flatness(ph, raw.points, raw.point_sets["surface"], margin=1.0).values()) > 0.4
+
+
+def test_planar_regions_find_turned_faces_and_leave_cylinders_curved():
+    ph, lab = industrial_labels(64, seed=0)
+    el = voxelhex.block_labels(lab, include=[2, 3])
+    pts, hexes, _, idx = voxelhex.hex_grid(el)
+    q = voxelhex.boundary_quads(el, hexes, idx)
+    outer = q["kind"] == 0
+    planes, owner = voxelhex.planar_regions(pts, q["quads"][outer], q["axis"][outer], q["side"][outer], flat_width=8)
+    turn = ph.arrays["part"][3]
+    want = [(np.cos(turn), np.sin(turn), 0), (-np.sin(turn), np.cos(turn), 0), (0, 0, 1)]
+    for w in want:  # both sides of the block along each of its axes (the pocket adds parallel faces)
+        for sign in (1, -1):
+            assert max(np.asarray(w) * sign @ n for n, _ in planes) > np.cos(np.radians(1.0)), (w, sign)
+    # a voxel cylinder: only its two end caps are planes
+    lab = cylinder(radius=9, length=24)
+    el = voxelhex.block_labels(lab, include=[2])
+    pts, hexes, _, idx = voxelhex.hex_grid(el)
+    q = voxelhex.boundary_quads(el, hexes, idx)
+    planes, _ = voxelhex.planar_regions(pts, q["quads"], q["axis"], q["side"], flat_width=8)
+    assert sorted(round(abs(n[2]), 6) for n, _ in planes) == [1.0, 1.0]
 
 
 # ----------------------------------------------------------------- template method
