@@ -7,6 +7,7 @@ without it its rows are skipped. Prints one table; takes well under 5 minutes on
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -15,6 +16,8 @@ import numpy as np
 from ctflow.tasks import hexmesh as hm
 from ctflow.tasks.kernels import hexquality as hq
 from skimage.measure import marching_cubes
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tasks"))
 
 
 def tube(radius, inner, length, *, pad=3, bend=0.0):
@@ -32,6 +35,70 @@ def hex_figures(points, hexes, voxels, analytic, end_z):
     top = np.isclose(end_z[0], end_z[1])
     flat = float(np.ptp(points[top, 2])) if top.any() else float("nan")
     return sj.min(), (vol - voxels) / voxels * 100, (vol - analytic) / analytic * 100, flat
+
+
+def _automesh(lab, include):
+    """automesh 0.3.1 on the same labels: (points in voxel index (x, y, z), hexes VTK order, seconds)."""
+    import automesh
+    import meshio
+
+    with tempfile.TemporaryDirectory() as d:
+        np.save(Path(d) / "v.npy", lab.astype(np.uint8))
+        t = time.perf_counter()
+        fem = automesh.Voxels.from_npy(str(Path(d) / "v.npy")).as_finite_elements(
+            remove=[v for v in np.unique(lab).tolist() if v not in include])
+        fem.smooth(method="Taubin", hierarchical=True, iterations=20)
+        dt = time.perf_counter() - t
+        fem.write_inp(str(Path(d) / "smooth.inp"))
+        sm = meshio.read(Path(d) / "smooth.inp")
+    hx = np.concatenate([c.data for c in sm.cells if c.type == "hexahedron"])
+    # automesh puts the npy's first axis (z) first, and its voxel corners at integers
+    pts = sm.points[:, ::-1] - 0.5
+    if np.median(hq.scaled_jacobian(pts[hx])) < 0:
+        hx = hx[:, [4, 5, 6, 7, 0, 1, 2, 3]]
+    return pts, hx, dt
+
+
+def industrial(n):
+    """The industrial part and its insert: flatness of the turned machined faces (issue bar 0.1 voxel)."""
+    from industrial_faces import flatness, labels
+
+    ph, lab = labels(n, seed=0)
+    nvox = int(np.isin(lab, [2, 3]).sum())
+    rows = []
+    t = time.perf_counter()
+    m = hm.voxel_mesh(lab, spacing=(1, 1, 1), include=[2, 3])
+    dt = time.perf_counter() - t
+    runs = [("ctflow voxel, planes + Taubin x20", m.points, m.cells_dict["hexahedron"], dt)]
+    raw = hm.voxel_mesh(lab, spacing=(1, 1, 1), include=[2, 3], smoothing="none")
+    runs.append(("voxels, unsmoothed", raw.points, raw.cells_dict["hexahedron"], float("nan")))
+    try:
+        runs.append(("automesh 0.3.1, Taubin x20 hierarchical",) + _automesh(lab, [2, 3]))
+    except ImportError:
+        pass
+    for name, pts, hx, dt in runs:
+        faces = np.unique(_outer_quads(hx))
+        f = flatness(ph, pts, faces, margin=1.0)
+        vol = abs(hq.hex_volume(pts[hx]).sum())
+        rows.append((name, len(hx), dt, hq.scaled_jacobian(pts[hx]).min(), (vol - nvox) / nvox * 100,
+                     max(v["flatness"] for v in f.values()), max(v["flatness"] for k, v in f.items() if k[0] != "z")))
+    print()
+    print(f"industrial part + insert, {n}^3, turned {np.degrees(ph.arrays['part'][3]):.1f} deg ({nvox} voxels)")
+    print(f"{'mesher':42s} {'elements':>9s} {'time s':>7s} {'min SJ':>7s} {'dV vox %':>9s} {'flat max':>9s} "
+          f"{'turned':>7s}")
+    for r in rows:
+        print(f"{r[0]:42s} {r[1]:9d} {r[2]:7.2f} {r[3]:7.3f} {r[4]:9.3f} {r[5]:9.3f} {r[6]:7.3f}")
+    print("flat: the largest distance (voxels) of a face's nodes from their best-fit plane, over the six block "
+          "faces; turned: over the four faces not aligned with the grid")
+
+
+def _outer_quads(hexes):
+    """Node ids of the faces that belong to one element only."""
+    faces = np.concatenate([hexes[:, list(f)] for f in ((0, 3, 7, 4), (1, 2, 6, 5), (0, 1, 5, 4), (3, 2, 6, 7),
+                                                         (0, 1, 2, 3), (4, 5, 6, 7))])
+    key = np.sort(faces, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return faces[cnt[inv.ravel()] == 1]
 
 
 def main():
@@ -83,6 +150,7 @@ def main():
           f"{'dV vox %':>9s} {'dV ana %':>9s} {'end flat':>9s}")
     for r in rows:
         print(f"{r[0]:42s} {r[1]:9.0f} {r[2]:7.2f} {r[3]:9.0f} {r[4]:7.3f} {r[5]:9.3f} {r[6]:9.3f} {r[7]:9.3f}")
+    industrial(96)
     # template method
     print()
     print(f"{'template phantom':42s} {'elements':>9s} {'time s':>7s} {'min SJ':>7s} {'dV %':>7s}")
