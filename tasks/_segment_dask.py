@@ -704,6 +704,21 @@ def _keep_block(regions, pieces, *, keep):
     return np.where(keep[pieces], regions, 0)
 
 
+def _label_hist_block(regions, volume, *, edges, n):
+    return ws.label_histograms(regions, volume, edges, n=n)[None, None, None]
+
+
+def local_levels(regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
+                 ex: Executor) -> np.ndarray:
+    """Chunked :func:`.watershed.local_levels`: per-label histograms and the envelope's outside the objects."""
+    nb = len(edges) - 1
+    parts = da.map_blocks(_label_hist_block, regions, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
+                          chunks=(1, 1, 1, n + 1, nb))
+    (hist,) = ex.compute([parts.sum(axis=(0, 1, 2))])
+    outside = histogram(volume, edges, ex, where=env & (regions == 0))
+    return ws.local_levels(np.asarray(hist), outside, edges)
+
+
 def _peel_block(regions, volume, envelope, *, level):
     return ws.peel(regions, volume, envelope, level=level)
 
@@ -788,9 +803,13 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
             if t_ext is not None:
+                level = t_obj
+                if opts.peel_level == "local":
+                    level = local_levels(regions, volume, env, edges, k, ex)
+                    info.extra["peel_levels"] = level[1:].tolist()
                 regions = ex.persist("peeled", da.map_overlap(
                     _peel_block, regions, volume, env, depth=ws.PEEL_DEPTH, boundary="none", dtype=np.int64,
-                    level=t_obj))
+                    level=level))
                 regions = drop_fragments(regions, ex, min_size=opts.min_size)
         else:
             regions, k = components(obj, ex)

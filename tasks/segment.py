@@ -78,6 +78,10 @@ class SegmentParams(Params):
         "the objects' extent, cavities filled by the reconstruction included; within 2 voxels of the envelope, "
         "voxels below 'threshold' are then peeled off: 'multi-otsu' (the lower of three classes), 'otsu', "
         "'valley', a number in 1/mm, or 'none' (the extent is the objects' threshold)")
+    peel_level: Literal["objects", "local"] = Field(
+        "objects", description="3d watershed: the level under which surface voxels are peeled: 'objects' (the "
+        "objects' threshold, the half height between tissue and bone) or 'local' (per object, half way between "
+        "its plateau and the envelope's material: for dense, thick objects such as a metal insert)")
     envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
         "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
     min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")
@@ -98,7 +102,8 @@ class SegmentParams(Params):
                                  fill_holes=self.fill_holes, marker_erosion=self.marker_erosion,
                                  marker_min_size=self.marker_min_size, neck_depth=self.neck_depth,
                                  fragment_fraction=self.fragment_fraction,
-                                 extent_threshold=None if self.extent_threshold == "none" else self.extent_threshold)
+                                 extent_threshold=None if self.extent_threshold == "none" else self.extent_threshold,
+                                 peel_level=self.peel_level)
 
 
 # ------------------------------------------------------------------ checks shared by the API and the stage
@@ -179,7 +184,8 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
                    threshold: str | float = "multi-otsu", envelope_threshold: str | float = "multi-otsu",
                    min_size: int = 100, fill_holes: bool = True, marker_erosion: int = 1,
                    marker_min_size: int = 8, neck_depth: float = 1.0, fragment_fraction: float = 0.2,
-                   extent_threshold: str | float = "multi-otsu", corrections: dict | None = None) -> np.ndarray:
+                   extent_threshold: str | float = "multi-otsu", peel_level: str = "objects",
+                   corrections: dict | None = None) -> np.ndarray:
     """Segment an in-memory CT volume with the study's morphological watershed.
 
     Parameters
@@ -195,6 +201,7 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
         in the volume's unit
     min_size : voxels; fill_holes : bool
     marker_erosion, marker_min_size : voxels
+    peel_level : "objects" | "local" (see :class:`SegmentParams`)
     corrections : ``{"drop": [...], "merge": [[...]], "split": [{"label": 2,
         "seeds": [[z, y, x], ...]}], "keep_largest": n}``
 
@@ -219,7 +226,7 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
                       envelope_threshold=envelope_threshold, min_size=min_size, fill_holes=fill_holes,
                       marker_erosion=marker_erosion, marker_min_size=marker_min_size, neck_depth=neck_depth,
                       fragment_fraction=fragment_fraction, extent_threshold=extent_threshold,
-                      corrections=corrections or {})
+                      peel_level=peel_level, corrections=corrections or {})
     v = np.asarray(volume, dtype=np.float32)
     labels, info = ws.segment_array(v, p.options())
     _check_found(info, p, int((labels >= 2).any()))
@@ -357,6 +364,9 @@ def run(ctx: StageContext):
         "method": p.method,
         "corrected": p.corrections.any(),
     }
+    for key, name in (("t_extent", "threshold_extent"), ("peel_levels", "peel_levels")):
+        if info.extra.get(key) is not None:
+            metrics[name] = info.extra[key]
     metrics["score"] = _scores(ctx, written, int(max(r["label"] for r in rows)))
     return metrics
 

@@ -34,7 +34,12 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
 6. a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D):
    lines on the gradient's crests between the markers;
 7. the surface (:func:`peel`): within two voxels of the envelope, object
-   voxels under ``t_obj``, the half height between tissue and bone, go;
+   voxels under ``t_obj``, the half height between tissue and bone, go.
+   With ``peel_level="local"`` each object has its own level instead, half
+   way between its plateau (the upper quartile of its voxels) and the
+   envelope's material (the median outside the objects)
+   (:func:`local_levels`): for dense, thick objects, such as a steel insert
+   whose beam-hardened plateau spans far more than the three classes' split;
 8. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
@@ -78,6 +83,7 @@ class SegmentOptions:
     neck_depth: float = 1.0
     fragment_fraction: float = 0.2
     extent_threshold: str | float | None = "multi-otsu"
+    peel_level: str = "objects"
 
 
 @dataclass
@@ -249,7 +255,13 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         grad = morphology.morphological_gradient(v, mode=mode)
         regions = watershed(grad, markers, obj, mode=mode)
         if t_ext is not None:
-            regions = drop_fragments(peel(regions, v, env, level=t_obj), min_size=opts.min_size)
+            level = t_obj
+            if opts.peel_level == "local":
+                n = int(regions.max())
+                level = local_levels(label_histograms(regions, v, edges, n=n),
+                                     thresholds.histogram(v, edges, where=env & (regions == 0)), edges)
+                info.extra["peel_levels"] = level[1:].tolist()
+            regions = drop_fragments(peel(regions, v, env, level=level), min_size=opts.min_size)
         if mode == "2d":
             regions, _ = link_slices(regions)
     else:
@@ -295,7 +307,48 @@ def fill_slices(extent: np.ndarray, envelope: np.ndarray) -> np.ndarray:
 PEEL_DEPTH = 2
 
 
-def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level: float,
+def label_histograms(regions: np.ndarray, volume: np.ndarray, edges: np.ndarray, *, n: int) -> np.ndarray:
+    """(n + 1, B) counts of ``volume`` in the bins ``edges`` for each label 0..n of ``regions``."""
+    nb = len(edges) - 1
+    b = np.clip(np.searchsorted(edges, np.asarray(volume).ravel(), side="right") - 1, 0, nb - 1)
+    r = np.asarray(regions).ravel().astype(np.int64)
+    return np.bincount(r * nb + b, minlength=(n + 1) * nb).reshape(n + 1, nb)
+
+
+def _quantile(counts: np.ndarray, edges: np.ndarray, q: float) -> float:
+    c = np.cumsum(counts)
+    if c[-1] == 0:
+        return float("nan")
+    i = int(np.searchsorted(c, q * c[-1]))
+    return float(0.5 * (edges[i] + edges[i + 1]))
+
+
+PEEL_QUANTILE = 0.75
+
+
+def local_levels(label_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray, *,
+                 quantile: float = PEEL_QUANTILE) -> np.ndarray:
+    """Each object's surface level: half way between its plateau and the envelope's material.
+
+    Parameters
+    ----------
+    label_hist : (n + 1, B) :func:`label_histograms` of the objects (row 0 is ignored)
+    outside_hist : (B,) the volume's histogram inside the envelope and outside the objects
+    edges : (B + 1,) the bins
+
+    Returns
+    -------
+    (n + 1,) float: ``level[label]``; row 0 and empty labels get ``-inf`` (nothing peeled)
+    """
+    low = _quantile(outside_hist, edges, 0.5)
+    out = np.full(len(label_hist), -np.inf)
+    for lab in range(1, len(label_hist)):
+        if label_hist[lab].sum() and np.isfinite(low):
+            out[lab] = 0.5 * (_quantile(label_hist[lab], edges, quantile) + low)
+    return out
+
+
+def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level,
          depth: int = PEEL_DEPTH) -> np.ndarray:
     """Drop the objects' voxels within ``depth`` voxels (6-connected) of the envelope where ``volume < level``.
 
@@ -312,9 +365,12 @@ def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level
     regions : (Z, Y, X) int labels, 0 outside the objects
     volume : (Z, Y, X) float, the attenuation
     envelope : (Z, Y, X) bool
+    level : a float, or an array indexed by label (:func:`local_levels`)
     """
     obj = regions > 0
     near = ndi.binary_dilation(envelope & ~obj, structure=ndi.generate_binary_structure(3, 1), iterations=depth)
+    if not np.isscalar(level):
+        level = np.asarray(level)[regions]
     return np.where(obj & near & (volume < level), 0, regions)
 
 

@@ -108,6 +108,35 @@ def test_chunked_pipeline_matches_one_chunk(ex, name, mode):
     assert agreement(lab, ref) >= 0.999 and agreement(ref, lab) >= 0.999
 
 
+def test_chunked_local_peel_levels_match_one_chunk(ex):
+    v, truth = part_like(48)
+    opts = ws.SegmentOptions(peel_level="local")
+    ref, info = ws.segment_array(v, opts)
+    lab, cinfo = chunked.segment(da.from_array(v, chunks=24), ex, opts)
+    assert cinfo.extra["peel_levels"] == info.extra["peel_levels"]
+    assert agreement(lab.compute(), ref) >= 0.999
+    s = _scores(ref, truth)
+    assert s["dice"]["1"] >= 0.98 and s["dice"]["2"] >= 0.98, s
+
+
+def test_local_levels_are_half_way_to_each_plateau():
+    edges = np.linspace(0.0, 1.0, 101)
+    regions = np.zeros((4, 10, 10), np.int64)
+    volume = np.full(regions.shape, 0.1)  # the envelope's material
+    regions[:, :3] = 1
+    volume[:, :3] = 0.5
+    regions[:, 6:] = 2
+    volume[:, 6:] = 0.9
+    volume[:, 6, :2] = 0.3  # a few blurred surface voxels do not move the upper quartile
+    hist = ws.label_histograms(regions, volume, edges, n=2)
+    outside = thresholds.histogram(volume, edges, where=regions == 0)
+    levels = ws.local_levels(hist, outside, edges)
+    np.testing.assert_allclose(levels[1:], [0.305, 0.505], atol=1e-9)
+    assert levels[0] == -np.inf
+    out = ws.peel(regions, volume, np.ones(regions.shape, bool), level=levels)
+    assert (out[:, 6, :2] == 0).all() and (out[:, 6, 2:] == 2).all() and (out[:, :3] == 1).all()
+
+
 def test_thin_slabs_give_the_same_markers(ex, monkeypatch):
     """Large slices make thinner slabs (SLAB_BYTES): 2 slices a slab, thinner than the links' reach."""
     v, _ = hand_like(48)

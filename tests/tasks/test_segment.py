@@ -164,6 +164,7 @@ def test_mode_2d_and_threshold_baseline_run(wf_path):
 
 QUICK = Path(__file__).parents[2] / "workflows" / "quick.toml"
 HAND = Path(__file__).parents[2] / "workflows" / "hand.toml"
+INDUSTRIAL_TOML = Path(__file__).parents[2] / "workflows" / "industrial.toml"
 
 INDUSTRIAL = """
 [workflow]
@@ -271,6 +272,26 @@ def test_hand_256_3d_meets_issue_5_bar(tmp_path):
     assert len({s["best_match"][str(t)] for t in range(2, 7)}) == 5
     assert s["min_object_dice"] >= 0.95, s
     assert s["dice"]["1"] >= 0.98  # the soft tissue
+
+
+def test_industrial_192_meets_issue_5_bar(tmp_path):
+    """industrial.toml's 192^3 part from the scan on (parallel beam, 360 angles, to keep the test short; the
+    shipped fan beam with 720 gives 0.990 and 0.992): the part and the insert at Dice >= 0.98, the wall whole."""
+    from scipy import ndimage as ndi
+
+    path = tmp_path / "industrial.toml"
+    path.write_text(INDUSTRIAL_TOML.read_text().replace('store = ".ctflow"', f'store = "{tmp_path / "store"}"'))
+    wf = Workflow.load(path, {"scan.geometry": "parallel", "scan.angles": 360})
+    result = wf.run("threads")
+    assert result.ok, {n: s.error for n, s in result.stages.items()}
+    s = _score(wf)
+    assert s["scored"] and s["truth_objects"] == 1 and s["merged"] == 0 and s["split"] == 0, s
+    assert s["dice"]["1"] >= 0.98 and s["dice"]["2"] >= 0.98, s
+    labels = wf.artifact("seg")["labels"][...]
+    assert ndi.label(labels == 1)[1] == 1 and ndi.label(labels >= 1)[1] == 1  # the thin wall connected
+    # the insert's own surface level sits well under the three classes' split (the beam-hardened plateau)
+    m = wf.meta("seg")["metrics"]
+    assert m["peel_levels"][0] < 0.8 * m["threshold_objects"]
 
 
 def test_industrial_small_real_chain(industrial_chain):
