@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
+import numba
 import numpy as np
 
 from .hexquality import scaled_jacobian
@@ -174,13 +175,29 @@ def _quad_adjacency(quads: np.ndarray, n_points: int):
     return coo_matrix((np.ones(2 * len(a)), (np.r_[a, b], np.r_[b, a])), shape=(nq, nq)).tocsr()
 
 
-def _component_of(adj, mask: np.ndarray, seed: int) -> np.ndarray:
-    """The quads of ``mask`` connected to ``seed`` through ``mask``."""
-    from scipy.sparse.csgraph import connected_components
+@numba.njit(cache=True, nogil=True)
+def _bfs(indptr, indices, mask, seed):  # pragma: no cover - compiled
+    out = np.empty(mask.size, np.int64)
+    seen = np.zeros(mask.size, np.bool_)
+    out[0] = seed
+    seen[seed] = True
+    head, tail = 0, 1
+    while head < tail:
+        q = out[head]
+        head += 1
+        for k in range(indptr[q], indptr[q + 1]):
+            r = indices[k]
+            if mask[r] and not seen[r]:
+                seen[r] = True
+                out[tail] = r
+                tail += 1
+    return np.sort(out[:tail])
 
-    idx = np.nonzero(mask)[0]
-    _, comp = connected_components(adj[idx][:, idx], directed=False)
-    return idx[comp == comp[np.searchsorted(idx, seed)]]
+
+def _component_of(adj, mask: np.ndarray, seed: int) -> np.ndarray:
+    """The quads of ``mask`` connected to ``seed`` through ``mask`` (a breadth-first search: its cost is the
+    component's, not the surface's)."""
+    return _bfs(adj.indptr, adj.indices, mask, int(seed))
 
 
 def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side: np.ndarray, *,
@@ -218,6 +235,7 @@ def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side
     raw = np.zeros((nq, 3))
     raw[np.arange(nq), axis] = np.where(side == 1, 1.0, -1.0)
     adj = _quad_adjacency(quads, len(x))
+    xq = np.ascontiguousarray(x[quads])
     smooth = raw.copy()
     for _ in range(int(flat_width)):
         smooth = adj @ smooth + smooth
@@ -239,7 +257,7 @@ def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side
         plane = _fit_plane(x[np.unique(quads[region])], ref, flat_width=flat_width / 2, tolerance=LOOSE)
         if plane is None:
             continue
-        region, plane = _refine(adj, x, quads, raw, owner < 0, region, plane, tolerance)
+        region, plane = _refine(adj, x, quads, xq, raw, owner < 0, region, plane, tolerance)
         if region is None or _fit_plane(x[np.unique(quads[region])], plane[0], flat_width=flat_width,
                                         tolerance=tolerance, curved=CURVED) is None:
             continue
@@ -272,36 +290,77 @@ def _ends_at_edges(adj, x, quads, region, plane, hops: int = 3) -> bool:
     return float(np.median(np.abs(x[quads[outer]].mean(axis=1) @ n - d))) >= EDGE
 
 
-def _refine(adj, x, quads, raw, available, region, plane, tolerance, rounds: int = 10):
+def _refine(adj, x, quads, xq, raw, available, region, plane, tolerance, rounds: int = 10):
     """Grow ``region`` to the quads in its plane's slab (wide, then exact), refitting the plane each time.
 
     Returns ``(region, plane)``, or ``(None, plane)`` when the slab loses the region.
     """
     for _ in range(rounds):
-        new = _slab_component(adj, x, quads, raw, available, region, plane, LOOSE)
+        new = _slab_component(adj, xq, raw, available, region, plane, LOOSE)
         if new is None:
             return None, plane
         plane = _fit_plane(x[np.unique(quads[new])], plane[0], flat_width=0, tolerance=np.inf)
         if np.array_equal(new, region):
             break
         region = new
-    new = _slab_component(adj, x, quads, raw, available, region, plane, tolerance)
+    new = _slab_component(adj, xq, raw, available, region, plane, tolerance)
     if new is None:
         return None, plane
     return new, _fit_plane(x[np.unique(quads[new])], plane[0], flat_width=0, tolerance=np.inf)
 
 
-def _slab_component(adj, x, quads, raw, available, region, plane, tolerance):
-    """The connected quads that face ``plane``'s way with corners in its slab, where they overlap ``region`` most."""
-    from scipy.sparse.csgraph import connected_components
+def _slab_component(adj, xq, raw, available, region, plane, tolerance):
+    """The quads connected to ``region`` that face ``plane``'s way with corners in its slab (None if none).
 
+    ``xq`` (Q, 4, 3) holds the quads' corners. A breadth-first search from the
+    region's quads that qualify, so its cost is the component's.
+    """
     n, d = plane
-    near = available & (raw @ n > FACING) & (np.abs(x[quads] @ n - d).max(axis=1) <= _slab(n, tolerance))
-    if not near[region].any():
-        return None
-    idx = np.nonzero(near)[0]
-    _, comp = connected_components(adj[idx][:, idx], directed=False)
-    return idx[comp == np.bincount(comp[np.isin(idx, region)]).argmax()]
+    out = _slab_bfs(adj.indptr, adj.indices, available, raw, xq, np.asarray(n, float), float(d),
+                    float(_slab(n, tolerance)), FACING, np.asarray(region, np.int64))
+    return out if len(out) else None
+
+
+@numba.njit(cache=True, nogil=True)
+def _slab_bfs(indptr, indices, available, raw, xq, n, d, half, facing, sources):  # pragma: no cover - compiled
+    nq = available.size
+    state = np.zeros(nq, np.int8)  # 0 unknown, 1 in, 2 out
+
+    def ok(r):
+        if not available[r]:
+            return False
+        if raw[r, 0] * n[0] + raw[r, 1] * n[1] + raw[r, 2] * n[2] <= facing:
+            return False
+        for k in range(4):
+            s = xq[r, k, 0] * n[0] + xq[r, k, 1] * n[1] + xq[r, k, 2] * n[2] - d
+            if abs(s) > half:
+                return False
+        return True
+
+    out = np.empty(nq, np.int64)
+    tail = 0
+    for s in sources:
+        if state[s] == 0:
+            if ok(s):
+                state[s] = 1
+                out[tail] = s
+                tail += 1
+            else:
+                state[s] = 2
+    head = 0
+    while head < tail:
+        q = out[head]
+        head += 1
+        for k in range(indptr[q], indptr[q + 1]):
+            r = indices[k]
+            if state[r] == 0:
+                if ok(r):
+                    state[r] = 1
+                    out[tail] = r
+                    tail += 1
+                else:
+                    state[r] = 2
+    return np.sort(out[:tail])
 
 
 def _slab(normal: np.ndarray, tolerance: float) -> float:
