@@ -377,7 +377,7 @@ def _fit_plane(pts: np.ndarray, ref: np.ndarray, *, flat_width: float, tolerance
     # both in-plane extents (a filled rectangle of side a has variance a^2 / 12)
     if np.sqrt(12.0 * sv[1] ** 2 / len(pts)) < flat_width:
         return None
-    if np.abs(r).max() > _slab(n, tolerance):
+    if r.max() - r.min() > 2.0 * _slab(n, tolerance):  # the corners' band, wherever the centroid falls in it
         return None
     if np.isfinite(curved) and _bulge((pts - c) @ vt[0], (pts - c) @ vt[1], r) > curved:
         return None
