@@ -7,13 +7,13 @@ marker-controlled watershed, the surface peel) two ways and prints a table:
 * **scikit-image/scipy**: one process, the whole array
   (``skimage.morphology.reconstruction`` for the reconstruction);
 * **ctflow**: the chunk-parallel pipeline (:mod:`ctflow.tasks._segment_dask`)
-  on a 2-worker LocalCluster (1 thread each), 64³ chunks, reading the volume
+  on a 2-worker LocalCluster (1 thread each), 128³ chunks, reading the volume
   from a zarr array as the stage does (the volume is not in the task graph).
 
 Time is the median of ``--repeat`` runs; peak memory is the resident set
 size's peak (sampled every 50 ms), of the process or of each worker.
 
-    python benchmarks/segment.py [--n 256] [--repeat 3] [--chunk 64]
+    python benchmarks/segment.py [--n 256] [--repeat 3] [--chunk 128]
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=256)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--chunk", type=int, default=64)
+    ap.add_argument("--chunk", type=int, default=128)
     args = ap.parse_args(argv)
     import dask.array as da
     from ctflow.tasks import _segment_dask as chunked

@@ -80,7 +80,31 @@ def grey_dilation(volume: np.ndarray, *, radius: int, mode: str = "3d") -> np.nd
     """
     if radius == 0:
         return np.array(volume, copy=True)
-    return ndi.maximum_filter(volume, footprint=footprint(radius, mode), mode="nearest")
+    # the footprint's rows along x are runs [-w, w]: one running maximum along x for each half-width w,
+    # then the maximum of those shifted by each (dz, dy) of the footprint; equal to
+    # ndi.maximum_filter(volume, footprint=footprint(radius, mode), mode="nearest"), several times faster
+    fp = footprint(radius, mode)
+    r = int(radius)
+    v = np.asarray(volume)
+    pz = 0 if mode == "2d" else r
+    padded = np.pad(v, ((pz, pz), (r, r), (r, r)), mode="edge")
+    runs = {}
+    out = None
+    nz, ny, nx = v.shape
+    for iz in range(fp.shape[0]):
+        for iy in range(fp.shape[1]):
+            row = fp[iz, iy]
+            if not row.any():
+                continue
+            w = int(np.abs(np.nonzero(row)[0] - r).max())
+            if w not in runs:
+                runs[w] = ndi.maximum_filter1d(padded, size=2 * w + 1, axis=2, mode="nearest")[:, :, r:r + nx]
+            part = runs[w][iz:iz + nz, iy:iy + ny]
+            if out is None:
+                out = part.copy()
+            else:
+                np.maximum(out, part, out=out)
+    return out
 
 
 def morphological_gradient(volume: np.ndarray, *, mode: str = "3d") -> np.ndarray:
@@ -110,21 +134,36 @@ def _offsets(shape_p: tuple[int, int, int], mode: str) -> tuple[np.ndarray, np.n
 
 @numba.njit(cache=True, nogil=True)
 def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
-    """In place: J <- reconstruction by dilation of J under I (padded flat arrays, J <= I)."""
+    """In place: J <- reconstruction by dilation of J under I (padded flat arrays, J <= I).
+
+    Vincent's hybrid algorithm. The scans go row by row: the neighbours in
+    rows already scanned are maxed over the whole row first (contiguous
+    streams), then one sequential pass takes the row's own previous voxel.
+    """
+    up = before[before != -1]  # neighbours in rows scanned before this one
+    down = after[after != 1]
+    row = np.empty(nx, dtype=J.dtype)
+    flag = np.zeros(nx, dtype=np.bool_)
     # raster scan
     for z in range(1, nz - 1):
         for y in range(1, ny - 1):
             base = (z * ny + y) * nx
             for x in range(1, nx - 1):
-                p = base + x
-                m = J[p]
-                for o in before:
-                    v = J[p + o]
-                    if v > m:
-                        m = v
-                if m > I[p]:
-                    m = I[p]
-                J[p] = m
+                row[x] = J[base + x]
+            for o in up:
+                for x in range(1, nx - 1):
+                    v = J[base + x + o]
+                    if v > row[x]:
+                        row[x] = v
+            prev = J[base]
+            for x in range(1, nx - 1):
+                m = row[x]
+                if prev > m:
+                    m = prev
+                if m > I[base + x]:
+                    m = I[base + x]
+                J[base + x] = m
+                prev = m
     cap = 1 << 16
     queue = np.empty(cap, dtype=np.int64)
     head = 0
@@ -133,29 +172,40 @@ def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
     for z in range(nz - 2, 0, -1):
         for y in range(ny - 2, 0, -1):
             base = (z * ny + y) * nx
+            for x in range(1, nx - 1):
+                row[x] = J[base + x]
+            for o in down:
+                for x in range(1, nx - 1):
+                    v = J[base + x + o]
+                    if v > row[x]:
+                        row[x] = v
+            prev = J[base + nx - 1]
             for x in range(nx - 2, 0, -1):
-                p = base + x
-                m = J[p]
-                for o in after:
-                    v = J[p + o]
-                    if v > m:
-                        m = v
-                if m > I[p]:
-                    m = I[p]
-                J[p] = m
-                for o in after:
-                    q = p + o
-                    if J[q] < m and J[q] < I[q]:
-                        if size == cap:
-                            bigger = np.empty(cap * 2, dtype=np.int64)
-                            for k in range(size):
-                                bigger[k] = queue[(head + k) % cap]
-                            queue = bigger
-                            head = 0
-                            cap *= 2
-                        queue[(head + size) % cap] = p
-                        size += 1
-                        break
+                m = row[x]
+                if prev > m:
+                    m = prev
+                if m > I[base + x]:
+                    m = I[base + x]
+                J[base + x] = m
+                prev = m
+            # a voxel goes into the queue when it can still raise a later neighbour (branch-free per row)
+            for x in range(1, nx - 1):
+                flag[x] = False
+            for o in after:
+                for x in range(1, nx - 1):
+                    q = base + x + o
+                    flag[x] |= (J[q] < J[base + x]) & (J[q] < I[q])
+            for x in range(nx - 2, 0, -1):
+                if flag[x]:
+                    if size == cap:
+                        bigger = np.empty(cap * 2, dtype=np.int64)
+                        for k in range(size):
+                            bigger[k] = queue[(head + k) % cap]
+                        queue = bigger
+                        head = 0
+                        cap *= 2
+                    queue[(head + size) % cap] = base + x
+                    size += 1
     # propagation
     while size > 0:
         p = queue[head]
@@ -191,15 +241,23 @@ def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
 
 
 @numba.njit(cache=True, nogil=True)
-def _propagate_dilation_flat(J, I, seeds, before, after):  # noqa: E741
-    """In place: the FIFO phase of :func:`_reconstruct_dilation_flat` from ``seeds`` (flat indices)."""
+def _propagate_dilation_flat(J, I, seeds, before, after, budget):  # noqa: E741
+    """In place: the FIFO phase of :func:`_reconstruct_dilation_flat` from ``seeds`` (flat indices).
+
+    Stops after ``budget`` pops and returns False: a long cascade is cheaper
+    for the scans, and ``J`` is by then between its start and the result.
+    """
     cap = max(1 << 16, 2 * seeds.size)
     queue = np.empty(cap, dtype=np.int64)
     size = seeds.size
     for k in range(size):
         queue[k] = seeds[k]
     head = 0
+    pops = 0
     while size > 0:
+        pops += 1
+        if pops > budget:
+            return False
         p = queue[head]
         head = (head + 1) % cap
         size -= 1
@@ -230,6 +288,7 @@ def _propagate_dilation_flat(J, I, seeds, before, after):  # noqa: E741
                     cap *= 2
                 queue[(head + size) % cap] = q
                 size += 1
+    return True
 
 
 def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d",
@@ -273,7 +332,8 @@ def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = 
     Jf = J.ravel()
     if seeds is not None:
         flat = np.flatnonzero(np.pad(np.asarray(seeds, dtype=bool), 1).ravel()).astype(np.int64)
-        _propagate_dilation_flat(Jf, I.ravel(), flat, before, after)
+        if not _propagate_dilation_flat(Jf, I.ravel(), flat, before, after, flat.size + Jf.size // 10):
+            _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
     else:
         _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
     out = -J[1:-1, 1:-1, 1:-1]

@@ -57,6 +57,28 @@ def test_reconstruction_equals_scikit_image(mode):
 
 
 @pytest.mark.parametrize("mode", ["3d", "2d"])
+def test_grey_dilation_and_seeded_reconstruction_match_the_references(mode):
+    rng = np.random.default_rng(5)
+    f = rng.random((11, 19, 23)).astype(np.float32)
+    for r in (1, 3):
+        ref = ndi.maximum_filter(f, footprint=morphology.footprint(r, mode), mode="nearest")
+        np.testing.assert_array_equal(morphology.grey_dilation(f, radius=r, mode=mode), ref)
+    d = morphology.grey_dilation(f, radius=3, mode=mode)
+    full = morphology.reconstruct_by_erosion(d, f, mode=mode)
+    # every voxel a seed: the propagation alone would be a long cascade, so the scans take over midway
+    seeded = morphology.reconstruct_by_erosion(d, f, mode=mode, seeds=np.ones(f.shape, bool))
+    np.testing.assert_array_equal(seeded, full)
+    # an almost finished state (one voxel back at its start) and its neighbours as seeds: the propagation
+    # alone finishes it
+    part = full.copy()
+    part[5, 9, 11] = d[5, 9, 11]
+    seeds = np.zeros(f.shape, bool)
+    seeds[4:7, 8:11, 10:13] = True
+    seeds[5, 9, 11] = False
+    np.testing.assert_array_equal(morphology.reconstruct_by_erosion(part, f, mode=mode, seeds=seeds), full)
+
+
+@pytest.mark.parametrize("mode", ["3d", "2d"])
 def test_chunked_reconstruction_equals_single_array_exactly(hand, ex, mode):
     v, _ = hand
     ref = morphology.reconstruct_by_erosion(morphology.grey_dilation(v, radius=3, mode=mode), v, mode=mode)
