@@ -77,7 +77,7 @@ def industrial(n):
     except ImportError:
         pass
     for name, pts, hx, dt in runs:
-        faces = np.unique(_outer_quads(hx))
+        faces = np.unique(hm.boundary_faces(hx))
         f = flatness(ph, pts, faces, margin=1.0)
         vol = abs(hq.hex_volume(pts[hx]).sum())
         rows.append((name, len(hx), dt, hq.scaled_jacobian(pts[hx]).min(), (vol - nvox) / nvox * 100,
@@ -90,15 +90,6 @@ def industrial(n):
         print(f"{r[0]:42s} {r[1]:9d} {r[2]:7.2f} {r[3]:7.3f} {r[4]:9.3f} {r[5]:9.3f} {r[6]:7.3f}")
     print("flat: the largest distance (voxels) of a face's nodes from their best-fit plane, over the six block "
           "faces; turned: over the four faces not aligned with the grid")
-
-
-def _outer_quads(hexes):
-    """Node ids of the faces that belong to one element only."""
-    faces = np.concatenate([hexes[:, list(f)] for f in ((0, 3, 7, 4), (1, 2, 6, 5), (0, 1, 5, 4), (3, 2, 6, 7),
-                                                         (0, 1, 2, 3), (4, 5, 6, 7))])
-    key = np.sort(faces, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return faces[cnt[inv.ravel()] == 1]
 
 
 def main():

@@ -355,10 +355,6 @@ def _bincount_block(labels, *, n):
     return np.bincount(labels.ravel(), minlength=n + 1)[None, None, None, :]
 
 
-def sizes_of(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
-    return sizes(labels, n, ex)
-
-
 def sizes(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
     """Voxels per label 0..n, summed over chunks: (n + 1,) int64."""
     parts = da.map_blocks(_bincount_block, labels, n=n, dtype=np.int64, new_axis=3, chunks=(1, 1, 1, n + 1))
@@ -623,15 +619,15 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
         prev = b
     overlaps = ws.sum_rows([p[0] for p in parts] + across, 4)
     inplane = ws.sum_pairs([p[1] for p in parts])
-    sizes = np.sum([p[2] for p in parts], axis=0)
-    lut = ws.link_objects(overlaps, inplane, sizes, fraction=opts.fragment_fraction)
+    region_sizes = np.sum([p[2] for p in parts], axis=0)
+    lut = ws.link_objects(overlaps, inplane, region_sizes, fraction=opts.fragment_fraction)
     # back to obj's chunks through the disk: a rechunk of slabs would hold a row of them per chunk
     linked = ex.persist("linked", regions.map_blocks(_apply_lut, lut=lut, dtype=np.int64),
                         chunks=tuple(c[0] for c in obj.chunks))
     core = erosion(obj, radius=opts.marker_erosion, mode="3d")
     marked = da.where(core, linked, 0)
     k = int(lut.max())
-    keep = sizes_of(marked, k, ex) >= opts.marker_min_size
+    keep = sizes(marked, k, ex) >= opts.marker_min_size
     keep[0] = False
     mlut = np.where(keep, np.arange(k + 1), 0)
     markers = ex.persist("markers", marked.map_blocks(_apply_lut, lut=mlut, dtype=np.int64))

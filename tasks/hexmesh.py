@@ -156,7 +156,6 @@ def voxel_mesh(
     pts, hexes, cell_label, cell_index = voxelhex.hex_grid(el, coarsen=coarsen)
     quads = voxelhex.boundary_quads(el, hexes, cell_index)
     pos = np.rint((pts + 0.5) / coarsen).astype(np.int64)
-    quads["_pos"] = pos
     sets: dict[str, np.ndarray] = {}
     for a, name in enumerate("xyz"):
         sets[f"{name}min"] = np.nonzero(pos[:, a] == pos[:, a].min())[0]

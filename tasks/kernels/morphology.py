@@ -132,62 +132,90 @@ def _offsets(shape_p: tuple[int, int, int], mode: str) -> tuple[np.ndarray, np.n
     return offs[offs < 0], offs[offs > 0]
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _scan_row(J, I, row, base, nx, offs, forward):  # noqa: E741
+    """One row of a scan: the maximum over the neighbours in rows already scanned (contiguous streams),
+    then one sequential pass that takes the row's own previous voxel, capped by ``I``."""
+    for x in range(1, nx - 1):
+        row[x] = J[base + x]
+    for o in offs:
+        for x in range(1, nx - 1):
+            v = J[base + x + o]
+            if v > row[x]:
+                row[x] = v
+    prev = J[base] if forward else J[base + nx - 1]
+    for i in range(1, nx - 1):
+        x = i if forward else nx - 1 - i
+        m = row[x]
+        if prev > m:
+            m = prev
+        if m > I[base + x]:
+            m = I[base + x]
+        J[base + x] = m
+        prev = m
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _push(queue, head, size, p):
+    """Append ``p`` to the ring buffer ``queue`` (grown when full): returns ``(queue, head, size)``."""
+    cap = queue.size
+    if size == cap:
+        bigger = np.empty(cap * 2, dtype=np.int64)
+        for k in range(size):
+            bigger[k] = queue[(head + k) % cap]
+        queue = bigger
+        head = 0
+        cap *= 2
+    queue[(head + size) % cap] = p
+    return queue, head, size + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _fifo(J, I, queue, head, size, neighbours, budget):  # noqa: E741
+    """Vincent's FIFO phase: raise the neighbours of queued voxels, queueing those that rise.
+
+    Stops after ``budget`` pops and returns False (``J`` is then between its
+    start and the result); True when the queue ran empty.
+    """
+    pops = 0
+    while size > 0:
+        pops += 1
+        if pops > budget:
+            return False
+        p = queue[head]
+        head = (head + 1) % queue.size
+        size -= 1
+        jp = J[p]
+        for o in neighbours:
+            q = p + o
+            if J[q] < jp and J[q] != I[q]:
+                J[q] = jp if jp < I[q] else I[q]
+                queue, head, size = _push(queue, head, size, q)
+    return True
+
+
 @numba.njit(cache=True, nogil=True)
 def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
     """In place: J <- reconstruction by dilation of J under I (padded flat arrays, J <= I).
 
-    Vincent's hybrid algorithm. The scans go row by row: the neighbours in
-    rows already scanned are maxed over the whole row first (contiguous
-    streams), then one sequential pass takes the row's own previous voxel.
+    Vincent's hybrid algorithm: a raster and an anti-raster scan, then the
+    FIFO phase from the voxels that can still raise a later neighbour. The
+    scans go row by row (:func:`_scan_row`).
     """
     up = before[before != -1]  # neighbours in rows scanned before this one
     down = after[after != 1]
     row = np.empty(nx, dtype=J.dtype)
     flag = np.zeros(nx, dtype=np.bool_)
-    # raster scan
     for z in range(1, nz - 1):
         for y in range(1, ny - 1):
-            base = (z * ny + y) * nx
-            for x in range(1, nx - 1):
-                row[x] = J[base + x]
-            for o in up:
-                for x in range(1, nx - 1):
-                    v = J[base + x + o]
-                    if v > row[x]:
-                        row[x] = v
-            prev = J[base]
-            for x in range(1, nx - 1):
-                m = row[x]
-                if prev > m:
-                    m = prev
-                if m > I[base + x]:
-                    m = I[base + x]
-                J[base + x] = m
-                prev = m
-    cap = 1 << 16
-    queue = np.empty(cap, dtype=np.int64)
+            _scan_row(J, I, row, (z * ny + y) * nx, nx, up, True)
+    queue = np.empty(1 << 16, dtype=np.int64)
     head = 0
     size = 0
-    # anti-raster scan
     for z in range(nz - 2, 0, -1):
         for y in range(ny - 2, 0, -1):
             base = (z * ny + y) * nx
-            for x in range(1, nx - 1):
-                row[x] = J[base + x]
-            for o in down:
-                for x in range(1, nx - 1):
-                    v = J[base + x + o]
-                    if v > row[x]:
-                        row[x] = v
-            prev = J[base + nx - 1]
-            for x in range(nx - 2, 0, -1):
-                m = row[x]
-                if prev > m:
-                    m = prev
-                if m > I[base + x]:
-                    m = I[base + x]
-                J[base + x] = m
-                prev = m
+            _scan_row(J, I, row, base, nx, down, False)
             # a voxel goes into the queue when it can still raise a later neighbour (branch-free per row)
             for x in range(1, nx - 1):
                 flag[x] = False
@@ -197,47 +225,8 @@ def _reconstruct_dilation_flat(J, I, nz, ny, nx, before, after):  # noqa: E741
                     flag[x] |= (J[q] < J[base + x]) & (J[q] < I[q])
             for x in range(nx - 2, 0, -1):
                 if flag[x]:
-                    if size == cap:
-                        bigger = np.empty(cap * 2, dtype=np.int64)
-                        for k in range(size):
-                            bigger[k] = queue[(head + k) % cap]
-                        queue = bigger
-                        head = 0
-                        cap *= 2
-                    queue[(head + size) % cap] = base + x
-                    size += 1
-    # propagation
-    while size > 0:
-        p = queue[head]
-        head = (head + 1) % cap
-        size -= 1
-        jp = J[p]
-        for o in before:
-            q = p + o
-            if J[q] < jp and J[q] != I[q]:
-                J[q] = jp if jp < I[q] else I[q]
-                if size == cap:
-                    bigger = np.empty(cap * 2, dtype=np.int64)
-                    for k in range(size):
-                        bigger[k] = queue[(head + k) % cap]
-                    queue = bigger
-                    head = 0
-                    cap *= 2
-                queue[(head + size) % cap] = q
-                size += 1
-        for o in after:
-            q = p + o
-            if J[q] < jp and J[q] != I[q]:
-                J[q] = jp if jp < I[q] else I[q]
-                if size == cap:
-                    bigger = np.empty(cap * 2, dtype=np.int64)
-                    for k in range(size):
-                        bigger[k] = queue[(head + k) % cap]
-                    queue = bigger
-                    head = 0
-                    cap *= 2
-                queue[(head + size) % cap] = q
-                size += 1
+                    queue, head, size = _push(queue, head, size, base + x)
+    _fifo(J, I, queue, head, size, np.concatenate((before, after)), 1 << 62)  # no budget
 
 
 @numba.njit(cache=True, nogil=True)
@@ -247,48 +236,10 @@ def _propagate_dilation_flat(J, I, seeds, before, after, budget):  # noqa: E741
     Stops after ``budget`` pops and returns False: a long cascade is cheaper
     for the scans, and ``J`` is by then between its start and the result.
     """
-    cap = max(1 << 16, 2 * seeds.size)
-    queue = np.empty(cap, dtype=np.int64)
-    size = seeds.size
-    for k in range(size):
+    queue = np.empty(max(1 << 16, 2 * seeds.size), dtype=np.int64)
+    for k in range(seeds.size):
         queue[k] = seeds[k]
-    head = 0
-    pops = 0
-    while size > 0:
-        pops += 1
-        if pops > budget:
-            return False
-        p = queue[head]
-        head = (head + 1) % cap
-        size -= 1
-        jp = J[p]
-        for o in before:
-            q = p + o
-            if J[q] < jp and J[q] != I[q]:
-                J[q] = jp if jp < I[q] else I[q]
-                if size == cap:
-                    bigger = np.empty(cap * 2, dtype=np.int64)
-                    for k in range(size):
-                        bigger[k] = queue[(head + k) % cap]
-                    queue = bigger
-                    head = 0
-                    cap *= 2
-                queue[(head + size) % cap] = q
-                size += 1
-        for o in after:
-            q = p + o
-            if J[q] < jp and J[q] != I[q]:
-                J[q] = jp if jp < I[q] else I[q]
-                if size == cap:
-                    bigger = np.empty(cap * 2, dtype=np.int64)
-                    for k in range(size):
-                        bigger[k] = queue[(head + k) % cap]
-                    queue = bigger
-                    head = 0
-                    cap *= 2
-                queue[(head + size) % cap] = q
-                size += 1
-    return True
+    return _fifo(J, I, queue, 0, seeds.size, np.concatenate((before, after)), budget)
 
 
 def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d",

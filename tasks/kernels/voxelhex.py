@@ -163,41 +163,13 @@ def _laplace_step(x: np.ndarray, adj, deg: np.ndarray, movable: np.ndarray, fact
 
 def _quad_adjacency(quads: np.ndarray, n_points: int):
     """Quads that share an edge: a (Q, Q) CSR matrix."""
-    from scipy.sparse import coo_matrix
-
     e = np.sort(_quad_edges(quads), axis=1)
     key = e[:, 0] * np.int64(n_points) + e[:, 1]
     owner = np.tile(np.arange(len(quads)), 4)
     order = np.argsort(key, kind="stable")
     same = key[order][1:] == key[order][:-1]
-    a, b = owner[order][:-1][same], owner[order][1:][same]  # a chain through every group of an edge
-    nq = len(quads)
-    return coo_matrix((np.ones(2 * len(a)), (np.r_[a, b], np.r_[b, a])), shape=(nq, nq)).tocsr()
-
-
-@numba.njit(cache=True, nogil=True)
-def _bfs(indptr, indices, mask, seed):  # pragma: no cover - compiled
-    out = np.empty(mask.size, np.int64)
-    seen = np.zeros(mask.size, np.bool_)
-    out[0] = seed
-    seen[seed] = True
-    head, tail = 0, 1
-    while head < tail:
-        q = out[head]
-        head += 1
-        for k in range(indptr[q], indptr[q + 1]):
-            r = indices[k]
-            if mask[r] and not seen[r]:
-                seen[r] = True
-                out[tail] = r
-                tail += 1
-    return np.sort(out[:tail])
-
-
-def _component_of(adj, mask: np.ndarray, seed: int) -> np.ndarray:
-    """The quads of ``mask`` connected to ``seed`` through ``mask`` (a breadth-first search: its cost is the
-    component's, not the surface's)."""
-    return _bfs(adj.indptr, adj.indices, mask, int(seed))
+    # a chain through every group of quads on one edge
+    return _adjacency(len(quads), np.stack([owner[order][:-1][same], owner[order][1:][same]], axis=1))
 
 
 def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side: np.ndarray, *,
@@ -247,9 +219,7 @@ def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side
             continue
         ref = smooth[seed]
         for _ in range(3):  # the region's mean normal, re-estimated
-            mask = untried & (smooth @ ref >= cos_a) & (raw @ ref > FACING)
-            mask[seed] = True
-            region = _component_of(adj, mask, seed)
+            region = _grow_region(adj, seed, untried, raw, ref, smooth=smooth, cos_a=cos_a, force=True)
             ref = smooth[region].sum(axis=0)
             ref /= np.linalg.norm(ref)
         untried[region] = False
@@ -258,10 +228,11 @@ def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side
         if plane is None:
             continue
         region, plane = _refine(adj, x, quads, xq, raw, owner < 0, region, plane, tolerance)
-        if region is None or _fit_plane(x[np.unique(quads[region])], plane[0], flat_width=flat_width,
-                                        tolerance=tolerance, curved=CURVED) is None:
+        if region is None:
             continue
-        if not _ends_at_edges(adj, x, quads, region, plane):
+        plane = _fit_plane(x[np.unique(quads[region])], plane[0], flat_width=flat_width, tolerance=tolerance,
+                           curved=CURVED)
+        if plane is None or not _ends_at_edges(adj, xq, region, plane):
             continue
         owner[region] = len(planes)
         untried[region] = False
@@ -269,7 +240,7 @@ def planar_regions(points: np.ndarray, quads: np.ndarray, axis: np.ndarray, side
     return planes, owner
 
 
-def _ends_at_edges(adj, x, quads, region, plane, hops: int = 3) -> bool:
+def _ends_at_edges(adj, xq, region, plane, hops: int = 3) -> bool:
     """Whether the surface turns away from the plane beyond the region (by 30 degrees or more, typically).
 
     A machined face ends at edges; the flat run at the top of a digitised
@@ -277,7 +248,7 @@ def _ends_at_edges(adj, x, quads, region, plane, hops: int = 3) -> bool:
     steps outside the region: the median distance of their centres from the
     plane must reach :data:`EDGE` voxels.
     """
-    inside = np.zeros(len(quads), bool)
+    inside = np.zeros(len(xq), bool)
     inside[region] = True
     ring = inside
     for _ in range(hops):
@@ -287,13 +258,14 @@ def _ends_at_edges(adj, x, quads, region, plane, hops: int = 3) -> bool:
     if not outer.any():
         return True
     n, d = plane
-    return float(np.median(np.abs(x[quads[outer]].mean(axis=1) @ n - d))) >= EDGE
+    return float(np.median(np.abs(xq[outer].mean(axis=1) @ n - d))) >= EDGE
 
 
 def _refine(adj, x, quads, xq, raw, available, region, plane, tolerance, rounds: int = 10):
     """Grow ``region`` to the quads in its plane's slab (wide, then exact), refitting the plane each time.
 
-    Returns ``(region, plane)``, or ``(None, plane)`` when the slab loses the region.
+    Returns ``(region, plane)``: the exact pass's region (``None`` when the slab
+    loses it) and the plane of the wide passes, for the caller to fit and check.
     """
     for _ in range(rounds):
         new = _slab_component(adj, xq, raw, available, region, plane, LOOSE)
@@ -303,26 +275,28 @@ def _refine(adj, x, quads, xq, raw, available, region, plane, tolerance, rounds:
         if np.array_equal(new, region):
             break
         region = new
-    new = _slab_component(adj, xq, raw, available, region, plane, tolerance)
-    if new is None:
-        return None, plane
-    return new, _fit_plane(x[np.unique(quads[new])], plane[0], flat_width=0, tolerance=np.inf)
+    return _slab_component(adj, xq, raw, available, region, plane, tolerance), plane
 
 
-def _slab_component(adj, xq, raw, available, region, plane, tolerance):
-    """The quads connected to ``region`` that face ``plane``'s way with corners in its slab (None if none).
+def _grow_region(adj, sources, available, raw, n, *, smooth=None, cos_a=-2.0, xq=None, d=0.0, half=np.inf,
+                 force=False) -> np.ndarray:
+    """The quads reached from ``sources`` through quads that qualify, sorted (a breadth-first search: its
+    cost is the region's, not the surface's).
 
-    ``xq`` (Q, 4, 3) holds the quads' corners. A breadth-first search from the
-    region's quads that qualify, so its cost is the component's.
+    A quad qualifies when it is ``available``, faces ``n``'s way (``raw . n >
+    FACING``), has an averaged normal (``smooth``) with ``smooth . n >= cos_a``,
+    and has its corners ``xq`` within ``half`` of the plane ``n . x = d``.
+    With ``force`` the sources count whatever they are.
     """
-    n, d = plane
-    out = _slab_bfs(adj.indptr, adj.indices, available, raw, xq, np.asarray(n, float), float(d),
-                    float(_slab(n, tolerance)), FACING, np.asarray(region, np.int64))
-    return out if len(out) else None
+    smooth = np.zeros((0, 3)) if smooth is None else smooth
+    xq = np.zeros((0, 4, 3)) if xq is None else xq
+    return _grow_bfs(adj.indptr, adj.indices, np.atleast_1d(np.asarray(sources, np.int64)), force, available,
+                     raw, np.asarray(n, float), FACING, smooth, float(cos_a), xq, float(d), float(half))
 
 
 @numba.njit(cache=True, nogil=True)
-def _slab_bfs(indptr, indices, available, raw, xq, n, d, half, facing, sources):  # pragma: no cover - compiled
+def _grow_bfs(indptr, indices, sources, force, available, raw, n, facing, smooth, cos_a, xq, d,
+              half):  # pragma: no cover - compiled
     nq = available.size
     state = np.zeros(nq, np.int8)  # 0 unknown, 1 in, 2 out
 
@@ -331,17 +305,19 @@ def _slab_bfs(indptr, indices, available, raw, xq, n, d, half, facing, sources):
             return False
         if raw[r, 0] * n[0] + raw[r, 1] * n[1] + raw[r, 2] * n[2] <= facing:
             return False
-        for k in range(4):
-            s = xq[r, k, 0] * n[0] + xq[r, k, 1] * n[1] + xq[r, k, 2] * n[2] - d
-            if abs(s) > half:
-                return False
+        if smooth.shape[0] and smooth[r, 0] * n[0] + smooth[r, 1] * n[1] + smooth[r, 2] * n[2] < cos_a:
+            return False
+        if xq.shape[0]:
+            for k in range(4):
+                if abs(xq[r, k, 0] * n[0] + xq[r, k, 1] * n[1] + xq[r, k, 2] * n[2] - d) > half:
+                    return False
         return True
 
     out = np.empty(nq, np.int64)
     tail = 0
     for s in sources:
         if state[s] == 0:
-            if ok(s):
+            if force or ok(s):
                 state[s] = 1
                 out[tail] = s
                 tail += 1
@@ -361,6 +337,13 @@ def _slab_bfs(indptr, indices, available, raw, xq, n, d, half, facing, sources):
                 else:
                     state[r] = 2
     return np.sort(out[:tail])
+
+
+def _slab_component(adj, xq, raw, available, region, plane, tolerance):
+    """The quads connected to ``region`` that face ``plane``'s way with corners in its slab (None if none)."""
+    n, d = plane
+    out = _grow_region(adj, region, available, raw, n, xq=xq, d=d, half=_slab(n, tolerance))
+    return out if len(out) else None
 
 
 def _slab(normal: np.ndarray, tolerance: float) -> float:
@@ -453,7 +436,7 @@ def smooth_voxel_mesh(
     ----------
     points : (N, 3) float, voxel-index coordinates (any unit works)
     hexes : (E, 8) int, VTK order
-    quads : the :func:`boundary_quads` dict (plus ``_pos (N, 3)`` integer node positions)
+    quads : the :func:`boundary_quads` dict
     iterations : smoothing passes (a Taubin pass is one lambda and one mu step)
     method : ``"taubin"``, ``"laplace"`` or ``"none"``
     pinned : node ids that must not move
