@@ -26,6 +26,7 @@ so a worker holds a few chunks with their halos, never the volume.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import uuid
@@ -92,16 +93,28 @@ class Executor:
         the disk, whose memory is a block's, where ``arr.rechunk(chunks)`` would
         hold every block of ``arr`` that a row of new blocks touches.
         """
+        return self.store(name, arr, chunks=chunks)[0]
+
+    def store(self, name: str, arr: da.Array, *, chunks: tuple[int, ...] | None = None,
+              summary: Callable[[np.ndarray], object] | None = None, also: Sequence = ()):
+        """:meth:`persist`, with more from the same compute: ``(array, summaries, also)``.
+
+        ``summary(block)`` runs on each block as it is written (the list of
+        results is in block order, None without ``summary``); ``also`` are
+        collections computed in the same graph, so what they share with
+        ``arr`` is computed once.
+        """
         stored = tuple(c[0] for c in arr.chunks)
         if chunks is not None:
             stored = tuple(math.gcd(a, b) for a, b in zip(stored, chunks, strict=True))
         path = self.create(name, arr.shape, stored, arr.dtype)
         regions = _block_regions(arr.chunks)
-        writes = [dask.delayed(_write_block)(path, b, r) for b, r in zip(arr.to_delayed().ravel(), regions, strict=True)]
-        self.compute(writes)
+        writes = [dask.delayed(_write_block)(path, b, r, summary)
+                  for b, r in zip(arr.to_delayed().ravel(), regions, strict=True)]
+        results = self.compute([*writes, *also])
         out = da.from_zarr(path, chunks=arr.chunks if chunks is None else chunks)
         self._paths[out.name] = path
-        return out
+        return out, (results[: len(writes)] if summary else None), results[len(writes):]
 
     def create(self, name: str, shape, chunks, dtype) -> str:
         """A new, empty scratch zarr array named after ``name`` (filled with 0): its path."""
@@ -141,11 +154,11 @@ def _block_regions(chunks) -> list[tuple[slice, ...]]:
     return list(itertools.product(*edges))
 
 
-def _write_block(path: str, block, region) -> int:
+def _write_block(path: str, block, region, summary=None):
     import zarr
 
     zarr.open_array(path, mode="r+")[region] = block
-    return 1
+    return summary(block) if summary else 1
 
 
 # ------------------------------------------------------------------ local operators
@@ -219,35 +232,165 @@ def _read_box(paths, latest, lo, hi, starts, chunks):
     return out
 
 
-def _recon_task(loc, *, paths, mask_path, latest, starts, chunks, shape, depth, mode, incremental):
-    """One chunk, one round: reconstruct it with a halo read from the latest buffers; write it if it changed.
+#: bytes of reconstruction state (chunks with their halos, marker and mask) that one process keeps
+#: between rounds; beyond it the least recently used chunks are dropped and read back from zarr
+STATE_BYTES = 384 << 20
 
-    With ``incremental`` the chunk's centre is already reconstructed against
-    its old halo, so only the propagation from the halo runs (Vincent's FIFO
-    phase). The chunk is written to the buffer that its neighbours do not read
-    this round (the other one than its latest), so no read sees a half-written
-    chunk. Returns the chunk, whether it changed and which of its 26 border
-    regions (-1, 0, 1 per axis) changed.
+
+class _States:
+    """Per-process cache of the chunks under reconstruction: ``(run, chunk) -> (version, seen, ErosionState)``.
+
+    A chunk's state stays on the worker that ran it (the next round's task is
+    sent there), so a round reads only the neighbours' changed faces, not the
+    box. A task that finds no state, or an older version, reads the box back
+    from the buffers, which always hold every chunk's latest version.
+    """
+
+    def __init__(self, budget: int):
+        import threading
+
+        self.budget = budget
+        self._items: dict = {}
+        self._lock = threading.Lock()
+
+    def get(self, key, version):
+        with self._lock:
+            item = self._items.pop(key, None)
+            if item is None or item[0] != version:
+                return None
+            self._items[key] = item  # most recently used last
+            return item
+
+    def put(self, key, item) -> None:
+        with self._lock:
+            self._items.pop(key, None)
+            self._items[key] = item
+            total = sum(i[2].nbytes for i in self._items.values())
+            for k in list(self._items):
+                if total <= self.budget or k == key:
+                    break
+                total -= self._items.pop(k)[2].nbytes
+
+    def release(self, run: str) -> int:
+        with self._lock:
+            gone = [k for k in self._items if k[0] == run]
+            for k in gone:
+                del self._items[k]
+            return len(gone)
+
+
+_STATES = _States(STATE_BYTES)
+
+
+def _release_states(run):
+    return _STATES.release(run)
+
+
+def _worker_address():
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):
+        return None
+
+
+def _face_region(d, c0, n):
+    """The halo of a box (chunk at ``c0``, ``n`` voxels per axis, box coordinates) facing direction ``d``."""
+    return tuple(slice(c, c + k) if e == 0 else (slice(c - 1, c) if e < 0 else slice(c + k, c + k + 1))
+                 for e, c, k in zip(d, c0, n, strict=True))
+
+
+def _face_values(faces, version, q, d, nq):
+    """The voxels of chunk ``q``'s border facing ``-d`` (the halo of its neighbour at ``-d``), from its faces."""
+    a = next(ax for ax in range(3) if d[ax])
+    side = 1 if d[a] < 0 else 0  # a neighbour below reads this chunk's upper face
+    plane = faces[version % 2, q[0], q[1], q[2], a, side]
+    sel = [slice(None) if d[b] == 0 else (slice(nq[b] - 1, nq[b]) if d[b] < 0 else slice(0, 1))
+           for b in range(3) if b != a]
+    others = [b for b in range(3) if b != a]
+    plane = plane[: nq[others[0]], : nq[others[1]]][sel[0], sel[1]]
+    return np.expand_dims(plane, a)
+
+
+def _write_faces(faces, version, loc, centre_values):
+    """Store a chunk's six border planes (what its neighbours' halos hold) in the faces buffer of ``version``."""
+    p = faces.shape[-1]
+    planes = np.zeros((3, 2, p, p), dtype=faces.dtype)
+    for a in range(3):
+        for side, idx in enumerate((0, -1)):
+            plane = np.take(centre_values, idx, axis=a)
+            planes[a, side, : plane.shape[0], : plane.shape[1]] = plane
+    faces[version % 2, loc[0], loc[1], loc[2]] = planes
+
+
+def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, shape, depth, mode, first):
+    """One chunk, one round: reconstruct it against its latest halo; write it and its faces if it changed.
+
+    In the first round the box (chunk and halo) is read and reconstructed in
+    full. Later, the chunk's state is taken from this process's cache when it
+    holds the chunk's current version; only the halo voxels whose neighbours
+    changed since are refreshed (from the neighbours' faces) and propagated
+    from (Vincent's FIFO phase). Without a cached state the box is read back
+    from the buffers and propagated from its whole halo. A chunk is written to
+    the buffer that its neighbours do not read this round (by version parity),
+    so no read sees a half-written chunk.
+
+    Returns
+    -------
+    (chunk, changed, sides, worker): the border regions (-1, 0, 1 per axis)
+    that changed, and the address of the worker holding the state (or None)
     """
     import zarr
 
     lo, hi = _box(loc, starts, chunks, depth, shape)
-    current = _read_box(paths, latest, lo, hi, starts, chunks)
-    mask = zarr.open_array(mask_path, mode="r")[tuple(slice(x, y) for x, y in zip(lo, hi, strict=True))]
     c0 = [starts[a][loc[a]] - lo[a] for a in range(3)]
-    centre = tuple(slice(c, c + chunks[a][loc[a]]) for a, c in enumerate(c0))
-    seeds = None
-    if incremental:
-        seeds = np.ones(current.shape, dtype=bool)
-        seeds[centre] = False
-    new = morphology.reconstruct_by_erosion(current, mask, mode=mode, seeds=seeds)
-    moved = new[centre] != current[centre]
-    if not moved.any():
-        return loc, False, ()
-    target = 1 - latest.get(loc, 0)
-    region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + chunks[a][loc[a]]) for a in range(3))
-    zarr.open_array(paths[target], mode="r+")[region] = new[centre]
-    return loc, True, _moved_sides(moved, depth)
+    n = [chunks[a][loc[a]] for a in range(3)]
+    centre = tuple(slice(c, c + k) for c, k in zip(c0, n, strict=True))
+    grid = [len(c) for c in chunks]
+    around = [q for q in _neighbours(loc, grid, "2d" if not depth[0] else "3d") if q != loc]
+    version = versions.get(loc, 0)
+    faces_arr = zarr.open_array(faces, mode="r+")
+    item = None if first else _STATES.get((run, loc), version)
+    if item is None:
+        latest = {q: v % 2 for q, v in versions.items()}
+        current = _read_box(paths, latest, lo, hi, starts, chunks)
+        mask = zarr.open_array(mask_path, mode="r")[tuple(slice(x, y) for x, y in zip(lo, hi, strict=True))]
+        state = morphology.ErosionState(current, mask, mode=mode)
+        before = current[centre]
+        if first:
+            state.reconstruct()
+        else:
+            halo = np.ones(current.shape, dtype=bool)
+            halo[centre] = False
+            state.seed(halo)
+            state.propagate()
+        seen = {q: versions.get(q, 0) for q in around}
+    else:
+        _, seen, state = item
+        before = state.result(centre)
+        fell = 0
+        for q in around:
+            v = versions.get(q, 0)
+            if v > seen.get(q, 0):
+                d = tuple(x - y for x, y in zip(q, loc, strict=True))
+                nq = [chunks[a][q[a]] for a in range(3)]
+                fell += state.lower(_face_region(d, c0, n), _face_values(faces_arr, v, q, d, nq))
+                seen[q] = v
+        if fell > state.nbytes // (2 * state.dtype.itemsize) // 40:
+            state.reconstruct()  # a border that fell wholesale: the scans cost less than the queue
+        else:
+            state.propagate()
+    after = state.result(centre)
+    moved = after != before
+    changed = bool(moved.any())
+    if changed:
+        version += 1
+        region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + n[a]) for a in range(3))
+        zarr.open_array(paths[version % 2], mode="r+")[region] = after
+        _write_faces(faces_arr, version, loc, after)
+    _STATES.put((run, loc), (version, seen, state))
+    return loc, changed, _moved_sides(moved, depth) if changed else (), _worker_address()
 
 
 def _moved_sides(moved, depth):
@@ -275,18 +418,21 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
                            max_rounds: int = 10_000) -> tuple[da.Array, int]:
     """Chunked grey-scale reconstruction by erosion: halo exchanges until nothing changes.
 
-    The state lives in two zarr buffers. Each round is one compute: every
-    active chunk reads itself and a one-voxel halo (from whichever buffer holds
-    each chunk's latest version), reconstructs that box to convergence in
-    memory, and writes its centre only if it changed. A round without changes
-    is the fixed point; only the neighbours of chunks that changed run again.
-    Every value read lies between the result and the start, whatever the
+    The state lives in two zarr buffers (and, between rounds, in the memory of
+    the worker that ran each chunk, :class:`_States`). Each round is one
+    compute: every active chunk reconstructs itself against its halo (its
+    neighbours' latest faces), and writes itself and its faces only if it
+    changed. A round without changes is the fixed point; only the neighbours of
+    chunks whose border changed run again, on the worker that holds their
+    state. Every value read lies between the result and the start, whatever the
     order of the tasks, so the result equals the single-array one exactly.
 
     Returns
     -------
     (result, rounds): the result (reading the buffers lazily) and the number of rounds
     """
+    from contextlib import nullcontext
+
     mask_path = ex.path_of(mask)
     if mask_path is None:
         mask = ex.persist("mask", mask)
@@ -294,43 +440,55 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
     first = ex.persist("recon", da.maximum(marker, mask).astype(mask.dtype))
     paths = [ex.path_of(first), ex.create("recon-b", first.shape, (c[0] for c in first.chunks), first.dtype)]
     chunks = first.chunks
-    starts = _chunk_starts(chunks)
     grid = first.numblocks
-    depth = morphology.halo(1, mode)
-    latest: dict[tuple[int, ...], int] = {}
+    side = max(max(c) for c in chunks)
+    faces = ex.create("recon-faces", (2, *grid, 3, 2, side, side), (1, 1, 1, 1, 1, 1, side, side), first.dtype)
+    run = uuid.uuid4().hex
+    common = dict(run=run, paths=paths, faces=faces, mask_path=mask_path, starts=_chunk_starts(chunks),
+                  chunks=chunks, shape=first.shape, depth=morphology.halo(1, mode), mode=mode)
+    versions: dict[tuple[int, ...], int] = {}
+    homes: dict[tuple[int, ...], str] = {}
     active = list(np.ndindex(*grid))
-    for rounds in range(1, max_rounds + 1):
-        tasks = [dask.delayed(_recon_task)(loc, paths=paths, mask_path=mask_path, latest=dict(latest),
-                                           starts=starts, chunks=chunks, shape=first.shape, depth=depth, mode=mode,
-                                           incremental=rounds > 1,
-                                           dask_key_name=f"reconstruct-{rounds}-{'-'.join(map(str, loc))}-"
-                                                         f"{uuid.uuid4().hex[:8]}")
-                 for loc in active]
-        results = [r for r in ex.compute(tasks) if r[1]]
-        for loc, _, _ in results:
-            latest[loc] = 1 - latest.get(loc, 0)
-        if not results:
-            out = da.map_blocks(_latest_block, paths=paths, latest=dict(latest), chunks=chunks,
-                                dtype=first.dtype, name=f"reconstructed-{uuid.uuid4().hex}")
-            return out, rounds
-        # only the neighbours facing a changed border run again (a chunk's own
-        # interior is at its fixed point for the halo it has seen)
-        nxt = set()
-        for loc, _, sides in results:
-            for d in sides:
-                q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
-                if all(0 <= q[a] < grid[a] for a in range(3)):
-                    nxt.add(q)
-        active = sorted(nxt)
-    raise RuntimeError(f"grey-scale reconstruction did not converge in {max_rounds} rounds")
+    try:
+        for rounds in range(1, max_rounds + 1):
+            tasks = []
+            for loc in active:
+                home = homes.get(loc)
+                with dask.annotate(workers=[home], allow_other_workers=True) if home else nullcontext():
+                    tasks.append(dask.delayed(_recon_task)(
+                        loc, versions=dict(versions), first=rounds == 1, **common,
+                        dask_key_name=f"reconstruct-{rounds}-{'-'.join(map(str, loc))}-{run[:8]}"))
+            results = ex.compute(tasks)
+            for loc, changed, _, where in results:
+                if where:
+                    homes[loc] = where
+                if changed:
+                    versions[loc] = versions.get(loc, 0) + 1
+            results = [r for r in results if r[1]]
+            if not results:
+                latest = {q: v % 2 for q, v in versions.items()}
+                out = da.map_blocks(_latest_block, paths=paths, latest=latest, chunks=chunks,
+                                    dtype=first.dtype, name=f"reconstructed-{uuid.uuid4().hex}")
+                return out, rounds
+            # only the neighbours facing a changed border run again (a chunk's own
+            # interior is at its fixed point for the halo it has seen)
+            nxt = set()
+            for loc, _, sides, _ in results:
+                for d in sides:
+                    q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
+                    if all(0 <= q[a] < grid[a] for a in range(3)):
+                        nxt.add(q)
+            active = sorted(nxt)
+        raise RuntimeError(f"grey-scale reconstruction did not converge in {max_rounds} rounds")
+    finally:
+        releases = []
+        for i, home in enumerate(sorted(set(homes.values())) or [None]):
+            with dask.annotate(workers=[home], allow_other_workers=True) if home else nullcontext():
+                releases.append(dask.delayed(_release_states)(run, dask_key_name=f"release-{i}-{run[:8]}"))
+        ex.compute(releases)
 
 
 # ------------------------------------------------------------------ reductions
-
-
-def value_range(volume: da.Array, ex: Executor) -> tuple[float, float]:
-    lo, hi = ex.compute([volume.min(), volume.max()])
-    return float(lo), float(hi)
 
 
 def _hist_block(values, where, *, edges):
@@ -338,17 +496,27 @@ def _hist_block(values, where, *, edges):
     return thresholds.histogram(values, edges, where=w)[None, None, None, :]
 
 
+def _histogram_sum(values: da.Array, edges: np.ndarray, where: da.Array | None) -> da.Array:
+    nb = len(edges) - 1
+    return da.map_blocks(_hist_block, values, where, edges=edges, dtype=np.int64, new_axis=3,
+                         chunks=(1, 1, 1, nb)).sum(axis=(0, 1, 2))
+
+
+def histograms(values: da.Array, edges: np.ndarray, ex: Executor,
+               wheres: Sequence[da.Array | None] = (None,)) -> list[np.ndarray]:
+    """Counts of ``values`` (where each of ``wheres``, None: everywhere) in the bins ``edges``, summed over
+    chunks, in one compute (``values`` is read once): a (B,) int64 array each."""
+    out = ex.compute([_histogram_sum(values, edges, w) for w in wheres])
+    return [np.asarray(h, dtype=np.int64) for h in out]
+
+
 def histogram(values: da.Array, edges: np.ndarray, ex: Executor, where: da.Array | None = None) -> np.ndarray:
     """Counts of ``values`` (where ``where``) in the bins ``edges``, summed over chunks: (B,) int64."""
-    nb = len(edges) - 1
-    if where is None:
-        parts = da.map_blocks(_hist_block, values, None, edges=edges, dtype=np.int64, new_axis=3,
-                              chunks=(1, 1, 1, nb))
-    else:
-        parts = da.map_blocks(_hist_block, values, where, edges=edges, dtype=np.int64, new_axis=3,
-                              chunks=(1, 1, 1, nb))
-    (h,) = ex.compute([parts.sum(axis=(0, 1, 2))])
-    return np.asarray(h, dtype=np.int64)
+    return histograms(values, edges, ex, [where])[0]
+
+
+def _bincount(labels, *, n):
+    return np.bincount(np.asarray(labels).ravel(), minlength=n + 1)[: n + 1]
 
 
 def _bincount_block(labels, *, n):
@@ -367,60 +535,147 @@ def sizes(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
 
 def _label_block(mask, *, structure):
     lab, _ = ndi.label(mask, structure=structure)
-    return lab.astype(np.int64)
-
-
-def _block_max(labels):
-    return np.array([[[int(labels.max()) if labels.size else 0]]], dtype=np.int64)
-
-
-def _offset_block(labels, *, offsets, block_info=None):
-    loc = tuple(block_info[0]["chunk-location"])
-    return np.where(labels > 0, labels + offsets[loc], 0)
+    return lab
 
 
 def _apply_lut(labels, *, lut):
     return lut[labels]
 
 
-def face_pairs(labels: da.Array, ex: Executor, *, axes: Sequence[int] = (0, 1, 2),
-               shifts: bool = True) -> np.ndarray:
-    """Pairs of labels that touch across chunk faces: (P, 2) int64.
+class Labelled:
+    """Labels numbered per chunk (1..k in each), stored in zarr with each chunk's six border planes.
 
-    ``labels`` must be numbered uniquely over the whole array. With ``shifts``
-    the pairs include diagonal neighbours (26-connectivity), else only voxels
-    facing each other.
+    ``local`` holds the chunk's own numbers (int32); label ``l`` of chunk
+    ``c`` is ``l + offsets[c]`` over the array, 1..n. The border planes sit in
+    one zarr per axis, ``(chunks along the axis, 2, cross-section)``: entry
+    ``[i, 0]`` is the lower face of the i-th row of chunks, ``[i, 1]`` its upper
+    face, so a task reads whole cross-sections at a chunk boundary without
+    reading the chunks. ``sizes`` are the voxels of each label (0: the rest)
+    and ``summaries`` what the caller's ``summary`` returned per chunk.
     """
-    planes = []
-    for ax in axes:
-        bounds = np.cumsum(labels.chunks[ax])[:-1]
-        for b in bounds:
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[ax] = int(b) - 1
-            hi[ax] = int(b)
-            planes.append((ax, labels[tuple(lo)], labels[tuple(hi)]))
-    if not planes:
+
+    def __init__(self, local, offsets, n, sizes, planes, summaries):
+        self.local, self.offsets, self.n, self.sizes = local, offsets, n, sizes
+        self.planes, self.summaries = planes, summaries
+
+    def lookup(self, table: np.ndarray, dtype=None) -> da.Array:
+        """``table[label]`` for every voxel (``table[0]`` for the background), lazily."""
+        table = np.asarray(table)
+        return self.local.map_blocks(_lookup_block, offsets=self.offsets, table=table,
+                                     dtype=table.dtype if dtype is None else dtype)
+
+    def numbered(self) -> da.Array:
+        """The labels 1..n over the array (int64), lazily."""
+        return self.lookup(np.arange(self.n + 1, dtype=np.int64))
+
+
+def _lookup_block(local, *, offsets, table, block_info=None):
+    off = int(offsets[tuple(block_info[0]["chunk-location"])])
+    return table[np.where(local > 0, local.astype(np.int64) + off, 0)]
+
+
+def _label_task(block, loc, region, *, label, summary, path, planes):
+    import zarr
+
+    lab = label(np.asarray(block))
+    if lab.size and int(lab.max()) >= 2**31:
+        raise ValueError("label_chunks: a chunk holds 2**31 labels or more")
+    lab = lab.astype(np.int32)
+    zarr.open_array(path, mode="r+")[region] = lab
+    for a, p in enumerate(planes or ()):
+        arr = zarr.open_array(p, mode="r+")
+        cross = tuple(r for b, r in enumerate(region) if b != a)
+        arr[(loc[a], 0, *cross)] = np.take(lab, 0, axis=a)
+        arr[(loc[a], 1, *cross)] = np.take(lab, -1, axis=a)
+    counts = np.bincount(lab.ravel())
+    return counts, (summary(np.asarray(block), lab) if summary else None)
+
+
+def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], np.ndarray], name: str,
+                 planes: bool = True, summary: Callable | None = None) -> Labelled:
+    """Label every chunk of ``arr`` with ``label`` (block -> int labels 1..k, 0 background) in one compute.
+
+    Each task writes its labels and border planes and returns its counts (and
+    ``summary(block, labels)``); the offsets that number the labels over the
+    array follow from the counts.
+    """
+    if arr.ndim != 3:
+        raise ValueError("label_chunks: needs a (Z, Y, X) array")
+    stored = tuple(math.gcd(*c) for c in arr.chunks)
+    path = ex.create(name, arr.shape, stored, np.int32)
+    plane_paths = None
+    if planes:
+        plane_paths = []
+        for a in range(3):
+            others = [b for b in range(3) if b != a]
+            plane_paths.append(ex.create(f"{name}-planes{a}", (arr.numblocks[a], 2, *(arr.shape[b] for b in others)),
+                                         (1, 1, *(stored[b] for b in others)), np.int32))
+    locs = list(np.ndindex(*arr.numblocks))
+    tasks = [dask.delayed(_label_task)(b, loc, r, label=label, summary=summary, path=path, planes=plane_paths)
+             for b, loc, r in zip(arr.to_delayed().ravel(), locs, _block_regions(arr.chunks), strict=True)]
+    results = ex.compute(tasks)
+    k = np.array([len(c) - 1 for c, _ in results], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(k)[:-1]]).reshape(arr.numblocks)
+    sizes_ = np.concatenate([[sum(int(c[0]) for c, _ in results)]] + [c[1:] for c, _ in results]).astype(np.int64)
+    local = ex.adopt(path, arr.chunks)
+    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results])
+
+
+def _plane_pairs_task(*, lower, upper, shifts):
+    """Distinct pairs of labels facing each other between two cross-sections (labels > 0)."""
+    offsets = itertools.product((-1, 0, 1), repeat=2) if shifts else [(0, 0)]
+    found = []
+    for d0, d1 in offsets:
+        sa = tuple(slice(max(0, -d), lower.shape[k] - max(0, d)) for k, d in enumerate((d0, d1)))
+        sb = tuple(slice(max(0, d), lower.shape[k] + min(0, d)) for k, d in enumerate((d0, d1)))
+        pa, pb = lower[sa], upper[sb]
+        both = (pa > 0) & (pb > 0)
+        if both.any():
+            found.append(distinct_pairs(pa[both], pb[both]))
+    if not found:
         return np.zeros((0, 2), dtype=np.int64)
-    pairs = []
-    for ab in ex.batches([da.stack([a, b]) for _, a, b in planes]):
-        a, b = ab[0], ab[1]
-        offsets = itertools.product((-1, 0, 1), repeat=2) if shifts else [(0, 0)]
-        plane = []
-        for d0, d1 in offsets:
-            sa = tuple(slice(max(0, -d), a.shape[k] - max(0, d)) for k, d in enumerate((d0, d1)))
-            sb = tuple(slice(max(0, d), a.shape[k] + min(0, d)) for k, d in enumerate((d0, d1)))
-            pa, pb = a[sa], b[sb]
-            both = (pa > 0) & (pb > 0)
-            if both.any():
-                plane.append(distinct_pairs(pa[both], pb[both]))
-        # a face of a large component repeats one pair for every voxel: keep each pair once per
-        # face, so that what is held grows with the pairs, not with the faces' area
-        if plane:
-            pairs.append(distinct_pairs(*np.concatenate(plane).T))
-    if not pairs:
-        return np.zeros((0, 2), dtype=np.int64)
-    return distinct_pairs(*np.concatenate(pairs).T)
+    return distinct_pairs(*np.concatenate(found).T)
+
+
+def _cross_section(planes, offsets, a: int, i: int, side: int, chunks) -> np.ndarray:
+    """The i-th row of chunks' face ``side`` along axis ``a``, numbered over the array (int64)."""
+    import zarr
+
+    plane = zarr.open_array(planes[a], mode="r")[i, side].astype(np.int64)
+    off = np.take(offsets, i, axis=a)
+    others = [b for b in range(3) if b != a]
+    off = np.repeat(np.repeat(off, chunks[others[0]], axis=0), chunks[others[1]], axis=1)
+    return np.where(plane > 0, plane + off, 0)
+
+
+def _boundary_task(planes, offsets, a, i, chunks, *, shifts):
+    return _plane_pairs_task(lower=_cross_section(planes, offsets, a, i, 1, chunks),
+                             upper=_cross_section(planes, offsets, a, i + 1, 0, chunks), shifts=shifts)
+
+
+def _outer_task(planes, offsets, a, chunks):
+    ends = (_cross_section(planes, offsets, a, 0, 0, chunks),
+            _cross_section(planes, offsets, a, len(chunks[a]) - 1, 1, chunks))
+    return np.unique(np.concatenate([e.ravel() for e in ends]))
+
+
+def chunk_pairs(lab: Labelled, ex: Executor, *, shifts: bool, axes: Sequence[int] = (0, 1, 2),
+                border: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pairs of labels that touch across chunk boundaries, from the border planes: ((P, 2) int64, border labels).
+
+    With ``shifts`` the pairs include diagonal neighbours (26-connectivity),
+    else only voxels facing each other. With ``border`` the labels on the
+    array's outer faces come too (else None). Each boundary is one task.
+    """
+    chunks = lab.local.chunks
+    tasks = [dask.delayed(_boundary_task)(lab.planes, lab.offsets, a, i, chunks, shifts=shifts)
+             for a in axes for i in range(len(chunks[a]) - 1)]
+    if border:
+        tasks += [dask.delayed(_outer_task)(lab.planes, lab.offsets, a, chunks) for a in range(3)]
+    out = ex.compute(tasks) if tasks else []
+    found = out[: len(out) - 3] if border else out
+    pairs = distinct_pairs(*np.concatenate(found).T) if found else np.zeros((0, 2), dtype=np.int64)
+    return pairs, (np.unique(np.concatenate(out[-3:])) if border else None)
 
 
 def distinct_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -450,39 +705,17 @@ def union_lut(n: int, pairs: np.ndarray) -> tuple[np.ndarray, int]:
     return lut, len(seen)
 
 
-def unique_numbering(local: da.Array, ex: Executor) -> tuple[da.Array, int]:
-    """Offset per-chunk labels (each 1..n_chunk) so that they are unique over the array."""
-    local = ex.persist("local", local)
-    (maxes,) = ex.compute([da.map_blocks(_block_max, local, dtype=np.int64, chunks=(1, 1, 1))])
-    counts = maxes.ravel()
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).reshape(maxes.shape)
-    offsets = {tuple(int(i) for i in loc): int(starts[tuple(loc)]) for loc in np.ndindex(maxes.shape)}
-    return local.map_blocks(_offset_block, offsets=offsets, dtype=np.int64), int(counts.sum())
+def components(mask: da.Array, ex: Executor, *, structure: np.ndarray = ws.FULL_3D,
+               name: str = "components") -> tuple[Labelled, np.ndarray, int]:
+    """Chunked connected components of ``mask``: (the chunks' labels, the LUT joining them, k).
 
-
-def components(mask: da.Array, ex: Executor, *, structure: np.ndarray = ws.FULL_3D) -> tuple[da.Array, int]:
-    """Chunked connected components of ``mask``: (int64 labels 1..n numbered by smallest chunk label, n)."""
-    local = mask.map_blocks(_label_block, structure=structure, dtype=np.int64)
-    glob, n = unique_numbering(local, ex)
-    full = bool(structure.sum() > 7)
-    pairs = face_pairs(glob, ex, shifts=full)
-    lut, k = union_lut(n, pairs)
-    return ex.persist("components", glob.map_blocks(_apply_lut, lut=lut, dtype=np.int64)), k
-
-
-def _border_labels(labels: da.Array, ex: Executor) -> np.ndarray:
-    faces = []
-    for ax in range(3):
-        for idx in (0, -1):
-            s = [slice(None)] * 3
-            s[ax] = idx
-            faces.append(labels[tuple(s)].ravel())
-    (u,) = ex.compute([da.unique(da.concatenate(faces))])
-    return np.asarray(u)
-
-
-def _fill_block(mask, bg, *, keep_bg):
-    return mask | ((bg > 0) & ~keep_bg[bg])
+    ``lab.lookup(lut)`` gives labels 1..k numbered by their smallest chunk label
+    (chunk-independent up to renumbering); ``np.bincount(lut, lab.sizes)`` their sizes.
+    """
+    lab = label_chunks(mask, ex, label=functools.partial(_label_block, structure=structure), name=name)
+    pairs, _ = chunk_pairs(lab, ex, shifts=bool(structure.sum() > 7))
+    lut, k = union_lut(lab.n, pairs)
+    return lab, lut, k
 
 
 def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
@@ -491,11 +724,13 @@ def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
         if mask.chunks[1] != (mask.shape[1],) or mask.chunks[2] != (mask.shape[2],):
             raise ValueError("2d hole filling needs chunks holding whole slices")
         return mask.map_blocks(morphology.fill_holes, mode="2d", dtype=bool)
-    bg, n = components(~mask, ex, structure=CROSS_3D)
-    outside = np.zeros(n + 1, dtype=bool)
-    outside[_border_labels(bg, ex)] = True
+    bg = label_chunks(~mask, ex, label=functools.partial(_label_block, structure=CROSS_3D), name="background")
+    pairs, border = chunk_pairs(bg, ex, shifts=False, border=True)
+    lut, k = union_lut(bg.n, pairs)
+    outside = np.zeros(k + 1, dtype=bool)
+    outside[lut[border]] = True
     outside[0] = True
-    return da.map_blocks(_fill_block, mask, bg, keep_bg=outside, dtype=bool)
+    return mask | bg.lookup(~outside[lut])
 
 
 def slabs_of(arr: da.Array, ex: Executor) -> da.Array:
@@ -522,7 +757,7 @@ def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
 # ------------------------------------------------------------------ watershed
 
 
-def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mode):
+def _ws_task(loc, *, volume, markers, marker_lut, mask, out, starts, chunks, shape, halo, mode):
     """One chunk: the gradient and the watershed of its box grown by ``halo``; its centre written to ``out``.
 
     Everything is read from the scratch zarrs and the result written there, so
@@ -542,6 +777,8 @@ def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mo
     grad = morphology.morphological_gradient(v, mode=mode)[inner]
     box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
     m = zarr.open_array(markers, mode="r")[box]
+    if marker_lut is not None:
+        m = marker_lut[m]
     o = zarr.open_array(mask, mode="r")[box]
     regions = ws.watershed(grad, m, o, mode=mode)
     centre = tuple(slice(starts[a][loc[a]] - lo[a], starts[a][loc[a]] - lo[a] + chunks[a][loc[a]]) for a in range(3))
@@ -551,11 +788,12 @@ def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mo
 
 
 def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor, *, mode: str,
-              halo: int) -> da.Array:
+              halo: int, marker_lut: np.ndarray | None = None) -> da.Array:
     """Marker-controlled watershed of the gradient of ``volume``, per chunk plus ``halo`` voxels, from global markers.
 
     ``volume``, ``markers`` and ``mask`` must be persisted by ``ex`` with the
     same chunks; the result is too. In 2D mode the halo is in-plane only.
+    With ``marker_lut`` the markers are ``marker_lut[markers]``.
     """
     sources = [ex.path_of(a) for a in (volume, markers, mask)]
     if None in sources or not (volume.chunks == markers.chunks == mask.chunks):
@@ -564,7 +802,8 @@ def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor,
     chunks = volume.chunks
     starts = _chunk_starts(chunks)
     depth = (0, halo, halo) if mode == "2d" else (halo, halo, halo)
-    tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], mask=sources[2], out=out,
+    tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], marker_lut=marker_lut,
+                                    mask=sources[2], out=out,
                                     starts=starts, chunks=chunks, shape=volume.shape, halo=depth, mode=mode,
                                     dask_key_name=f"watershed-{'-'.join(map(str, loc))}-{uuid.uuid4().hex[:8]}")
              for loc in np.ndindex(*volume.numblocks)]
@@ -579,13 +818,12 @@ def _slab_regions(objects, *, depth):
     return ws.slice_regions(objects, depth=depth)[0]
 
 
-def _tables_block(regions, *, n):
-    out = np.empty((1, 1, 1), dtype=object)
-    out[0, 0, 0] = ws.region_tables(regions, n=n)
-    return out
+def _slab_tables(objects, regions):
+    overlaps, inplane, _ = ws.region_tables(regions, n=int(regions.max()) if regions.size else 0)
+    return overlaps, inplane
 
 
-def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da.Array, int]:
+def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da.Array, np.ndarray, int, int]:
     """Chunked :func:`.kernels.watershed.markers_3d`: exact.
 
     The slice regions are found on slabs of whole slices (the in-plane
@@ -595,16 +833,21 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
 
     Returns
     -------
-    (markers, n_markers, k): int64 markers chunked like ``obj``, how many, and the largest number
+    (marked, lut, n_markers, k): int64 marked regions chunked like ``obj`` (the markers are ``lut[marked]``,
+    without those under ``marker_min_size``), how many markers, and the largest number
     """
-    local = slabs_of(obj, ex).map_blocks(_slab_regions, depth=opts.neck_depth, dtype=np.int64)
-    regions, n = unique_numbering(local, ex)
-    tables = regions.map_blocks(_tables_block, n=n, dtype=object, chunks=(1, 1, 1))
+    lab = label_chunks(slabs_of(obj, ex), ex, label=functools.partial(_slab_regions, depth=opts.neck_depth),
+                       name="slice-regions", planes=False, summary=_slab_tables)
+    regions = lab.numbered()
+    parts = []
+    for off, (ov, inpl) in zip(lab.offsets.ravel(), lab.summaries, strict=True):
+        ov, inpl = ov.copy(), inpl.copy()
+        ov[:, 1:3] += off
+        inpl[:, :2] += off
+        parts.append((ov, inpl))
     bounds = [int(b) for b in np.cumsum(regions.chunks[0])[:-1]]
     reach = max(ws.LINK_STEPS)
     windows = [(max(0, b - reach), min(obj.shape[0], b + reach)) for b in bounds]
-    (tables,) = ex.compute([tables])
-    parts = list(np.asarray(tables).ravel())
     across = []
     prev = 0
     planes = ex.batches([regions[lo:hi] for lo, hi in windows])
@@ -619,19 +862,16 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
         prev = b
     overlaps = ws.sum_rows([p[0] for p in parts] + across, 4)
     inplane = ws.sum_pairs([p[1] for p in parts])
-    region_sizes = np.sum([p[2] for p in parts], axis=0)
-    lut = ws.link_objects(overlaps, inplane, region_sizes, fraction=opts.fragment_fraction)
-    # back to obj's chunks through the disk: a rechunk of slabs would hold a row of them per chunk
-    linked = ex.persist("linked", regions.map_blocks(_apply_lut, lut=lut, dtype=np.int64),
-                        chunks=tuple(c[0] for c in obj.chunks))
-    core = erosion(obj, radius=opts.marker_erosion, mode="3d")
-    marked = da.where(core, linked, 0)
+    lut = ws.link_objects(overlaps, inplane, lab.sizes, fraction=opts.fragment_fraction)
+    # the objects' linked regions inside the eroded objects, on the slabs; back to obj's chunks through
+    # the disk (a rechunk of slabs would hold a row of them per chunk), counted as they are written
     k = int(lut.max())
-    keep = sizes(marked, k, ex) >= opts.marker_min_size
+    core = erosion(slabs_of(obj, ex), radius=opts.marker_erosion, mode="3d")
+    marked, counts, _ = ex.store("marked", da.where(core, lab.lookup(lut), 0), chunks=tuple(c[0] for c in obj.chunks),
+                                 summary=functools.partial(_bincount, n=k))
+    keep = np.sum(counts, axis=0) >= opts.marker_min_size
     keep[0] = False
-    mlut = np.where(keep, np.arange(k + 1), 0)
-    markers = ex.persist("markers", marked.map_blocks(_apply_lut, lut=mlut, dtype=np.int64))
-    return markers, int(keep.sum()), k
+    return marked, np.where(keep, np.arange(k + 1), 0), int(keep.sum()), k
 
 
 # ------------------------------------------------------------------ the pipeline
@@ -667,37 +907,33 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> da.Arra
     faces are joined (union-find), and the joined pieces under ``min_size``
     voxels go.
     """
-    local = regions.map_blocks(_pieces_block, dtype=np.int64)
-    pieces, n = unique_numbering(local, ex)
-    (tables,) = ex.compute([da.map_blocks(_piece_labels_block, pieces, regions, dtype=object, chunks=(1, 1, 1))])
-    label_of = np.zeros(n + 1, dtype=np.int64)
-    for ids, labels in np.asarray(tables).ravel():
-        label_of[ids] = labels
-    pairs = face_pairs(pieces, ex, shifts=False)
+    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels)
+    label_of = np.zeros(pieces.n + 1, dtype=np.int64)
+    for off, (ids, labels) in zip(pieces.offsets.ravel(), pieces.summaries, strict=True):
+        label_of[ids + off] = labels
+    pairs, _ = chunk_pairs(pieces, ex, shifts=False)
     pairs = pairs[label_of[pairs[:, 0]] == label_of[pairs[:, 1]]] if len(pairs) else pairs
-    lut, k = union_lut(n, pairs)
-    joined = np.bincount(lut, weights=sizes(pieces, n, ex), minlength=k + 1)
+    lut, k = union_lut(pieces.n, pairs)
+    joined = np.bincount(lut, weights=pieces.sizes, minlength=k + 1)
     keep = joined[lut] >= min_size
     keep[0] = False
-    return ex.persist("kept", da.map_blocks(_keep_block, regions, pieces, keep=keep, dtype=np.int64))
+    return ex.persist("kept", da.map_blocks(_keep_block, regions, pieces.lookup(keep), dtype=np.int64))
 
 
 def _pieces_block(regions):
     from skimage.measure import label
 
-    return label(regions, background=0, connectivity=1).astype(np.int64)
+    return label(regions, background=0, connectivity=1)
 
 
-def _piece_labels_block(pieces, regions):
+def _piece_labels(regions, pieces):
     both = distinct_pairs(pieces, regions)
     both = both[both[:, 0] > 0]
-    out = np.empty((1, 1, 1), dtype=object)
-    out[0, 0, 0] = (both[:, 0], both[:, 1])
-    return out
+    return both[:, 0], both[:, 1]
 
 
-def _keep_block(regions, pieces, *, keep):
-    return np.where(keep[pieces], regions, 0)
+def _keep_block(regions, keep):
+    return np.where(keep, regions, 0)
 
 
 def _label_hist_block(regions, volume, *, edges, n):
@@ -745,8 +981,8 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     if mode == "2d":
         z = volume.chunks[0][0]
         volume = volume.rechunk((z, volume.shape[1], volume.shape[2]))
-    volume = ex.persist("volume", volume)
-    lo, hi = value_range(volume, ex)
+    volume, _, (lo, hi) = ex.store("volume", volume, also=[volume.min(), volume.max()])
+    lo, hi = float(lo), float(hi)
     edges = thresholds.histogram_edges(lo, hi)
     before = histogram(volume, edges, ex)
     rounds = 0
@@ -762,28 +998,28 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     t_env = ws.envelope_threshold(None, opts, edges, before)
     env_raw = volume > t_env if t_env is not None else da.ones(volume.shape, dtype=bool, chunks=volume.chunks)
     env = env_raw
-    after_env = histogram(grey, edges, ex, where=env)
+    after_env, after = histograms(grey, edges, ex, [env, None])
     t_obj = thresholds.pick(opts.threshold, after_env, edges, upper=True)
-    info = ws.SegmentInfo(edges=edges, before=before, after=histogram(grey, edges, ex),
-                          t_envelope=t_env, t_objects=t_obj)
+    info = ws.SegmentInfo(edges=edges, before=before, after=after, t_envelope=t_env, t_objects=t_obj)
     info.extra["rounds"] = rounds
     info.extra["grey"] = grey
     if opts.fill_holes:
         env = fill_holes(env, ex, mode=mode)
     if t_env is not None:
-        env_lab, n_env = components(env, ex)
-        keep = sizes(env_lab, n_env, ex) >= opts.min_size
+        parts, lut, k = components(env, ex, name="envelope-parts")
+        keep = np.bincount(lut, weights=parts.sizes, minlength=k + 1) >= opts.min_size
         keep[0] = False
-        env = env_lab.map_blocks(_apply_lut, lut=keep, dtype=bool)
+        env = parts.lookup(keep[lut])
     env = ex.persist("envelope", env)
+    region_sizes = None
     if mode == "2d":
         slabs = da.map_blocks(_slab_2d, volume, grey, t_env=t_env, t_obj=t_obj, opts=opts, dtype=np.int64)
-        glob, n = unique_numbering(slabs, ex)
-        pairs = face_pairs(glob, ex, axes=(0,), shifts=not ws.method_uses_watershed(opts))
-        lut, k = union_lut(n, pairs)
-        regions = ex.persist("regions", glob.map_blocks(_apply_lut, lut=lut, dtype=np.int64))
-        (count,) = ex.compute([(regions > 0).sum()])
-        info.extra["objects_voxels"] = int(count)
+        lab = label_chunks(slabs, ex, label=np.asarray, name="slab-regions")
+        pairs, _ = chunk_pairs(lab, ex, axes=(0,), shifts=not ws.method_uses_watershed(opts))
+        lut, k = union_lut(lab.n, pairs)
+        regions = ex.persist("regions", lab.lookup(lut))
+        region_sizes = np.bincount(lut, weights=lab.sizes, minlength=k + 1).astype(np.int64)
+        info.extra["objects_voxels"] = int(lab.sizes[1:].sum())
     else:
         t_ext = ws.extent_level(opts, after_env, edges, t_obj)
         info.extra["t_extent"] = t_ext
@@ -796,8 +1032,8 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts):
-            markers, info.n_markers, k = markers_3d(obj, ex, opts)
-            regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
+            marked, mlut, info.n_markers, k = markers_3d(obj, ex, opts)
+            regions = watershed(volume, marked, obj, ex, mode=mode, halo=watershed_halo, marker_lut=mlut)
             if t_ext is not None:
                 level = t_obj
                 if opts.peel_level == "local":
@@ -808,8 +1044,12 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                     level=level))
                 regions = drop_fragments(regions, ex, min_size=opts.min_size)
         else:
-            regions, k = components(obj, ex)
-    lut = ws.size_lut(sizes(regions, k, ex), min_size=opts.min_size)
+            lab, lut, k = components(obj, ex)
+            regions = lab.lookup(lut)
+            region_sizes = np.bincount(lut, weights=lab.sizes, minlength=k + 1).astype(np.int64)
+    if region_sizes is None:
+        region_sizes = sizes(regions, k, ex)
+    lut = ws.size_lut(region_sizes, min_size=opts.min_size)
     info.extra["n_labels"] = max(int(lut.max()), 1)
     labels = da.map_blocks(_final_block, regions, env, lut=lut, dtype=np.uint32)
     return labels, info

@@ -242,6 +242,85 @@ def _propagate_dilation_flat(J, I, seeds, before, after, budget):  # noqa: E741
     return _fifo(J, I, queue, 0, seeds.size, np.concatenate((before, after)), budget)
 
 
+class ErosionState:
+    """A box under grey-scale reconstruction by erosion, kept so that it can be updated when its border changes.
+
+    The chunked reconstruction keeps one per chunk (the chunk plus its halo)
+    between rounds: when a neighbour's border falls, :meth:`lower` writes the
+    new halo values and :meth:`propagate` runs only the propagation from the
+    voxels that fell, with the result of a full run.
+
+    Parameters
+    ----------
+    marker, mask : (Z, Y, X) ndarrays as for :func:`reconstruct_by_erosion`
+    mode : "3d" | "2d"
+    """
+
+    def __init__(self, marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d"):
+        marker = np.asarray(marker)
+        mask = np.asarray(mask)
+        if marker.shape != mask.shape or marker.ndim != 3:
+            raise ValueError(f"marker {marker.shape} and mask {mask.shape}: must be the same (Z, Y, X) shape")
+        if mode not in MODES:
+            raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
+        self.dtype = mask.dtype if mask.dtype.kind == "f" else np.dtype(np.float64)
+        self.shape = mask.shape
+        # work on negated values (erosion = -dilation(-x)); negation is exact
+        self._J = np.pad(-np.maximum(marker.astype(self.dtype), mask.astype(self.dtype)), 1,
+                         constant_values=-np.inf)
+        self._I = np.pad(-mask.astype(self.dtype), 1, constant_values=-np.inf)
+        self._before, self._after = _offsets(self._J.shape, mode)
+        self._seeds: list[np.ndarray] = []
+
+    @property
+    def nbytes(self) -> int:
+        return self._J.nbytes + self._I.nbytes
+
+    def _padded(self, region) -> tuple[slice, ...]:
+        return tuple(slice((r.start or 0) + 1, (n if r.stop is None else r.stop) + 1)
+                     for r, n in zip(region, self.shape, strict=True))
+
+    def result(self, region: tuple[slice, ...] | None = None) -> np.ndarray:
+        """The current values (of ``region``, step-1 slices of the box), a new array."""
+        region = tuple(slice(None) for _ in self.shape) if region is None else region
+        return np.ascontiguousarray(-self._J[self._padded(region)])
+
+    def seed(self, seeds: np.ndarray) -> None:
+        """Mark the voxels ``seeds`` ((Z, Y, X) bool) as changed: the next :meth:`propagate` starts from them."""
+        flat = np.flatnonzero(np.pad(np.asarray(seeds, dtype=bool), 1).ravel()).astype(np.int64)
+        self._seeds.append(flat)
+
+    def lower(self, region: tuple[slice, ...], values: np.ndarray) -> int:
+        """Lower ``region`` (step-1 slices) to ``values`` where they are lower; mark those voxels: how many."""
+        padded = self._padded(region)
+        view = self._J[padded]
+        new = -np.asarray(values, dtype=self.dtype)
+        fell = new > view
+        if not fell.any():
+            return 0
+        view[fell] = new[fell]
+        idx = np.nonzero(fell)
+        self._seeds.append(np.ravel_multi_index(tuple(i + s.start for i, s in zip(idx, padded, strict=True)),
+                                                self._J.shape).astype(np.int64))
+        return len(idx[0])
+
+    def reconstruct(self) -> None:
+        """Run the whole hybrid algorithm (from the current values, which lie between the start and the result)."""
+        self._seeds = []
+        _reconstruct_dilation_flat(self._J.ravel(), self._I.ravel(), *self._J.shape, self._before, self._after)
+
+    def propagate(self) -> None:
+        """The propagation from the marked voxels; a long one hands over to :meth:`reconstruct`."""
+        flat = np.concatenate(self._seeds) if self._seeds else np.zeros(0, dtype=np.int64)
+        self._seeds = []
+        if not flat.size:
+            return
+        size = self._J.size
+        if not _propagate_dilation_flat(self._J.ravel(), self._I.ravel(), flat, self._before, self._after,
+                                        flat.size + size // 10):
+            self.reconstruct()
+
+
 def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = "3d",
                            seeds: np.ndarray | None = None) -> np.ndarray:
     """Grey-scale reconstruction by erosion of ``marker`` over ``mask``.
@@ -269,26 +348,13 @@ def reconstruct_by_erosion(marker: np.ndarray, mask: np.ndarray, *, mode: str = 
     >>> reconstruct_by_erosion(np.full_like(f, 3), f, mode="2d")[0, 2]
     array([1., 3., 3., 3., 1.])
     """
-    marker = np.asarray(marker)
-    mask = np.asarray(mask)
-    if marker.shape != mask.shape or marker.ndim != 3:
-        raise ValueError(f"marker {marker.shape} and mask {mask.shape}: must be the same (Z, Y, X) shape")
-    dtype = mask.dtype if mask.dtype.kind == "f" else np.dtype(np.float64)
-    if mode not in MODES:
-        raise ValueError(f"mode = {mode!r}: must be one of {', '.join(MODES)}")
-    # work on negated values (erosion = -dilation(-x)); negation is exact
-    J = np.pad(-np.maximum(marker.astype(dtype), mask.astype(dtype)), 1, constant_values=-np.inf)
-    I = np.pad(-mask.astype(dtype), 1, constant_values=-np.inf)  # noqa: E741
-    before, after = _offsets(J.shape, mode)
-    Jf = J.ravel()
-    if seeds is not None:
-        flat = np.flatnonzero(np.pad(np.asarray(seeds, dtype=bool), 1).ravel()).astype(np.int64)
-        if not _propagate_dilation_flat(Jf, I.ravel(), flat, before, after, flat.size + Jf.size // 10):
-            _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
+    state = ErosionState(marker, mask, mode=mode)
+    if seeds is None:
+        state.reconstruct()
     else:
-        _reconstruct_dilation_flat(Jf, I.ravel(), J.shape[0], J.shape[1], J.shape[2], before, after)
-    out = -J[1:-1, 1:-1, 1:-1]
-    return np.ascontiguousarray(out)
+        state.seed(seeds)
+        state.propagate()
+    return state.result()
 
 
 def fill_holes(mask: np.ndarray, *, mode: str = "3d") -> np.ndarray:

@@ -451,7 +451,17 @@ def method_uses_watershed(opts: SegmentOptions) -> bool:
 # ------------------------------------------------------------------ 3D markers: in-plane distance ridges, linked along z
 
 
-def distance_domes(objects: np.ndarray, *, depth: float) -> np.ndarray:
+def in_plane_distance(objects: np.ndarray) -> np.ndarray:
+    """Each slice's Euclidean distance to its background, in voxels: (Z, Y, X) float64."""
+    obj = np.asarray(objects, dtype=bool)
+    dist = np.zeros(obj.shape, dtype=np.float64)
+    for z in range(obj.shape[0]):
+        if obj[z].any():
+            dist[z] = ndi.distance_transform_edt(obj[z])
+    return dist
+
+
+def distance_domes(objects: np.ndarray, *, depth: float, dist: np.ndarray | None = None) -> np.ndarray:
     """The tops of the in-plane distance transform's domes of at least ``depth`` voxels.
 
     Each slice's Euclidean distance to the background (voxels) has one dome per
@@ -466,16 +476,15 @@ def distance_domes(objects: np.ndarray, *, depth: float) -> np.ndarray:
     ----------
     objects : (Z, Y, X) bool ndarray
     depth : voxels, > 0
+    dist : :func:`in_plane_distance` of ``objects``, when the caller has it
 
     Returns
     -------
     (Z, Y, X) bool ndarray, inside ``objects``
     """
     obj = np.asarray(objects, dtype=bool)
-    dist = np.zeros(obj.shape, dtype=np.float64)
-    for z in range(obj.shape[0]):
-        if obj[z].any():
-            dist[z] = ndi.distance_transform_edt(obj[z])
+    if dist is None:
+        dist = in_plane_distance(obj)
     # h-dome: dist - reconstruction by dilation of (dist - depth) under dist, done by negation
     lowered = morphology.reconstruct_by_erosion(depth - dist, -dist, mode="2d")
     dome = dist + lowered
@@ -493,29 +502,42 @@ def slice_regions(objects: np.ndarray, *, depth: float) -> tuple[np.ndarray, int
     from skimage.segmentation import watershed as sk_watershed
 
     obj = np.asarray(objects, dtype=bool)
-    tops = distance_domes(obj, depth=depth)
+    dist = in_plane_distance(obj)
+    tops = distance_domes(obj, depth=depth, dist=dist)
     out = np.zeros(obj.shape, dtype=np.int64)
     n = 0
     for z in range(obj.shape[0]):
         if not tops[z].any():
             continue
         seeds, k = ndi.label(tops[z], structure=FULL_2D)
-        dist = ndi.distance_transform_edt(obj[z])
-        reg = sk_watershed(-dist, seeds, mask=obj[z])
+        reg = sk_watershed(-dist[z], seeds, mask=obj[z])
         out[z] = np.where(reg > 0, reg + n, 0)
         n += k
     return out, n
 
 
 def count_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Voxel counts of the label pairs facing each other in ``a`` and ``b`` (both > 0): (P, 3) int64 (a, b, count)."""
+    """Voxel counts of the label pairs facing each other in ``a`` and ``b`` (both > 0): (P, 3) int64 (a, b, count).
+
+    The pairs come in runs along the rows (regions are spatially coherent), so
+    the runs are counted first and only their keys are sorted.
+    """
     a = np.asarray(a).ravel()
     b = np.asarray(b).ravel()
     both = (a > 0) & (b > 0) & (a != b)
     if not both.any():
         return np.zeros((0, 3), dtype=np.int64)
-    pairs, counts = np.unique(np.stack([a[both], b[both]], axis=1), axis=0, return_counts=True)
-    return np.concatenate([pairs, counts[:, None]], axis=1).astype(np.int64)
+    pa = a[both].astype(np.int64)
+    pb = b[both].astype(np.int64)
+    if max(int(pa.max()), int(pb.max())) >= 2**31:
+        pairs, counts = np.unique(np.stack([pa, pb], axis=1), axis=0, return_counts=True)
+        return np.concatenate([pairs, counts[:, None]], axis=1).astype(np.int64)
+    key = (pa << 32) | pb
+    starts = np.flatnonzero(np.concatenate(([True], key[1:] != key[:-1])))
+    runs = np.diff(np.append(starts, key.size))
+    keys, inv = np.unique(key[starts], return_inverse=True)
+    counts = np.bincount(inv.ravel(), weights=runs).astype(np.int64)
+    return np.stack([keys >> 32, keys & 0xFFFFFFFF, counts], axis=1)
 
 
 def sum_pairs(parts) -> np.ndarray:

@@ -93,10 +93,13 @@ def test_chunked_components_and_holes_equal_single_array(ex):
     mask = ndi.gaussian_filter(rng.random((30, 33, 28)), 1.5) > 0.5
     dm = da.from_array(mask, chunks=(8, 11, 9))
     for structure in (ws.FULL_3D, chunked.CROSS_3D):
-        lab, n = chunked.components(dm, ex, structure=structure)
+        parts, lut, n = chunked.components(dm, ex, structure=structure)
         ref, n_ref = ndi.label(mask, structure=structure)
         assert n == n_ref
-        assert same_partition(lab.compute(), ref)
+        assert same_partition(parts.lookup(lut).compute(), ref)
+        # the sizes come with the labelling, no pass over the labels
+        sizes = np.bincount(lut, weights=parts.sizes, minlength=n + 1)
+        np.testing.assert_array_equal(np.sort(sizes[1:]), np.sort(np.bincount(ref.ravel())[1:]))
     filled = chunked.fill_holes(dm, ex, mode="3d").compute()
     np.testing.assert_array_equal(filled, ndi.binary_fill_holes(mask))
 
