@@ -72,6 +72,17 @@ class Executor:
     def compute(self, collections: Sequence) -> list:
         return self._compute(list(collections))
 
+    def parallelism(self) -> int:
+        """How many tasks run at once: the distributed cluster's threads when there is a client, else the CPUs."""
+        import os
+
+        try:
+            from distributed import get_client
+
+            return max(1, sum(get_client().nthreads().values()))
+        except (ImportError, ValueError):
+            return os.cpu_count() or 1
+
     def batches(self, collections: Sequence, size: int = 4):
         """Compute ``collections`` a few at a time, yielding each result in order.
 
@@ -324,11 +335,27 @@ def _write_faces(faces, version, loc, centre_values):
     faces[version % 2, loc[0], loc[1], loc[2]] = planes
 
 
-def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, shape, depth, mode, first):
-    """One chunk, one round: reconstruct it against its latest halo; write it and its faces if it changed.
+def _initial_box(mask_path, lo, hi, shape, *, radius, mode):
+    """The start of a box [lo, hi): the grey-scale dilation of the mask by ``radius`` (read with its own halo,
+    clipped at the array's faces as ``map_overlap``'s boundary="none" is), and the mask."""
+    import zarr
 
-    In the first round the box (chunk and halo) is read and reconstructed in
-    full. Later, the chunk's state is taken from this process's cache when it
+    h = morphology.halo(radius, mode)
+    glo = [max(0, a - d) for a, d in zip(lo, h, strict=True)]
+    ghi = [min(n, b + d) for b, d, n in zip(hi, h, shape, strict=True)]
+    v = zarr.open_array(mask_path, mode="r")[tuple(slice(a, b) for a, b in zip(glo, ghi, strict=True))]
+    inner = tuple(slice(a - g, b - g) for a, b, g in zip(lo, hi, glo, strict=True))
+    mask = v[inner]
+    return np.maximum(morphology.grey_dilation(v, radius=radius, mode=mode)[inner], mask), mask
+
+
+def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, shape, depth, mode, first,
+                radius):
+    """One block, one round: reconstruct it against its latest halo; write it and its faces if it changed.
+
+    In the first round the box (block and halo) is read, or with ``radius``
+    made from the mask (its dilation), reconstructed in full and always
+    written. Later, the chunk's state is taken from this process's cache when it
     holds the chunk's current version; only the halo voxels whose neighbours
     changed since are refreshed (from the neighbours' faces) and propagated
     from (Vincent's FIFO phase). Without a cached state the box is read back
@@ -353,9 +380,12 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
     faces_arr = zarr.open_array(faces, mode="r+")
     item = None if first else _STATES.get((run, loc), version)
     if item is None:
-        latest = {q: v % 2 for q, v in versions.items()}
-        current = _read_box(paths, latest, lo, hi, starts, chunks)
-        mask = zarr.open_array(mask_path, mode="r")[tuple(slice(x, y) for x, y in zip(lo, hi, strict=True))]
+        if first and radius is not None:
+            current, mask = _initial_box(mask_path, lo, hi, shape, radius=radius, mode=mode)
+        else:
+            latest = {q: v % 2 for q, v in versions.items()}
+            current = _read_box(paths, latest, lo, hi, starts, chunks)
+            mask = zarr.open_array(mask_path, mode="r")[tuple(slice(x, y) for x, y in zip(lo, hi, strict=True))]
         state = morphology.ErosionState(current, mask, mode=mode)
         before = current[centre]
         if first:
@@ -384,10 +414,11 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
     after = state.result(centre)
     moved = after != before
     changed = bool(moved.any())
-    if changed:
-        version += 1
+    version += changed
+    if changed or first:  # the first round's start is not stored anywhere else
         region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + n[a]) for a in range(3))
         zarr.open_array(paths[version % 2], mode="r+")[region] = after
+    if changed:
         _write_faces(faces_arr, version, loc, after)
     _STATES.put((run, loc), (version, seen, state))
     return loc, changed, _moved_sides(moved, depth) if changed else (), _worker_address()
@@ -406,30 +437,69 @@ def _moved_sides(moved, depth):
     return tuple(sides)
 
 
-def _latest_block(*, paths, latest, block_info=None):
+def _latest_block(*, paths, latest, factors, block_info=None):
     import zarr
 
-    loc = tuple(block_info[None]["chunk-location"])
+    loc = tuple(int(i) // f for i, f in zip(block_info[None]["chunk-location"], factors, strict=True))
     region = tuple(slice(a, b) for a, b in block_info[None]["array-location"])
     return zarr.open_array(paths[latest.get(loc, 0)], mode="r")[region]
 
 
-def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mode: str,
-                           max_rounds: int = 10_000) -> tuple[da.Array, int]:
+#: voxels of one block of the chunked reconstruction, at most: whole chunks are merged into blocks
+#: (along x, then y, then z) up to this size, for fewer blocks mean fewer rounds and less halo
+RECON_BLOCK_VOXELS = 1 << 23
+
+
+def recon_factors(chunks, *, block_voxels: int, min_blocks: int) -> tuple[int, int, int]:
+    """Chunks per reconstruction block along each axis: merged along x, then y, then z while a block
+    holds at most ``block_voxels`` and there are at least ``min_blocks`` blocks."""
+    size = [c[0] for c in chunks]
+    grid = [len(c) for c in chunks]
+    f = [1, 1, 1]
+    for a in (2, 1, 0):
+        while f[a] < grid[a]:
+            g = list(f)
+            g[a] += 1
+            blocks = math.prod(-(-n // k) for n, k in zip(grid, g, strict=True))
+            if math.prod(s * k for s, k in zip(size, g, strict=True)) > block_voxels or blocks < min_blocks:
+                break
+            f = g
+    return tuple(f)
+
+
+def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mode: str, **kw) -> tuple[da.Array, int]:
+    """Chunked grey-scale reconstruction by erosion of ``marker`` (>= ``mask``) over ``mask``: exact.
+
+    See :func:`closing_by_reconstruction`, which makes the marker itself.
+    """
+    return _reconstruct(marker, mask, ex, mode=mode, radius=None, **kw)
+
+
+def closing_by_reconstruction(volume: da.Array, ex: Executor, *, radius: int, mode: str,
+                              **kw) -> tuple[da.Array, int]:
+    """``reconstruct_by_erosion(grey_dilation(volume, radius), volume)``, the dilation made by the first round's
+    tasks for their own boxes (it is never stored)."""
+    return _reconstruct(None, volume, ex, mode=mode, radius=radius, **kw)
+
+
+def _reconstruct(marker, mask, ex, *, mode, radius, max_rounds: int = 10_000,
+                 block_voxels: int = RECON_BLOCK_VOXELS, min_blocks: int | None = None):
     """Chunked grey-scale reconstruction by erosion: halo exchanges until nothing changes.
 
-    The state lives in two zarr buffers (and, between rounds, in the memory of
-    the worker that ran each chunk, :class:`_States`). Each round is one
-    compute: every active chunk reconstructs itself against its halo (its
-    neighbours' latest faces), and writes itself and its faces only if it
-    changed. A round without changes is the fixed point; only the neighbours of
-    chunks whose border changed run again, on the worker that holds their
-    state. Every value read lies between the result and the start, whatever the
-    order of the tasks, so the result equals the single-array one exactly.
+    The work goes in blocks of whole chunks (:func:`recon_factors`, at least
+    ``min_blocks``: the executor's parallelism by default). The state lives in
+    two zarr buffers (and, between rounds, in the memory of the worker that ran
+    each block, :class:`_States`). Each round is one compute: every active
+    block reconstructs itself against its halo (its neighbours' latest faces),
+    and writes itself and its faces only if it changed. A round without changes
+    is the fixed point; only the neighbours of blocks whose border changed run
+    again, on the worker that holds their state. Every value read lies between
+    the result and the start, whatever the order of the tasks, so the result
+    equals the single-array one exactly.
 
     Returns
     -------
-    (result, rounds): the result (reading the buffers lazily) and the number of rounds
+    (result, rounds): the result (reading the buffers lazily, in ``mask``'s chunks) and the number of rounds
     """
     from contextlib import nullcontext
 
@@ -437,15 +507,21 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
     if mask_path is None:
         mask = ex.persist("mask", mask)
         mask_path = ex.path_of(mask)
-    first = ex.persist("recon", da.maximum(marker, mask).astype(mask.dtype))
-    paths = [ex.path_of(first), ex.create("recon-b", first.shape, (c[0] for c in first.chunks), first.dtype)]
-    chunks = first.chunks
-    grid = first.numblocks
+    size = tuple(c[0] for c in mask.chunks)
+    if marker is None:
+        paths = [ex.create(f"recon-{i}", mask.shape, size, mask.dtype) for i in "ab"]
+    else:
+        first = ex.persist("recon", da.maximum(marker, mask).astype(mask.dtype).rechunk(mask.chunks))
+        paths = [ex.path_of(first), ex.create("recon-b", mask.shape, size, mask.dtype)]
+    factors = recon_factors(mask.chunks, block_voxels=block_voxels,
+                            min_blocks=ex.parallelism() if min_blocks is None else min_blocks)
+    chunks = tuple(tuple(sum(c[i:i + f]) for i in range(0, len(c), f)) for c, f in zip(mask.chunks, factors, strict=True))
+    grid = tuple(len(c) for c in chunks)
     side = max(max(c) for c in chunks)
-    faces = ex.create("recon-faces", (2, *grid, 3, 2, side, side), (1, 1, 1, 1, 1, 1, side, side), first.dtype)
+    faces = ex.create("recon-faces", (2, *grid, 3, 2, side, side), (1, 1, 1, 1, 1, 1, side, side), mask.dtype)
     run = uuid.uuid4().hex
     common = dict(run=run, paths=paths, faces=faces, mask_path=mask_path, starts=_chunk_starts(chunks),
-                  chunks=chunks, shape=first.shape, depth=morphology.halo(1, mode), mode=mode)
+                  chunks=chunks, shape=mask.shape, depth=morphology.halo(1, mode), mode=mode, radius=radius)
     versions: dict[tuple[int, ...], int] = {}
     homes: dict[tuple[int, ...], str] = {}
     active = list(np.ndindex(*grid))
@@ -467,10 +543,10 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
             results = [r for r in results if r[1]]
             if not results:
                 latest = {q: v % 2 for q, v in versions.items()}
-                out = da.map_blocks(_latest_block, paths=paths, latest=latest, chunks=chunks,
-                                    dtype=first.dtype, name=f"reconstructed-{uuid.uuid4().hex}")
+                out = da.map_blocks(_latest_block, paths=paths, latest=latest, factors=factors, chunks=mask.chunks,
+                                    dtype=mask.dtype, name=f"reconstructed-{uuid.uuid4().hex}")
                 return out, rounds
-            # only the neighbours facing a changed border run again (a chunk's own
+            # only the neighbours facing a changed border run again (a block's own
             # interior is at its fixed point for the halo it has seen)
             nxt = set()
             for loc, _, sides, _ in results:
@@ -554,9 +630,9 @@ class Labelled:
     and ``summaries`` what the caller's ``summary`` returned per chunk.
     """
 
-    def __init__(self, local, offsets, n, sizes, planes, summaries):
+    def __init__(self, local, offsets, n, sizes, planes, summaries, stored=None):
         self.local, self.offsets, self.n, self.sizes = local, offsets, n, sizes
-        self.planes, self.summaries = planes, summaries
+        self.planes, self.summaries, self.stored = planes, summaries, stored
 
     def lookup(self, table: np.ndarray, dtype=None) -> da.Array:
         """``table[label]`` for every voxel (``table[0]`` for the background), lazily."""
@@ -574,10 +650,13 @@ def _lookup_block(local, *, offsets, table, block_info=None):
     return table[np.where(local > 0, local.astype(np.int64) + off, 0)]
 
 
-def _label_task(block, loc, region, *, label, summary, path, planes):
+def _label_task(block, loc, region, *, label, summary, path, planes, keep):
     import zarr
 
-    lab = label(np.asarray(block))
+    block = np.asarray(block)
+    if keep:
+        zarr.open_array(keep, mode="r+")[region] = block
+    lab = label(block)
     if lab.size and int(lab.max()) >= 2**31:
         raise ValueError("label_chunks: a chunk holds 2**31 labels or more")
     lab = lab.astype(np.int32)
@@ -588,16 +667,17 @@ def _label_task(block, loc, region, *, label, summary, path, planes):
         arr[(loc[a], 0, *cross)] = np.take(lab, 0, axis=a)
         arr[(loc[a], 1, *cross)] = np.take(lab, -1, axis=a)
     counts = np.bincount(lab.ravel())
-    return counts, (summary(np.asarray(block), lab) if summary else None)
+    return counts, (summary(block, lab) if summary else None)
 
 
 def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], np.ndarray], name: str,
-                 planes: bool = True, summary: Callable | None = None) -> Labelled:
+                 planes: bool = True, summary: Callable | None = None, keep: bool = False) -> Labelled:
     """Label every chunk of ``arr`` with ``label`` (block -> int labels 1..k, 0 background) in one compute.
 
     Each task writes its labels and border planes and returns its counts (and
     ``summary(block, labels)``); the offsets that number the labels over the
-    array follow from the counts.
+    array follow from the counts. With ``keep`` the blocks of ``arr`` are
+    stored too (``.stored``), for an ``arr`` that is computed on the way.
     """
     if arr.ndim != 3:
         raise ValueError("label_chunks: needs a (Z, Y, X) array")
@@ -610,15 +690,18 @@ def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], n
             others = [b for b in range(3) if b != a]
             plane_paths.append(ex.create(f"{name}-planes{a}", (arr.numblocks[a], 2, *(arr.shape[b] for b in others)),
                                          (1, 1, *(stored[b] for b in others)), np.int32))
+    kept = ex.create(f"{name}-input", arr.shape, stored, arr.dtype) if keep else None
     locs = list(np.ndindex(*arr.numblocks))
-    tasks = [dask.delayed(_label_task)(b, loc, r, label=label, summary=summary, path=path, planes=plane_paths)
+    tasks = [dask.delayed(_label_task)(b, loc, r, label=label, summary=summary, path=path, planes=plane_paths,
+                                       keep=kept)
              for b, loc, r in zip(arr.to_delayed().ravel(), locs, _block_regions(arr.chunks), strict=True)]
     results = ex.compute(tasks)
     k = np.array([len(c) - 1 for c, _ in results], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(k)[:-1]]).reshape(arr.numblocks)
     sizes_ = np.concatenate([[sum(int(c[0]) for c, _ in results)]] + [c[1:] for c, _ in results]).astype(np.int64)
     local = ex.adopt(path, arr.chunks)
-    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results])
+    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results],
+                    ex.adopt(kept, arr.chunks) if keep else None)
 
 
 def _plane_pairs_task(*, lower, upper, shifts):
@@ -899,15 +982,19 @@ def _recon_2d(volume, *, radius):
                                              volume, mode="2d")
 
 
-def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> da.Array:
+def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[da.Array, np.ndarray]:
     """Chunked :func:`.kernels.watershed.drop_fragments`: exact.
 
     Each chunk's pieces (face-connected voxels of one label) are numbered over
     the array, pieces of the same label that face each other across chunk
     faces are joined (union-find), and the joined pieces under ``min_size``
-    voxels go.
+    voxels go. ``regions`` is computed once (stored as it is labelled).
+
+    Returns
+    -------
+    (kept, sizes): the regions left (lazily, reading what was stored) and the voxels of each label 0..max
     """
-    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels)
+    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels, keep=True)
     label_of = np.zeros(pieces.n + 1, dtype=np.int64)
     for off, (ids, labels) in zip(pieces.offsets.ravel(), pieces.summaries, strict=True):
         label_of[ids + off] = labels
@@ -917,7 +1004,10 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> da.Arra
     joined = np.bincount(lut, weights=pieces.sizes, minlength=k + 1)
     keep = joined[lut] >= min_size
     keep[0] = False
-    return ex.persist("kept", da.map_blocks(_keep_block, regions, pieces.lookup(keep), dtype=np.int64))
+    kept_sizes = np.bincount(label_of[keep], weights=pieces.sizes[keep], minlength=int(label_of.max()) + 1)
+    kept_sizes[0] = pieces.sizes.sum() - kept_sizes[1:].sum()
+    kept = da.map_blocks(_keep_block, pieces.stored, pieces.lookup(keep), dtype=pieces.stored.dtype)
+    return kept, kept_sizes.astype(np.int64)
 
 
 def _pieces_block(regions):
@@ -991,8 +1081,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             grey = ex.persist("grey", volume.map_blocks(_recon_2d, radius=opts.texture_radius, dtype=np.float32))
             rounds = 1
         else:
-            dil = grey_dilation(volume, radius=opts.texture_radius, mode=mode)
-            grey, rounds = reconstruct_by_erosion(dil, volume, ex, mode=mode)
+            grey, rounds = closing_by_reconstruction(volume, ex, radius=opts.texture_radius, mode=mode)
     else:
         grey = volume
     t_env = ws.envelope_threshold(None, opts, edges, before)
@@ -1039,10 +1128,10 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 if opts.peel_level == "local":
                     level = local_levels(regions, volume, env, edges, k, ex)
                     info.extra["peel_levels"] = level[1:].tolist()
-                regions = ex.persist("peeled", da.map_overlap(
-                    _peel_block, regions, volume, env, depth=ws.PEEL_DEPTH, boundary="none", dtype=np.int64,
-                    level=level))
-                regions = drop_fragments(regions, ex, min_size=opts.min_size)
+                peeled = da.map_overlap(_peel_block, regions, volume, env, depth=ws.PEEL_DEPTH, boundary="none",
+                                        dtype=np.int64, level=level)
+                regions, region_sizes = drop_fragments(peeled, ex, min_size=opts.min_size)
+                region_sizes = np.pad(region_sizes, (0, max(0, k + 1 - len(region_sizes))))[: k + 1]
         else:
             lab, lut, k = components(obj, ex)
             regions = lab.lookup(lut)

@@ -79,13 +79,21 @@ def test_grey_dilation_and_seeded_reconstruction_match_the_references(mode):
 
 
 @pytest.mark.parametrize("mode", ["3d", "2d"])
-def test_chunked_reconstruction_equals_single_array_exactly(hand, ex, mode):
+@pytest.mark.parametrize("blocks", ["chunks", "merged"])
+def test_chunked_reconstruction_equals_single_array_exactly(hand, ex, mode, blocks):
     v, _ = hand
     ref = morphology.reconstruct_by_erosion(morphology.grey_dilation(v, radius=3, mode=mode), v, mode=mode)
-    dv = da.from_array(v, chunks=16)
-    out, rounds = chunked.reconstruct_by_erosion(chunked.grey_dilation(dv, radius=3, mode=mode), dv, ex, mode=mode)
+    dv = da.from_array(v, chunks=(16, 12, 20))
+    if blocks == "chunks":  # every chunk its own block, the marker given
+        out, rounds = chunked.reconstruct_by_erosion(chunked.grey_dilation(dv, radius=3, mode=mode), dv, ex,
+                                                     mode=mode, block_voxels=0)
+    else:  # chunks merged in pairs along x (a ragged block at the end), the dilation made in the tasks
+        assert chunked.recon_factors(dv.chunks, block_voxels=16 * 12 * 40, min_blocks=2) == (1, 1, 2)
+        assert chunked.recon_factors(dv.chunks, block_voxels=10**9, min_blocks=2) == (2, 4, 3)
+        out, rounds = chunked.closing_by_reconstruction(dv, ex, radius=3, mode=mode, block_voxels=16 * 12 * 40)
+    assert out.chunks == dv.chunks
     np.testing.assert_array_equal(out.compute(), ref)
-    assert rounds >= 2  # propagation crossed chunk borders
+    assert rounds >= 2  # propagation crossed block borders
 
 
 def test_chunked_components_and_holes_equal_single_array(ex):
@@ -319,5 +327,6 @@ def test_drop_fragments_per_label_face_connected_and_chunked(ex):
     rng = np.random.default_rng(5)
     noisy = np.where(rng.random((20, 24, 22)) < 0.7, rng.integers(1, 4, (20, 24, 22)), 0)
     ref = ws.drop_fragments(noisy, min_size=5)
-    got = chunked.drop_fragments(da.from_array(noisy, chunks=(7, 8, 9)), ex, min_size=5).compute()
-    np.testing.assert_array_equal(got, ref)
+    got, sizes = chunked.drop_fragments(da.from_array(noisy, chunks=(7, 8, 9)), ex, min_size=5)
+    np.testing.assert_array_equal(got.compute(), ref)
+    np.testing.assert_array_equal(sizes, np.bincount(ref.ravel(), minlength=len(sizes)))
