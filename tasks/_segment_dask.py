@@ -7,16 +7,19 @@ result equals :func:`.kernels.watershed.segment_array`'s on one array:
 * local operators run with ``map_overlap``, ``boundary="none"`` and a halo
   derived from their footprint (:func:`.morphology.halo`): exact;
 * histograms, sizes and tables are per-chunk counts summed (reductions): exact;
-* grey-scale reconstruction iterates a per-chunk reconstruction with a
-  one-voxel halo until no chunk changes (:func:`reconstruct_by_erosion`): exact,
+* grey-scale reconstruction iterates a per-block reconstruction with a
+  one-voxel halo until no block changes (:func:`reconstruct_by_erosion`): exact,
   because every value read lies between the true result and the start, and a
-  round without changes is a fixed point. Each round is one compute; only the
-  chunks next to a changed border run again, they only propagate from their
-  refreshed halo, and only changed chunks are written (two zarr buffers);
+  round without changes is a fixed point. Blocks are whole chunks merged up to
+  :data:`RECON_BLOCK_VOXELS` (at least one block per worker). Each round is one
+  compute; only the blocks next to a changed border run again, on the worker
+  that keeps their state in memory, and they only propagate from the halo
+  voxels that fell (read from their neighbours' faces);
 * the 3D markers (:func:`markers_3d`) are found on slabs of whole slices and
   linked with tables summed over slabs and slab faces: exact;
-* connected components label each chunk, then join labels across chunk faces
-  with union-find (:func:`components`): exact up to numbering;
+* connected components label each chunk in one pass that also stores its
+  border planes, sizes and tables (:func:`label_chunks`), then join labels
+  across chunk faces with union-find (:func:`components`): exact up to numbering;
 * the watershed floods each chunk plus a halo of ``watershed_halo`` voxels
   from the global markers: an approximation, measured in the tests.
 
@@ -243,9 +246,16 @@ def _read_box(paths, latest, lo, hi, starts, chunks):
     return out
 
 
-#: bytes of reconstruction state (chunks with their halos, marker and mask) that one process keeps
-#: between rounds; beyond it the least recently used chunks are dropped and read back from zarr
-STATE_BYTES = 384 << 20
+
+
+#: voxels of one block of the chunked reconstruction, at most: whole chunks are merged into blocks
+#: (along x, then y, then z) up to this size, for fewer blocks mean fewer rounds and less halo
+RECON_BLOCK_VOXELS = 1 << 22
+
+#: bytes of reconstruction state (blocks with their halos, marker and mask, float32) that one process
+#: keeps between rounds: about two blocks, so that it does not grow with the volume; beyond it the
+#: least recently used blocks are dropped and read back from zarr when they run again
+STATE_BYTES = 20 * RECON_BLOCK_VOXELS
 
 
 class _States:
@@ -445,9 +455,6 @@ def _latest_block(*, paths, latest, factors, block_info=None):
     return zarr.open_array(paths[latest.get(loc, 0)], mode="r")[region]
 
 
-#: voxels of one block of the chunked reconstruction, at most: whole chunks are merged into blocks
-#: (along x, then y, then z) up to this size, for fewer blocks mean fewer rounds and less halo
-RECON_BLOCK_VOXELS = 1 << 23
 
 
 def recon_factors(chunks, *, block_voxels: int, min_blocks: int) -> tuple[int, int, int]:
@@ -591,6 +598,10 @@ def histogram(values: da.Array, edges: np.ndarray, ex: Executor, where: da.Array
     return histograms(values, edges, ex, [where])[0]
 
 
+def _lookup(labels, *, table):
+    return table[labels]
+
+
 def _bincount(labels, *, n):
     return np.bincount(np.asarray(labels).ravel(), minlength=n + 1)[: n + 1]
 
@@ -612,10 +623,6 @@ def sizes(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
 def _label_block(mask, *, structure):
     lab, _ = ndi.label(mask, structure=structure)
     return lab
-
-
-def _apply_lut(labels, *, lut):
-    return lut[labels]
 
 
 class Labelled:
@@ -840,7 +847,7 @@ def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
 # ------------------------------------------------------------------ watershed
 
 
-def _ws_task(loc, *, volume, markers, marker_lut, mask, out, starts, chunks, shape, halo, mode):
+def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mode):
     """One chunk: the gradient and the watershed of its box grown by ``halo``; its centre written to ``out``.
 
     Everything is read from the scratch zarrs and the result written there, so
@@ -860,8 +867,6 @@ def _ws_task(loc, *, volume, markers, marker_lut, mask, out, starts, chunks, sha
     grad = morphology.morphological_gradient(v, mode=mode)[inner]
     box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
     m = zarr.open_array(markers, mode="r")[box]
-    if marker_lut is not None:
-        m = marker_lut[m]
     o = zarr.open_array(mask, mode="r")[box]
     regions = ws.watershed(grad, m, o, mode=mode)
     centre = tuple(slice(starts[a][loc[a]] - lo[a], starts[a][loc[a]] - lo[a] + chunks[a][loc[a]]) for a in range(3))
@@ -871,12 +876,11 @@ def _ws_task(loc, *, volume, markers, marker_lut, mask, out, starts, chunks, sha
 
 
 def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor, *, mode: str,
-              halo: int, marker_lut: np.ndarray | None = None) -> da.Array:
+              halo: int) -> da.Array:
     """Marker-controlled watershed of the gradient of ``volume``, per chunk plus ``halo`` voxels, from global markers.
 
     ``volume``, ``markers`` and ``mask`` must be persisted by ``ex`` with the
     same chunks; the result is too. In 2D mode the halo is in-plane only.
-    With ``marker_lut`` the markers are ``marker_lut[markers]``.
     """
     sources = [ex.path_of(a) for a in (volume, markers, mask)]
     if None in sources or not (volume.chunks == markers.chunks == mask.chunks):
@@ -885,8 +889,7 @@ def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor,
     chunks = volume.chunks
     starts = _chunk_starts(chunks)
     depth = (0, halo, halo) if mode == "2d" else (halo, halo, halo)
-    tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], marker_lut=marker_lut,
-                                    mask=sources[2], out=out,
+    tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], mask=sources[2], out=out,
                                     starts=starts, chunks=chunks, shape=volume.shape, halo=depth, mode=mode,
                                     dask_key_name=f"watershed-{'-'.join(map(str, loc))}-{uuid.uuid4().hex[:8]}")
              for loc in np.ndindex(*volume.numblocks)]
@@ -906,7 +909,7 @@ def _slab_tables(objects, regions):
     return overlaps, inplane
 
 
-def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da.Array, np.ndarray, int, int]:
+def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da.Array, int, int]:
     """Chunked :func:`.kernels.watershed.markers_3d`: exact.
 
     The slice regions are found on slabs of whole slices (the in-plane
@@ -916,8 +919,7 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
 
     Returns
     -------
-    (marked, lut, n_markers, k): int64 marked regions chunked like ``obj`` (the markers are ``lut[marked]``,
-    without those under ``marker_min_size``), how many markers, and the largest number
+    (markers, n_markers, k): int64 markers chunked like ``obj``, how many, and the largest number
     """
     lab = label_chunks(slabs_of(obj, ex), ex, label=functools.partial(_slab_regions, depth=opts.neck_depth),
                        name="slice-regions", planes=False, summary=_slab_tables)
@@ -947,14 +949,17 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
     inplane = ws.sum_pairs([p[1] for p in parts])
     lut = ws.link_objects(overlaps, inplane, lab.sizes, fraction=opts.fragment_fraction)
     # the objects' linked regions inside the eroded objects, on the slabs; back to obj's chunks through
-    # the disk (a rechunk of slabs would hold a row of them per chunk), counted as they are written
+    # the disk (a rechunk of slabs would hold a row of them per chunk), counted as they are written; the
+    # markers are stored again in obj's own chunks (the watershed's boxes read fewer, larger pieces)
     k = int(lut.max())
     core = erosion(slabs_of(obj, ex), radius=opts.marker_erosion, mode="3d")
     marked, counts, _ = ex.store("marked", da.where(core, lab.lookup(lut), 0), chunks=tuple(c[0] for c in obj.chunks),
                                  summary=functools.partial(_bincount, n=k))
     keep = np.sum(counts, axis=0) >= opts.marker_min_size
     keep[0] = False
-    return marked, np.where(keep, np.arange(k + 1), 0), int(keep.sum()), k
+    markers = ex.persist("markers", marked.map_blocks(_lookup, table=np.where(keep, np.arange(k + 1), 0),
+                                                      dtype=np.int64))
+    return markers, int(keep.sum()), k
 
 
 # ------------------------------------------------------------------ the pipeline
@@ -988,13 +993,16 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[d
     Each chunk's pieces (face-connected voxels of one label) are numbered over
     the array, pieces of the same label that face each other across chunk
     faces are joined (union-find), and the joined pieces under ``min_size``
-    voxels go. ``regions`` is computed once (stored as it is labelled).
+    voxels go.
 
     Returns
     -------
-    (kept, sizes): the regions left (lazily, reading what was stored) and the voxels of each label 0..max
+    (kept, sizes): the regions left (lazily) and the voxels of each label 0..max
     """
-    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels, keep=True)
+    stored = regions if ex.path_of(regions) else None
+    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels,
+                          keep=stored is None)
+    stored = pieces.stored if stored is None else stored
     label_of = np.zeros(pieces.n + 1, dtype=np.int64)
     for off, (ids, labels) in zip(pieces.offsets.ravel(), pieces.summaries, strict=True):
         label_of[ids + off] = labels
@@ -1006,7 +1014,7 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[d
     keep[0] = False
     kept_sizes = np.bincount(label_of[keep], weights=pieces.sizes[keep], minlength=int(label_of.max()) + 1)
     kept_sizes[0] = pieces.sizes.sum() - kept_sizes[1:].sum()
-    kept = da.map_blocks(_keep_block, pieces.stored, pieces.lookup(keep), dtype=pieces.stored.dtype)
+    kept = da.map_blocks(_keep_block, stored, pieces.lookup(keep), dtype=stored.dtype)
     return kept, kept_sizes.astype(np.int64)
 
 
@@ -1121,15 +1129,15 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts):
-            marked, mlut, info.n_markers, k = markers_3d(obj, ex, opts)
-            regions = watershed(volume, marked, obj, ex, mode=mode, halo=watershed_halo, marker_lut=mlut)
+            markers, info.n_markers, k = markers_3d(obj, ex, opts)
+            regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
             if t_ext is not None:
                 level = t_obj
                 if opts.peel_level == "local":
                     level = local_levels(regions, volume, env, edges, k, ex)
                     info.extra["peel_levels"] = level[1:].tolist()
-                peeled = da.map_overlap(_peel_block, regions, volume, env, depth=ws.PEEL_DEPTH, boundary="none",
-                                        dtype=np.int64, level=level)
+                peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=ws.PEEL_DEPTH,
+                                                             boundary="none", dtype=np.int64, level=level))
                 regions, region_sizes = drop_fragments(peeled, ex, min_size=opts.min_size)
                 region_sizes = np.pad(region_sizes, (0, max(0, k + 1 - len(region_sizes))))[: k + 1]
         else:
