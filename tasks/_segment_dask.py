@@ -259,12 +259,12 @@ STATE_BYTES = 20 * RECON_BLOCK_VOXELS
 
 
 class _States:
-    """Per-process cache of the chunks under reconstruction: ``(run, chunk) -> (version, seen, ErosionState)``.
+    """Per-process cache of the blocks under reconstruction: ``(run, block) -> (version, seen, ErosionState)``.
 
-    A chunk's state stays on the worker that ran it (the next round's task is
+    A block's state stays on the worker that ran it (the next round's task is
     sent there), so a round reads only the neighbours' changed faces, not the
     box. A task that finds no state, or an older version, reads the box back
-    from the buffers, which always hold every chunk's latest version.
+    from the buffers, which always hold every block's latest version.
     """
 
     def __init__(self, budget: int):
@@ -325,13 +325,11 @@ def _face_region(d, c0, n):
 def _face_values(faces, version, q, d, nq):
     """The voxels of chunk ``q``'s border facing ``-d`` (the halo of its neighbour at ``-d``), from its faces."""
     a = next(ax for ax in range(3) if d[ax])
-    side = 1 if d[a] < 0 else 0  # a neighbour below reads this chunk's upper face
+    side = 1 if d[a] < 0 else 0  # a neighbour below reads this block's upper face
     plane = faces[version % 2, q[0], q[1], q[2], a, side]
-    sel = [slice(None) if d[b] == 0 else (slice(nq[b] - 1, nq[b]) if d[b] < 0 else slice(0, 1))
-           for b in range(3) if b != a]
-    others = [b for b in range(3) if b != a]
-    plane = plane[: nq[others[0]], : nq[others[1]]][sel[0], sel[1]]
-    return np.expand_dims(plane, a)
+    sel = tuple(slice(0, nq[b]) if d[b] == 0 else (slice(nq[b] - 1, nq[b]) if d[b] < 0 else slice(0, 1))
+                for b in range(3) if b != a)
+    return np.expand_dims(plane[sel], a)
 
 
 def _write_faces(faces, version, loc, centre_values):
@@ -345,16 +343,21 @@ def _write_faces(faces, version, loc, centre_values):
     faces[version % 2, loc[0], loc[1], loc[2]] = planes
 
 
-def _initial_box(mask_path, lo, hi, shape, *, radius, mode):
-    """The start of a box [lo, hi): the grey-scale dilation of the mask by ``radius`` (read with its own halo,
-    clipped at the array's faces as ``map_overlap``'s boundary="none" is), and the mask."""
+def _read_grown(path, lo, hi, shape, grow):
+    """The box [lo, hi) of a zarr grown by ``grow`` voxels per axis, clipped at the array's faces as
+    ``map_overlap``'s boundary="none" is: (the grown box, the slices of [lo, hi) within it)."""
     import zarr
 
-    h = morphology.halo(radius, mode)
-    glo = [max(0, a - d) for a, d in zip(lo, h, strict=True)]
-    ghi = [min(n, b + d) for b, d, n in zip(hi, h, shape, strict=True)]
-    v = zarr.open_array(mask_path, mode="r")[tuple(slice(a, b) for a, b in zip(glo, ghi, strict=True))]
-    inner = tuple(slice(a - g, b - g) for a, b, g in zip(lo, hi, glo, strict=True))
+    glo = [max(0, a - d) for a, d in zip(lo, grow, strict=True)]
+    ghi = [min(n, b + d) for b, d, n in zip(hi, grow, shape, strict=True)]
+    v = zarr.open_array(path, mode="r")[tuple(slice(a, b) for a, b in zip(glo, ghi, strict=True))]
+    return v, tuple(slice(a - g, b - g) for a, b, g in zip(lo, hi, glo, strict=True))
+
+
+def _initial_box(mask_path, lo, hi, shape, *, radius, mode):
+    """The start of a box [lo, hi): the grey-scale dilation of the mask by ``radius`` (read with its own halo),
+    and the mask."""
+    v, inner = _read_grown(mask_path, lo, hi, shape, morphology.halo(radius, mode))
     mask = v[inner]
     return np.maximum(morphology.grey_dilation(v, radius=radius, mode=mode)[inner], mask), mask
 
@@ -365,8 +368,8 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
 
     In the first round the box (block and halo) is read, or with ``radius``
     made from the mask (its dilation), reconstructed in full and always
-    written. Later, the chunk's state is taken from this process's cache when it
-    holds the chunk's current version; only the halo voxels whose neighbours
+    written. Later, the block's state is taken from this process's cache when it
+    holds the block's current version; only the halo voxels whose neighbours
     changed since are refreshed (from the neighbours' faces) and propagated
     from (Vincent's FIFO phase). Without a cached state the box is read back
     from the buffers and propagated from its whole halo. A chunk is written to
@@ -417,7 +420,7 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
                 nq = [chunks[a][q[a]] for a in range(3)]
                 fell += state.lower(_face_region(d, c0, n), _face_values(faces_arr, v, q, d, nq))
                 seen[q] = v
-        if fell > state.nbytes // (2 * state.dtype.itemsize) // 40:
+        if fell > state.voxels // 40:
             state.reconstruct()  # a border that fell wholesale: the scans cost less than the queue
         else:
             state.propagate()
@@ -607,7 +610,7 @@ def _bincount(labels, *, n):
 
 
 def _bincount_block(labels, *, n):
-    return np.bincount(labels.ravel(), minlength=n + 1)[None, None, None, :]
+    return _bincount(labels, n=n)[None, None, None, :]
 
 
 def sizes(labels: da.Array, n: int, ex: Executor) -> np.ndarray:
@@ -637,9 +640,9 @@ class Labelled:
     and ``summaries`` what the caller's ``summary`` returned per chunk.
     """
 
-    def __init__(self, local, offsets, n, sizes, planes, summaries, stored=None):
+    def __init__(self, local, offsets, n, sizes, planes, summaries):
         self.local, self.offsets, self.n, self.sizes = local, offsets, n, sizes
-        self.planes, self.summaries, self.stored = planes, summaries, stored
+        self.planes, self.summaries = planes, summaries
 
     def lookup(self, table: np.ndarray, dtype=None) -> da.Array:
         """``table[label]`` for every voxel (``table[0]`` for the background), lazily."""
@@ -657,12 +660,10 @@ def _lookup_block(local, *, offsets, table, block_info=None):
     return table[np.where(local > 0, local.astype(np.int64) + off, 0)]
 
 
-def _label_task(block, loc, region, *, label, summary, path, planes, keep):
+def _label_task(block, loc, region, *, label, summary, path, planes):
     import zarr
 
     block = np.asarray(block)
-    if keep:
-        zarr.open_array(keep, mode="r+")[region] = block
     lab = label(block)
     if lab.size and int(lab.max()) >= 2**31:
         raise ValueError("label_chunks: a chunk holds 2**31 labels or more")
@@ -678,13 +679,12 @@ def _label_task(block, loc, region, *, label, summary, path, planes, keep):
 
 
 def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], np.ndarray], name: str,
-                 planes: bool = True, summary: Callable | None = None, keep: bool = False) -> Labelled:
+                 planes: bool = True, summary: Callable | None = None) -> Labelled:
     """Label every chunk of ``arr`` with ``label`` (block -> int labels 1..k, 0 background) in one compute.
 
     Each task writes its labels and border planes and returns its counts (and
     ``summary(block, labels)``); the offsets that number the labels over the
-    array follow from the counts. With ``keep`` the blocks of ``arr`` are
-    stored too (``.stored``), for an ``arr`` that is computed on the way.
+    array follow from the counts.
     """
     if arr.ndim != 3:
         raise ValueError("label_chunks: needs a (Z, Y, X) array")
@@ -697,18 +697,15 @@ def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], n
             others = [b for b in range(3) if b != a]
             plane_paths.append(ex.create(f"{name}-planes{a}", (arr.numblocks[a], 2, *(arr.shape[b] for b in others)),
                                          (1, 1, *(stored[b] for b in others)), np.int32))
-    kept = ex.create(f"{name}-input", arr.shape, stored, arr.dtype) if keep else None
     locs = list(np.ndindex(*arr.numblocks))
-    tasks = [dask.delayed(_label_task)(b, loc, r, label=label, summary=summary, path=path, planes=plane_paths,
-                                       keep=kept)
+    tasks = [dask.delayed(_label_task)(b, loc, r, label=label, summary=summary, path=path, planes=plane_paths)
              for b, loc, r in zip(arr.to_delayed().ravel(), locs, _block_regions(arr.chunks), strict=True)]
     results = ex.compute(tasks)
     k = np.array([len(c) - 1 for c, _ in results], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(k)[:-1]]).reshape(arr.numblocks)
     sizes_ = np.concatenate([[sum(int(c[0]) for c, _ in results)]] + [c[1:] for c, _ in results]).astype(np.int64)
     local = ex.adopt(path, arr.chunks)
-    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results],
-                    ex.adopt(kept, arr.chunks) if keep else None)
+    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results])
 
 
 def _plane_pairs_task(*, lower, upper, shifts):
@@ -859,11 +856,7 @@ def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mo
     import zarr
 
     lo, hi = _box(loc, starts, chunks, halo, shape)
-    # the gradient's own halo of one voxel, clipped at the array's faces as map_overlap's boundary="none" is
-    glo = [max(0, a - 1) for a in lo]
-    ghi = [min(n, b + 1) for b, n in zip(hi, shape, strict=True)]
-    v = zarr.open_array(volume, mode="r")[tuple(slice(a, b) for a, b in zip(glo, ghi, strict=True))]
-    inner = tuple(slice(a - g, b - g) for a, b, g in zip(lo, hi, glo, strict=True))
+    v, inner = _read_grown(volume, lo, hi, shape, (1, 1, 1))  # the gradient's own halo
     grad = morphology.morphological_gradient(v, mode=mode)[inner]
     box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
     m = zarr.open_array(markers, mode="r")[box]
@@ -999,10 +992,9 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[d
     -------
     (kept, sizes): the regions left (lazily) and the voxels of each label 0..max
     """
-    stored = regions if ex.path_of(regions) else None
-    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels,
-                          keep=stored is None)
-    stored = pieces.stored if stored is None else stored
+    if ex.path_of(regions) is None:  # read twice below: computed once
+        regions = ex.persist("fragments", regions)
+    pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels)
     label_of = np.zeros(pieces.n + 1, dtype=np.int64)
     for off, (ids, labels) in zip(pieces.offsets.ravel(), pieces.summaries, strict=True):
         label_of[ids + off] = labels
@@ -1014,7 +1006,7 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[d
     keep[0] = False
     kept_sizes = np.bincount(label_of[keep], weights=pieces.sizes[keep], minlength=int(label_of.max()) + 1)
     kept_sizes[0] = pieces.sizes.sum() - kept_sizes[1:].sum()
-    kept = da.map_blocks(_keep_block, stored, pieces.lookup(keep), dtype=stored.dtype)
+    kept = da.map_blocks(_keep_block, regions, pieces.lookup(keep), dtype=regions.dtype)
     return kept, kept_sizes.astype(np.int64)
 
 

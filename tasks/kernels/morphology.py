@@ -276,6 +276,11 @@ class ErosionState:
     def nbytes(self) -> int:
         return self._J.nbytes + self._I.nbytes
 
+    @property
+    def voxels(self) -> int:
+        """Voxels held, the one-voxel padding included."""
+        return self._J.size
+
     def _padded(self, region) -> tuple[slice, ...]:
         return tuple(slice((r.start or 0) + 1, (n if r.stop is None else r.stop) + 1)
                      for r, n in zip(region, self.shape, strict=True))
