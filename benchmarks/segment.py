@@ -6,7 +6,7 @@ marker-controlled watershed, the surface peel) two ways and prints a table:
 
 * **scikit-image/scipy**: one process, the whole array
   (``skimage.morphology.reconstruction`` for the reconstruction);
-* **ctflow**: the chunk-parallel pipeline (:mod:`ctflow.tasks._segment_dask`)
+* **ctflow**: the chunk-parallel pipeline (:mod:`ctflow.tasks.chunked`)
   on a 2-worker LocalCluster (1 thread each), 128³ chunks, reading the volume
   from a zarr array as the stage does (the volume is not in the task graph).
 
@@ -98,7 +98,7 @@ def main(argv=None) -> None:
     ap.add_argument("--chunk", type=int, default=128)
     args = ap.parse_args(argv)
     import dask.array as da
-    from ctflow.tasks import _segment_dask as chunked
+    from ctflow.tasks import chunked
     from ctflow.tasks.kernels import morphology
     from ctflow.tasks.kernels import watershed as ws
     from distributed import Client, LocalCluster

@@ -20,7 +20,8 @@
     keep_largest = 5
 
 The pipeline is described in :mod:`ctflow.tasks.kernels.watershed`; its
-chunk-parallel form in :mod:`ctflow.tasks._segment_dask`. The output
+chunk-parallel form in :mod:`ctflow.tasks.chunked`; the corrections in
+:mod:`ctflow.tasks.kernels.labels`. The output
 (``zarr/labels``) holds ``labels`` (uint32, 0 air, 1 envelope, 2+ objects by
 decreasing size), ``histograms/{before,after,edges}`` and the group attributes
 ``spacing_mm``, ``origin_mm``, ``thresholds`` and ``label_table``. When the
@@ -41,7 +42,8 @@ from pydantic import Field
 
 from ctflow import Params, StageContext, Task
 
-from . import _segment_dask as chunked
+from . import chunked
+from .chunked import tables
 from .kernels import labels as labelling
 from .kernels import morphology
 from .kernels import watershed as ws
@@ -118,65 +120,6 @@ def _check_found(info: ws.SegmentInfo, p: SegmentParams, n_labels: int) -> None:
                          f"the segmentation would be empty")
 
 
-def _apply_block(block, *, lut, patches, block_info=None):
-    out = np.asarray(block, dtype=np.int64)
-    if patches:
-        out = out.copy()
-        loc = block_info[0]["array-location"] if block_info else [(0, s) for s in out.shape]
-        for (start, patch) in patches:
-            lo = [max(a, s) for (a, _), s in zip(loc, start, strict=True)]
-            hi = [min(b, s + n) for (_, b), s, n in zip(loc, start, patch.shape, strict=True)]
-            if any(h <= lo_ for lo_, h in zip(lo, hi, strict=True)):
-                continue
-            dst = tuple(slice(l_ - a, h - a) for l_, h, (a, _) in zip(lo, hi, loc, strict=True))
-            src = tuple(slice(l_ - s, h - s) for l_, h, s in zip(lo, hi, start, strict=True))
-            out[dst] = patch[src]
-    return lut[out].astype(np.uint32)
-
-
-def _plan_corrections(corr: Corrections, stats: dict, read_patch):
-    """Splits (as patches) then the LUT of merges, drops and keep_largest.
-
-    ``read_patch(start, stop) -> (labels, gradient)`` reads a box of the
-    automatic labels and of the gradient.
-    """
-    present = [int(i) for i in np.flatnonzero(stats["count"]) if i > 0]
-    sizes = np.asarray(stats["count"], dtype=np.int64)
-    patches = []
-    next_new = len(sizes)
-    for i, sp in enumerate(corr.split):
-        key = f"corrections.split[{i}]"
-        if sp.label not in present:
-            raise ValueError(f"{key}.label = {sp.label}: label {sp.label} does not exist; "
-                             f"the labels are {', '.join(map(str, present))}")
-        start = np.maximum(stats["lo"][sp.label] - 1, 0)
-        stop = stats["hi"][sp.label] + 2
-        lab, grad = read_patch(tuple(start), tuple(stop))
-        for j, seed in enumerate(sp.seeds):
-            if any(not (0 <= s < n) for s, n in zip(seed, stop, strict=True)) or any(
-                    s < a for s, a in zip(seed, start, strict=True)):
-                raise ValueError(f"{key}.seeds[{j}] = {list(seed)}: not inside label {sp.label}")
-        cut = labelling.split_patch(lab, grad, labelling.Split(sp.label, tuple(sp.seeds)), origin=tuple(start),
-                                    first_new=next_new, key=key)
-        patches.append((tuple(int(s) for s in start), cut))
-        next_new += len(sp.seeds) - 1
-    new_sizes = np.zeros(next_new, dtype=np.int64)
-    new_sizes[: len(sizes)] = sizes
-    for _, cut in patches:
-        counts = np.bincount(cut.ravel(), minlength=next_new)
-        for lab in np.flatnonzero(counts):
-            if lab >= len(sizes):
-                new_sizes[lab] += counts[lab]
-        for sp in corr.split:
-            new_sizes[sp.label] = 0
-    for sp, (_, cut) in zip(corr.split, patches, strict=True):
-        new_sizes[sp.label] += int((cut == sp.label).sum())
-    existing = present + list(range(len(sizes), next_new))
-    lut = labelling.correction_lut(new_sizes, drop=corr.drop, merge=corr.merge, keep_largest=corr.keep_largest,
-                                   existing=existing)
-    return lut, patches
-
-
 # ------------------------------------------------------------------ the Python API
 
 
@@ -243,41 +186,11 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
         box = tuple(slice(a, b) for a, b in zip(start, stop, strict=True))
         return labels[box].astype(np.int64), grad[box]
 
-    lut, patches = _plan_corrections(p.corrections, stats, read_patch)
-    return _apply_block(labels, lut=lut, patches=patches)
+    lut, patches = labelling.plan_corrections(p.corrections, stats, read_patch)
+    return labelling.apply_corrections(labels, lut=lut, patches=patches)
 
 
 # ------------------------------------------------------------------ the stage
-
-
-def _geometry(group, shape) -> tuple[list[float], list[float]]:
-    attrs = dict(group.attrs)
-    spacing = attrs.get("spacing_mm")
-    origin = attrs.get("origin_mm")
-    for ms in attrs.get("ome", {}).get("multiscales", []):
-        for t in ms["datasets"][0].get("coordinateTransformations", []):
-            if t["type"] == "scale" and spacing is None:
-                spacing = t["scale"]
-            if t["type"] == "translation" and origin is None:
-                origin = t["translation"]
-    spacing = [float(s) for s in (spacing or [1.0, 1.0, 1.0])][-len(shape):]
-    origin = [float(s) for s in (origin or [0.0, 0.0, 0.0])][-len(shape):]
-    return spacing, origin
-
-
-def _stats_block(labels, volume, *, n, block_info=None):
-    origin = [a for a, _ in block_info[0]["array-location"]]
-    return np.array([[[labelling.block_stats(labels, volume, n=n, origin=origin)]]], dtype=object)
-
-
-def _table(ctx: StageContext, labels_da, volume, n: int) -> dict:
-    parts = labels_da.map_blocks(_stats_block, volume, n=n, dtype=object, chunks=(1, 1, 1))
-    (arr,) = ctx.compute([parts], label="label table")
-    return labelling.combine_stats(list(np.asarray(arr).ravel()))
-
-
-def _contingency_block(truth, labels, *, n_truth, n_labels):
-    return labelling.contingency_block(truth, labels, n_truth=n_truth, n_labels=n_labels)[None, None, None]
 
 
 def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
@@ -291,16 +204,7 @@ def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
         return {"scored": False, "why": "the upstream scan has no truth/labels"}
     import dask.array as da
 
-    truth = da.from_zarr(truth_arr)
-    if truth.shape != labels_da.shape:
-        return {"scored": False, "why": f"truth/labels {truth.shape} and labels {labels_da.shape} differ in shape"}
-    truth = truth.rechunk(labels_da.chunks)
-    (n_truth,) = ctx.compute([truth.max()], label="truth")
-    n_truth = int(n_truth)
-    parts = da.map_blocks(_contingency_block, truth, labels_da, n_truth=n_truth, n_labels=n_labels,
-                          dtype=np.int64, new_axis=(3, 4), chunks=(1, 1, 1, n_truth + 1, n_labels + 1))
-    (table,) = ctx.compute([parts.sum(axis=(0, 1, 2))], label="scores")
-    return {"scored": True, **labelling.score(np.asarray(table))}
+    return tables.scores(da.from_zarr(truth_arr), labels_da, n_labels=n_labels, compute=ctx.compute)
 
 
 def run(ctx: StageContext):
@@ -312,7 +216,7 @@ def run(ctx: StageContext):
     volume = art.array()
     if volume.ndim != 3:
         raise ValueError(f"input: the volume has shape {volume.shape}; segment needs (z, y, x)")
-    spacing, origin = _geometry(group, volume.shape)
+    spacing, origin = tables.geometry(group, volume.shape)
     volume = volume.astype(np.float32).rechunk(ctx.default_chunks(volume.shape))
     ex = chunked.Executor(ctx.path / "scratch", compute=ctx.compute)
     try:
@@ -323,7 +227,7 @@ def run(ctx: StageContext):
         n = n_auto
         if p.corrections.any():
             auto = ex.persist("auto", auto.rechunk(volume.chunks))
-            stats = _table(ctx, auto, volume, n_auto)
+            stats = tables.label_stats(auto, volume, n=n_auto, compute=ctx.compute)
             grad = chunked.gradient(info.extra["grey"].rechunk(volume.chunks), mode=p.mode)
 
             def read_patch(start, stop):
@@ -331,8 +235,8 @@ def run(ctx: StageContext):
                 lab, g = ctx.compute([auto[box], grad[box]], label="split")
                 return np.asarray(lab, dtype=np.int64), np.asarray(g)
 
-            lut, patches = _plan_corrections(p.corrections, stats, read_patch)
-            final = auto.map_blocks(_apply_block, lut=lut, patches=patches, dtype=np.uint32)
+            lut, patches = labelling.plan_corrections(p.corrections, stats, read_patch)
+            final = auto.map_blocks(labelling.apply_corrections, lut=lut, patches=patches, dtype=np.uint32)
             n = int(lut.max())
         chunks = ctx.default_chunks(volume.shape)
         ctx.write_array("labels", final.rechunk(chunks), dtype=np.uint32, main=True,
@@ -340,7 +244,7 @@ def run(ctx: StageContext):
     finally:
         ex.cleanup()
     written = da.from_zarr(ctx.group()["labels"])
-    stats = _table(ctx, written, volume.rechunk(written.chunks), n)
+    stats = tables.label_stats(written, volume.rechunk(written.chunks), n=n, compute=ctx.compute)
     rows = labelling.label_table(stats, spacing=spacing, origin_mm=origin)
     objects = [r for r in rows if r["label"] >= 2]
     if not objects:

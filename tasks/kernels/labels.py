@@ -224,3 +224,73 @@ def correction_lut(sizes: np.ndarray, *, drop: Sequence[int] = (), merge: Sequen
         for o in objs[keep_largest:]:
             lut[lut == o] = 1 if envelope else 0
     return lut
+
+
+def plan_corrections(corr, stats: dict, read_patch) -> tuple[np.ndarray, list]:
+    """Splits (as patches) then the LUT of merges, drops and keep_largest.
+
+    ``corr`` holds ``split`` (each with ``label`` and ``seeds``), ``drop``,
+    ``merge`` and ``keep_largest``, as the segment stage's ``Corrections`` do;
+    ``stats`` is :func:`block_stats` of the automatic labels.
+    ``read_patch(start, stop) -> (labels, gradient)`` reads a box of the
+    automatic labels and of the gradient.
+
+    Returns
+    -------
+    (lut, patches): the (N+1,) int64 look-up table of :func:`correction_lut`
+    and the split patches, ``((z, y, x) start, (Z, Y, X) int64 labels)`` each
+    """
+    present = [int(i) for i in np.flatnonzero(stats["count"]) if i > 0]
+    sizes = np.asarray(stats["count"], dtype=np.int64)
+    patches = []
+    next_new = len(sizes)
+    for i, sp in enumerate(corr.split):
+        key = f"corrections.split[{i}]"
+        if sp.label not in present:
+            raise ValueError(f"{key}.label = {sp.label}: label {sp.label} does not exist; "
+                             f"the labels are {', '.join(map(str, present))}")
+        start = np.maximum(stats["lo"][sp.label] - 1, 0)
+        stop = stats["hi"][sp.label] + 2
+        lab, grad = read_patch(tuple(start), tuple(stop))
+        for j, seed in enumerate(sp.seeds):
+            if any(not (0 <= s < n) for s, n in zip(seed, stop, strict=True)) or any(
+                    s < a for s, a in zip(seed, start, strict=True)):
+                raise ValueError(f"{key}.seeds[{j}] = {list(seed)}: not inside label {sp.label}")
+        cut = split_patch(lab, grad, Split(sp.label, tuple(sp.seeds)), origin=tuple(start),
+                          first_new=next_new, key=key)
+        patches.append((tuple(int(s) for s in start), cut))
+        next_new += len(sp.seeds) - 1
+    new_sizes = np.zeros(next_new, dtype=np.int64)
+    new_sizes[: len(sizes)] = sizes
+    for _, cut in patches:
+        counts = np.bincount(cut.ravel(), minlength=next_new)
+        for lab in np.flatnonzero(counts):
+            if lab >= len(sizes):
+                new_sizes[lab] += counts[lab]
+        for sp in corr.split:
+            new_sizes[sp.label] = 0
+    for sp, (_, cut) in zip(corr.split, patches, strict=True):
+        new_sizes[sp.label] += int((cut == sp.label).sum())
+    existing = present + list(range(len(sizes), next_new))
+    lut = correction_lut(new_sizes, drop=corr.drop, merge=corr.merge, keep_largest=corr.keep_largest,
+                         existing=existing)
+    return lut, patches
+
+
+def apply_corrections(block, *, lut, patches, block_info=None):
+    """One block of labels corrected: the split ``patches`` of :func:`plan_corrections` pasted where they
+    overlap it, then ``lut``: (Z, Y, X) uint32. ``block_info`` is ``map_blocks``'s (where the block lies;
+    None: the block is the whole array)."""
+    out = np.asarray(block, dtype=np.int64)
+    if patches:
+        out = out.copy()
+        loc = block_info[0]["array-location"] if block_info else [(0, s) for s in out.shape]
+        for (start, patch) in patches:
+            lo = [max(a, s) for (a, _), s in zip(loc, start, strict=True)]
+            hi = [min(b, s + n) for (_, b), s, n in zip(loc, start, patch.shape, strict=True)]
+            if any(h <= lo_ for lo_, h in zip(lo, hi, strict=True)):
+                continue
+            dst = tuple(slice(l_ - a, h - a) for l_, h, (a, _) in zip(lo, hi, loc, strict=True))
+            src = tuple(slice(l_ - s, h - s) for l_, h, s in zip(lo, hi, start, strict=True))
+            out[dst] = patch[src]
+    return lut[out].astype(np.uint32)

@@ -6,7 +6,7 @@ import dask
 import dask.array as da
 import numpy as np
 import pytest
-from ctflow.tasks import _segment_dask as chunked
+from ctflow.tasks import chunked
 from ctflow.tasks.kernels import labels as labelling
 from ctflow.tasks.kernels import morphology, thresholds
 from ctflow.tasks.kernels import watershed as ws
@@ -175,7 +175,7 @@ def test_thin_slabs_give_the_same_markers(ex, monkeypatch):
     v, _ = hand_like(48)
     opts = ws.SegmentOptions(mode="3d")
     ref, _ = ws.segment_array(v, opts)
-    monkeypatch.setattr(chunked, "SLAB_BYTES", 2 * 8 * 48 * 48)
+    monkeypatch.setattr(chunked.executor, "SLAB_BYTES", 2 * 8 * 48 * 48)
     lab, _ = chunked.segment(da.from_array(v, chunks=24), ex, opts)
     lab = lab.compute()
     assert agreement(lab, ref) >= 0.999 and agreement(ref, lab) >= 0.999

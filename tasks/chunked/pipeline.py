@@ -1,0 +1,169 @@
+"""The chunked segmentation pipeline: :func:`segment`, equal to :func:`.kernels.watershed.segment_array`.
+
+The steps are those of the single-array pipeline, each in its chunked form
+from the modules beside this one; the 2D mode works on slabs of whole slices,
+linked across slab faces.
+"""
+
+from __future__ import annotations
+
+import dask.array as da
+import numpy as np
+from scipy import ndimage as ndi
+
+from ..kernels import morphology, thresholds
+from ..kernels import watershed as ws
+from .executor import Executor
+from .flooding import watershed
+from .labelling import (
+    chunk_pairs,
+    components,
+    drop_fragments,
+    fill_holes,
+    fill_slices,
+    label_chunks,
+    union_lut,
+)
+from .markers import markers_3d
+from .reconstruction import closing_by_reconstruction
+from .reductions import histogram, histograms, sizes
+
+
+def _slab_2d(volume, grey, *, t_env, t_obj, opts):
+    """2D mode, one slab of whole slices: masks, markers, watershed, linked within the slab."""
+    env = volume > t_env if t_env is not None else np.ones(volume.shape, dtype=bool)
+    obj = env & (grey > t_obj)
+    if opts.fill_holes:
+        obj = morphology.fill_holes(obj, mode="2d")
+    if ws.method_uses_watershed(opts):
+        markers, _ = ws.markers_from_mask(obj, mode="2d", erosion=opts.marker_erosion,
+                                          min_size=opts.marker_min_size)
+        grad = morphology.morphological_gradient(volume, mode="2d")
+        regions = ws.watershed(grad, markers, obj, mode="2d")
+        regions, _ = ws.link_slices(regions)
+    else:
+        regions, _ = ndi.label(obj, structure=ws.FULL_3D)
+    return regions.astype(np.int64)
+
+
+def _recon_2d(volume, *, radius):
+    return morphology.reconstruct_by_erosion(morphology.grey_dilation(volume, radius=radius, mode="2d"),
+                                             volume, mode="2d")
+
+
+def _label_hist_block(regions, volume, *, edges, n):
+    return ws.label_histograms(regions, volume, edges, n=n)[None, None, None]
+
+
+def local_levels(regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
+                 ex: Executor) -> np.ndarray:
+    """Chunked :func:`.watershed.local_levels`: per-label histograms and the envelope's outside the objects."""
+    nb = len(edges) - 1
+    parts = da.map_blocks(_label_hist_block, regions, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
+                          chunks=(1, 1, 1, n + 1, nb))
+    (hist,) = ex.compute([parts.sum(axis=(0, 1, 2))])
+    outside = histogram(volume, edges, ex, where=env & (regions == 0))
+    return ws.local_levels(np.asarray(hist), outside, edges)
+
+
+def _peel_block(regions, volume, envelope, *, level):
+    return ws.peel(regions, volume, envelope, level=level)
+
+
+def _final_block(regions, env, *, lut):
+    obj = lut[regions]
+    return np.where(obj > 0, obj, np.where(env, 1, 0)).astype(np.uint32)
+
+
+def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershed_halo: int = 8):
+    """Chunked :func:`.watershed.segment_array`.
+
+    Parameters
+    ----------
+    volume : (Z, Y, X) dask array, float32 attenuation in 1/mm, regularly chunked
+    ex : Executor
+    opts : SegmentOptions
+    watershed_halo : voxels of overlap for the 3D watershed
+
+    Returns
+    -------
+    labels : (Z, Y, X) uint32 dask array (reading persisted intermediates)
+    info : SegmentInfo, with ``extra["rounds"]`` (reconstruction rounds) and
+        ``extra["grey"]``: the reconstructed volume (dask)
+    """
+    mode = opts.mode
+    volume = volume.astype(np.float32)
+    if mode == "2d":
+        z = volume.chunks[0][0]
+        volume = volume.rechunk((z, volume.shape[1], volume.shape[2]))
+    volume, _, (lo, hi) = ex.store("volume", volume, also=[volume.min(), volume.max()])
+    lo, hi = float(lo), float(hi)
+    edges = thresholds.histogram_edges(lo, hi)
+    before = histogram(volume, edges, ex)
+    rounds = 0
+    if opts.method == "morphological":
+        if mode == "2d":
+            grey = ex.persist("grey", volume.map_blocks(_recon_2d, radius=opts.texture_radius, dtype=np.float32))
+            rounds = 1
+        else:
+            grey, rounds = closing_by_reconstruction(volume, ex, radius=opts.texture_radius, mode=mode)
+    else:
+        grey = volume
+    t_env = ws.envelope_threshold(None, opts, edges, before)
+    env_raw = volume > t_env if t_env is not None else da.ones(volume.shape, dtype=bool, chunks=volume.chunks)
+    env = env_raw
+    after_env, after = histograms(grey, edges, ex, [env, None])
+    t_obj = thresholds.pick(opts.threshold, after_env, edges, upper=True)
+    info = ws.SegmentInfo(edges=edges, before=before, after=after, t_envelope=t_env, t_objects=t_obj)
+    info.extra["rounds"] = rounds
+    info.extra["grey"] = grey
+    if opts.fill_holes:
+        env = fill_holes(env, ex, mode=mode)
+    if t_env is not None:
+        parts, lut, k = components(env, ex, name="envelope-parts")
+        keep = np.bincount(lut, weights=parts.sizes, minlength=k + 1) >= opts.min_size
+        keep[0] = False
+        env = parts.lookup(keep[lut])
+    env = ex.persist("envelope", env)
+    region_sizes = None
+    if mode == "2d":
+        slabs = da.map_blocks(_slab_2d, volume, grey, t_env=t_env, t_obj=t_obj, opts=opts, dtype=np.int64)
+        lab = label_chunks(slabs, ex, label=np.asarray, name="slab-regions")
+        pairs, _ = chunk_pairs(lab, ex, axes=(0,), shifts=not ws.method_uses_watershed(opts))
+        lut, k = union_lut(lab.n, pairs)
+        regions = ex.persist("regions", lab.lookup(lut))
+        region_sizes = np.bincount(lut, weights=lab.sizes, minlength=k + 1).astype(np.int64)
+        info.extra["objects_voxels"] = int(lab.sizes[1:].sum())
+    else:
+        t_ext = ws.extent_level(opts, after_env, edges, t_obj)
+        info.extra["t_extent"] = t_ext
+        obj = env_raw & (grey > (t_obj if t_ext is None else t_ext))
+        if opts.fill_holes:
+            obj = fill_holes(obj, ex, mode=mode)
+        obj = ex.persist("objects", obj)
+        if t_ext is not None and opts.fill_holes:
+            obj = fill_slices(obj, env, ex)
+        (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
+        info.extra["objects_voxels"] = int(count)
+        if ws.method_uses_watershed(opts):
+            markers, info.n_markers, k = markers_3d(obj, ex, opts)
+            regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
+            if t_ext is not None:
+                level = t_obj
+                if opts.peel_level == "local":
+                    level = local_levels(regions, volume, env, edges, k, ex)
+                    info.extra["peel_levels"] = level[1:].tolist()
+                peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=ws.PEEL_DEPTH,
+                                                             boundary="none", dtype=np.int64, level=level))
+                regions, region_sizes = drop_fragments(peeled, ex, min_size=opts.min_size)
+                region_sizes = np.pad(region_sizes, (0, max(0, k + 1 - len(region_sizes))))[: k + 1]
+        else:
+            lab, lut, k = components(obj, ex)
+            regions = lab.lookup(lut)
+            region_sizes = np.bincount(lut, weights=lab.sizes, minlength=k + 1).astype(np.int64)
+    if region_sizes is None:
+        region_sizes = sizes(regions, k, ex)
+    lut = ws.size_lut(region_sizes, min_size=opts.min_size)
+    info.extra["n_labels"] = max(int(lut.max()), 1)
+    labels = da.map_blocks(_final_block, regions, env, lut=lut, dtype=np.uint32)
+    return labels, info
