@@ -1,0 +1,185 @@
+"""Benchmark: does the segment stage separate touching objects on volumes it did not make?
+
+The volumes come from the phantom families of ``tests/tasks/segment_families.py``
+(made without ctflow's simulator): sphere packings (sand / powder grains) at
+three radius ranges, pairs of bone-like tubes along z and tilted, bundles of
+three and four, and an industrial part. Each volume is segmented by
+
+* **porespy's SNOW** (:func:`peers.snow`: Otsu, then
+  ``snow_partitioning(binary, r_max=4, sigma=0.4)``), the yardstick;
+* **ctflow** (:func:`ctflow.tasks.segment.segment_volume`), once per marker
+  strategy of ``CTFLOW_STRATEGIES``, with ctflow's default parameters
+  otherwise (nothing is tuned per family);
+
+and scored against the truth objects (ids >= 2; 1 is an envelope, 0 air) with
+:func:`ctflow.tasks.kernels.matching.match_objects`: one-to-one matches at
+IoU >= 0.5, merged labels, split objects, the matched pairs' smallest Dice.
+The rows of one volume are printed together, then a summary per family.
+Times are wall-clock seconds of one call, after a warm-up call (numba's
+compilation excluded), on one process.
+
+    python benchmarks/segment_generality.py [--n 96] [--families spheres,tubes,...]
+                                            [--seeds 5] [--no-ctflow] [--no-snow]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests" / "tasks"))
+sys.path.insert(0, str(HERE))
+
+# ----------------------------------------------------------------------------------------------
+# HOOK: ctflow's marker strategies to compare (the segment stage's ``markers`` parameter).
+# Where segment_volume does not take ``markers`` yet, it runs once with its defaults, reported
+# as "study", and the other strategies are skipped with a note.
+CTFLOW_STRATEGIES = ["auto", "study", "distance"]
+# ----------------------------------------------------------------------------------------------
+
+FAMILIES = ("spheres", "tubes", "bundle", "industrial")
+
+
+class MarkersUnsupported(Exception):
+    """segment_volume does not take a ``markers`` parameter (yet)."""
+
+
+def run_ctflow(volume: np.ndarray, markers: str | None) -> np.ndarray:
+    """ctflow's segment_volume with its defaults and ``markers`` (None: not passed at all).
+
+    Raises :class:`MarkersUnsupported` when ``markers`` is given and
+    segment_volume does not know it (a TypeError, or the parameter model's
+    "extra fields not permitted" error naming it).
+    """
+    from ctflow.tasks.segment import segment_volume
+
+    if markers is None:
+        return segment_volume(volume)
+    try:
+        return segment_volume(volume, markers=markers)
+    except TypeError as e:
+        raise MarkersUnsupported(str(e)) from e
+    except ValueError as e:  # pydantic's ValidationError (extra="forbid") is a ValueError
+        text = str(e)
+        if "markers" in text and ("xtra" in text or "unexpected" in text):
+            raise MarkersUnsupported(text.splitlines()[0]) from e
+        raise
+
+
+def volumes(n: int, families: tuple[str, ...], seeds: int):
+    """Yield (family, seed, volume, truth, info) for the benchmark's volumes."""
+    from segment_families import industrial_part, sphere_packing, textured_tubes
+
+    if "spheres" in families:
+        for radii in ((4, 7), (6, 10), (8, 14)):
+            for seed in range(seeds):
+                yield (f"spheres r{radii[0]}-{radii[1]}", seed, *sphere_packing(n, radii=radii, seed=seed))
+    if "tubes" in families:
+        for tilt, gap, seed in ((0, 1.0, 0), (0, 1.5, 1), (0, 2.0, 2), (30, 1.5, 3), (45, 1.5, 4)):
+            yield (f"tubes tilt {tilt} gap {gap}", seed, *textured_tubes(n, gap=gap, tilt_deg=tilt, seed=seed))
+    if "bundle" in families:
+        for count, seed in ((3, 0), (4, 1)):
+            yield (f"bundle of {count} gap 1.5", seed, *textured_tubes(n, count=count, gap=1.5, seed=seed))
+    if "industrial" in families:
+        for seed in range(2):
+            yield ("industrial part", seed, *industrial_part(n, seed=seed))
+
+
+def timed(fn, *args):
+    t = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t
+
+
+def methods(args) -> list[tuple[str, object]]:
+    """[(name, volume -> labels)], after one warm-up call each on a small sphere packing."""
+    from segment_families import sphere_packing
+
+    out = []
+    warm = sphere_packing(48, radii=(4, 7), count=12, seed=99)[0]
+    if not args.no_snow:
+        from peers import snow
+
+        snow(warm)
+        out.append(("porespy SNOW", snow))
+    if not args.no_ctflow:
+        try:
+            run_ctflow(warm, CTFLOW_STRATEGIES[0])
+        except MarkersUnsupported as e:
+            print(f"note: segment_volume takes no 'markers' yet ({e}); ctflow runs once with its "
+                  f"defaults as 'study', and {', '.join(s for s in CTFLOW_STRATEGIES if s != 'study')} "
+                  f"are skipped")
+            run_ctflow(warm, None)
+            out.append(("ctflow study", lambda v: run_ctflow(v, None)))
+        else:
+            for s in CTFLOW_STRATEGIES:
+                run_ctflow(warm, s)
+                out.append((f"ctflow {s}", lambda v, s=s: run_ctflow(v, s)))
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=96, help="the volumes' edge, voxels (default 96)")
+    ap.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated, of {', '.join(FAMILIES)}")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds per sphere radius range (default 5)")
+    ap.add_argument("--no-ctflow", action="store_true", help="porespy only")
+    ap.add_argument("--no-snow", action="store_true", help="ctflow only")
+    args = ap.parse_args(argv)
+    families = tuple(f.strip() for f in args.families.split(",") if f.strip())
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        ap.error(f"--families: unknown family {unknown[0]!r}; pick from {', '.join(FAMILIES)}")
+
+    from ctflow.tasks.kernels.matching import match_objects
+
+    runs = methods(args)
+    head = (f"{'family':24s} {'seed':>4s} {'blur':>5s} {'noise':>5s} {'n_truth':>7s}  {'method':16s} "
+            f"{'found':>5s} {'matched':>7s} {'merges':>6s} {'splits':>6s} {'min Dice':>8s} {'s':>6s}")
+    print(f"segment generality at {args.n}^3; matched: one-to-one at IoU >= 0.5, of the truth objects "
+          f"(ids >= 2); noise: sd / contrast")
+    print(head)
+    print("-" * len(head))
+    summary: dict[tuple[str, str], list[dict]] = {}
+    for family, seed, vol, truth, info in volumes(args.n, families, args.seeds):
+        first = True
+        for name, fn in runs:
+            try:
+                labels, secs = timed(fn, vol)
+                m = match_objects(truth, labels, truth_ids=2, label_ids=2)
+            except Exception as e:  # a failure is a row of the table, not the end of the benchmark
+                m, secs = None, float("nan")
+                err = f"{type(e).__name__}: {str(e).splitlines()[0][:60]}"
+            lead = (f"{family:24s} {seed:4d} {info['blur']:5.2f} {info['noise'] / info['contrast']:5.2f} "
+                    f"{int(len(np.unique(truth[truth >= 2]))):7d}") if first else " " * 49
+            first = False
+            if m is None:
+                print(f"{lead}  {name:16s} failed: {err}")
+                summary.setdefault((family, name), []).append({"matched_fraction": 0.0, "merges": 0, "splits": 0,
+                                               "min_dice": None, "s": secs, "failed": True})
+                continue
+            md = f"{m['min_dice']:8.3f}" if m["min_dice"] is not None else f"{'-':>8s}"
+            print(f"{lead}  {name:16s} {m['n_found']:5d} {m['matched_fraction']:7.3f} {m['merges']:6d} "
+                  f"{m['splits']:6d} {md} {secs:6.2f}")
+            summary.setdefault((family, name), []).append({**m, "s": secs})
+        sys.stdout.flush()
+
+    print()
+    print("summary per family: mean matched fraction, total merges and splits, median seconds")
+    print(f"{'family':24s} {'method':16s} {'volumes':>7s} {'matched':>7s} {'merges':>6s} {'splits':>6s} {'s':>6s}")
+    for (family, name), rows in summary.items():
+        fails = sum(r.get("failed", False) for r in rows)
+        note = f"  ({fails} failed)" if fails else ""
+        print(f"{family:24s} {name:16s} {len(rows):7d} {statistics.mean(r['matched_fraction'] for r in rows):7.3f} "
+              f"{sum(r['merges'] for r in rows):6d} {sum(r['splits'] for r in rows):6d} "
+              f"{statistics.median(r['s'] for r in rows):6.2f}{note}")
+
+
+if __name__ == "__main__":
+    main()
