@@ -35,6 +35,7 @@ adds new numbers after the largest).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import numpy as np
@@ -84,13 +85,31 @@ class SegmentParams(Params):
         "objects", description="3d watershed: the level under which surface voxels are peeled: 'objects' (the "
         "objects' threshold, the half height between tissue and bone) or 'local' (per object, half way between "
         "its plateau and the envelope's material: for dense, thick objects such as a metal insert)")
+    phases: Literal["auto", 2, 3] = Field(
+        3, description="materials in the volume: 3 (air, an envelope such as tissue or a part, the dense "
+        "objects), 2 (grains in air: no envelope; 'multi-otsu' thresholds become the objects' Otsu threshold) "
+        "or 'auto' (3 when the histogram's middle class has a mode of its own)")
     envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
         "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
     min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")
     fill_holes: bool = Field(True, description="fill enclosed cavities of the envelope and of the objects")
     marker_erosion: int = Field(1, ge=0, le=8, description="voxels: erosion of the objects' mask for markers")
     marker_min_size: int = Field(8, ge=1, description="voxels: smaller markers are dropped")
-    neck_depth: float = Field(1.0, gt=0, le=16, description="voxels (3d): a neck at least this much narrower "
+    markers: Literal["auto", "distance", "study"] = Field(
+        "study", description="3d watershed markers: 'distance' (peaks of the 3D distance transform, flooded on "
+        "the distance: touching blobs), 'auto' (the same, with the bulges of one elongated object joined: "
+        "blobs and tubes along any axis) or 'study' (in-plane distance domes linked along z, gradient watershed)")
+    marker_h: float = Field(1.0, gt=0, le=16, description="voxels ('distance', 'auto'): a distance peak must "
+                            "stand this high above its saddle to seed its own object")
+    distance_halo: float = Field(16.0, ge=2, le=64, description="voxels ('distance', 'auto'): the distance "
+                                 "transform is capped here, which is its chunk halo; objects wider than twice "
+                                 "this are told apart only where their neck is below it")
+    neck_ratio: float = Field(0.7, gt=0, le=1, description="'auto': two peak regions are bulges of one object "
+                              "only where the saddle between them is at least this fraction of the lower peak")
+    bulge_separation: float = Field(2.0, gt=0, le=16, description="'auto': ... and their peaks lie at least "
+                                    "this many times the sum of the two peak distances apart (about 1 for two "
+                                    "convex objects in contact)")
+    neck_depth: float = Field(1.0, gt=0, le=16, description="voxels ('study'): a neck at least this much narrower "
                               "than both sides splits two objects (h of the in-plane distance's h-maxima)")
     fragment_fraction: float = Field(0.2, ge=0, lt=1, description="3d: linked pieces under this fraction of the "
                                      "largest object join the object they touch most")
@@ -105,7 +124,9 @@ class SegmentParams(Params):
                                  marker_min_size=self.marker_min_size, neck_depth=self.neck_depth,
                                  fragment_fraction=self.fragment_fraction,
                                  extent_threshold=None if self.extent_threshold == "none" else self.extent_threshold,
-                                 peel_level=self.peel_level)
+                                 peel_level=self.peel_level, markers=self.markers, marker_h=self.marker_h,
+                                 distance_halo=self.distance_halo, neck_ratio=self.neck_ratio,
+                                 bulge_separation=self.bulge_separation, phases=self.phases)
 
 
 # ------------------------------------------------------------------ checks shared by the API and the stage
@@ -123,12 +144,8 @@ def _check_found(info: ws.SegmentInfo, p: SegmentParams, n_labels: int) -> None:
 # ------------------------------------------------------------------ the Python API
 
 
-def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morphological", texture_radius: int = 3,
-                   threshold: str | float = "multi-otsu", envelope_threshold: str | float = "multi-otsu",
-                   min_size: int = 100, fill_holes: bool = True, marker_erosion: int = 1,
-                   marker_min_size: int = 8, neck_depth: float = 1.0, fragment_fraction: float = 0.2,
-                   extent_threshold: str | float = "multi-otsu", peel_level: str = "objects",
-                   corrections: dict | None = None) -> np.ndarray:
+def segment_volume(volume: np.ndarray, *, spacing: tuple[float, float, float] | None = None,
+                   corrections: dict | None = None, **params) -> np.ndarray:
     """Segment an in-memory CT volume with the study's morphological watershed.
 
     Parameters
@@ -136,15 +153,9 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
     volume : (Z, Y, X) float ndarray
         Linear attenuation in 1/mm (any monotone grey scale works: the
         thresholds come from its histograms).
-    mode : "3d" | "2d"
-    method : "morphological" | "threshold"
-    texture_radius : voxels, the grey-scale dilation's radius
-    threshold, envelope_threshold, extent_threshold : "otsu", "valley",
-        "multi-otsu" (and "none" for the envelope and the extent) or a number
-        in the volume's unit
-    min_size : voxels; fill_holes : bool
-    marker_erosion, marker_min_size : voxels
-    peel_level : "objects" | "local" (see :class:`SegmentParams`)
+    spacing : (3,) voxel size (z, y, x), for the distance transform (cubic voxels by default)
+    **params : the stage's parameters (:class:`SegmentParams`), by name: ``mode``,
+        ``method``, ``markers``, ``threshold``, ``min_size``, ...
     corrections : ``{"drop": [...], "merge": [[...]], "split": [{"label": 2,
         "seeds": [[z, y, x], ...]}], "keep_largest": n}``
 
@@ -165,13 +176,9 @@ def segment_volume(volume: np.ndarray, *, mode: str = "3d", method: str = "morph
     >>> sorted(np.unique(labels).tolist())
     [0, 2]
     """
-    p = SegmentParams(mode=mode, method=method, texture_radius=texture_radius, threshold=threshold,
-                      envelope_threshold=envelope_threshold, min_size=min_size, fill_holes=fill_holes,
-                      marker_erosion=marker_erosion, marker_min_size=marker_min_size, neck_depth=neck_depth,
-                      fragment_fraction=fragment_fraction, extent_threshold=extent_threshold,
-                      peel_level=peel_level, corrections=corrections or {})
+    p = SegmentParams(**params, corrections=corrections or {})
     v = np.asarray(volume, dtype=np.float32)
-    labels, info = ws.segment_array(v, p.options())
+    labels, info = ws.segment_array(v, dataclasses.replace(p.options(), spacing=spacing))
     _check_found(info, p, int((labels >= 2).any()))
     if not p.corrections.any():
         return labels
@@ -220,7 +227,8 @@ def run(ctx: StageContext):
     volume = volume.astype(np.float32).rechunk(ctx.default_chunks(volume.shape))
     ex = chunked.Executor(ctx.path / "scratch", compute=ctx.compute)
     try:
-        auto, info = chunked.segment(volume, ex, p.options(), watershed_halo=p.watershed_halo)
+        auto, info = chunked.segment(volume, ex, dataclasses.replace(p.options(), spacing=tuple(spacing)),
+                                     watershed_halo=p.watershed_halo)
         n_auto = int(info.extra["n_labels"])
         _check_found(info, p, n_auto - 1)
         final = auto

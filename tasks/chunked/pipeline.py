@@ -13,6 +13,7 @@ from scipy import ndimage as ndi
 
 from ..kernels import morphology, thresholds
 from ..kernels import watershed as ws
+from .distance import distance_regions
 from .executor import Executor
 from .flooding import watershed
 from .labelling import (
@@ -98,10 +99,12 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         volume = volume.rechunk((z, volume.shape[1], volume.shape[2]))
     volume, _, (lo, hi) = ex.store("volume", volume, also=[volume.min(), volume.max()])
     lo, hi = float(lo), float(hi)
+    ws.check_range(lo, hi, count_nan=lambda: ex.compute([da.isnan(volume).sum()])[0])
     edges = thresholds.histogram_edges(lo, hi)
     before = histogram(volume, edges, ex)
+    opts, n_phases = ws.resolve_phases(opts, before, edges)
     rounds = 0
-    if opts.method == "morphological":
+    if opts.method == "morphological" and opts.texture_radius > 0:
         if mode == "2d":
             grey = ex.persist("grey", volume.map_blocks(_recon_2d, radius=opts.texture_radius, dtype=np.float32))
             rounds = 1
@@ -113,10 +116,11 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     env_raw = volume > t_env if t_env is not None else da.ones(volume.shape, dtype=bool, chunks=volume.chunks)
     env = env_raw
     after_env, after = histograms(grey, edges, ex, [env, None])
-    t_obj = thresholds.pick(opts.threshold, after_env, edges, upper=True)
+    t_obj = ws.objects_level(opts, n_phases, t_env, after_env, edges)
     info = ws.SegmentInfo(edges=edges, before=before, after=after, t_envelope=t_env, t_objects=t_obj)
     info.extra["rounds"] = rounds
     info.extra["grey"] = grey
+    info.extra["phases"] = n_phases
     if opts.fill_holes:
         env = fill_holes(env, ex, mode=mode)
     if t_env is not None:
@@ -145,9 +149,15 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             obj = fill_slices(obj, env, ex)
         (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
-        if ws.method_uses_watershed(opts):
+        if ws.method_uses_watershed(opts) and opts.markers != "study":
+            regions, info.n_markers, k = distance_regions(
+                obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
+                neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, spacing=opts.spacing,
+                watershed_halo=watershed_halo)
+        elif ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
+        if ws.method_uses_watershed(opts):
             if t_ext is not None:
                 level = t_obj
                 if opts.peel_level == "local":

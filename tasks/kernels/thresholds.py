@@ -95,6 +95,35 @@ def valley(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5) -> fl
     return float(edges[i + 1])
 
 
+#: a third class is a material of its own when its histogram peak stands this many times above the
+#: counts at both of its thresholds (measured: 31-196 for tissue or a part's matrix, at most 1.4 for the
+#: partial-volume voxels between two phases)
+MODE_RATIO = 3.0
+
+
+def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio: float = MODE_RATIO) -> int:
+    """How many materials the histogram shows: 3 when its middle Otsu class has a mode of its own, else 2.
+
+    Grains in air (a powder, a sand) have two phases, and the voxels between
+    their modes are partial volume: a slope, no peak. Bones in soft tissue,
+    or a metal insert in a part, have three: the middle class (tissue, the
+    part) is a mode far above the histogram at its two thresholds.
+
+    >>> two = np.r_[np.full(10, 100), np.full(20, 3), np.full(10, 100)]
+    >>> three = np.r_[np.full(10, 100), np.full(5, 3), np.full(10, 100), np.full(5, 3), np.full(10, 100)]
+    >>> phases(two, np.arange(41.0)), phases(three, np.arange(41.0))
+    (2, 3)
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    t1, t2 = multi_otsu(counts, edges)
+    h = np.convolve(counts, np.ones(smooth_bins) / smooth_bins, mode="same")
+    i1, i2 = (int(np.clip(np.searchsorted(edges, t, side="left"), 0, len(h) - 1)) for t in (t1, t2))
+    if i2 - i1 < 3:
+        return 2
+    mid = h[i1 + 1: i2 - 1]
+    return 3 if mid.max() > ratio * max(h[i1], h[i2 - 1], 1.0) else 2
+
+
 def histogram_edges(vmin: float, vmax: float, n_bins: int = N_BINS) -> np.ndarray:
     """Equal bins over [vmin, vmax] (widened a little when the two are equal)."""
     if not np.isfinite(vmin) or not np.isfinite(vmax):

@@ -19,19 +19,31 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    ``E & (R > t_obj)`` and nothing is peeled;
 3. ``fill_holes`` on both masks; envelope components under ``min_size`` go;
 4. markers, one per object even where two objects touch (a blurred 1.5-voxel
-   gap leaves no dip in ``v``, only a neck in ``O``): in each slice, the
-   in-plane distance to the background has one dome per object, and a dome
-   standing ``neck_depth`` voxels above its neck seeds an in-plane watershed of
-   the distance (:func:`slice_regions`); regions of nearby slices are linked
-   when each is the other's largest overlap, and a region that straddles two
-   objects is left out (:func:`link_lut`); linked pieces under
-   ``fragment_fraction`` of the largest join the object they touch most
-   (:func:`absorb_lut`). The markers are these objects inside ``O`` eroded by
-   ``marker_erosion`` voxels, those under ``marker_min_size`` dropped;
-5. the gradient ``G``: dilation minus erosion of the *original* ``v`` over the
+   gap leaves no dip in ``v``, only a neck in ``O``), chosen by ``markers``:
+
+   * ``"auto"`` and ``"distance"``: the peaks of ``O``'s 3D
+     distance transform that stand ``marker_h`` voxels above their saddles,
+     flooded on ``-distance`` inside ``O`` (:mod:`.distance`): touching blobs
+     are cut at their necks, whatever their orientation. ``"auto"`` then joins
+     neighbouring peak regions that are the bulges of one elongated object
+     (a flared bone end): a saddle at least ``neck_ratio`` of the lower peak,
+     and peaks further apart than ``bulge_separation`` times their sum, where
+     two convex objects in contact have them about their sum apart
+     (:func:`.distance.merge_lut`). Steps 5 and 6 are then not needed;
+   * ``"study"`` (the default): in each slice, the
+     in-plane distance to the background has one dome per object, and a dome
+     standing ``neck_depth`` voxels above its neck seeds an in-plane watershed of
+     the distance (:func:`slice_regions`); regions of nearby slices are linked
+     when each is the other's largest overlap, and a region that straddles two
+     objects is left out (:func:`link_lut`); linked pieces under
+     ``fragment_fraction`` of the largest join the object they touch most
+     (:func:`absorb_lut`). The markers are these objects inside ``O`` eroded by
+     ``marker_erosion`` voxels, those under ``marker_min_size`` dropped. This
+     assumes objects that run along z: objects stacked along z merge;
+5. (``"study"``) the gradient ``G``: dilation minus erosion of the *original* ``v`` over the
    unit neighbourhood (the reconstruction has filled the texture, but its
    plateaus hide the edges);
-6. a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D):
+6. (``"study"``) a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D):
    lines on the gradient's crests between the markers;
 7. the surface (:func:`peel`): within two voxels of the envelope, object
    voxels under ``t_obj``, the half height between tissue and bone, go.
@@ -53,14 +65,14 @@ are the connected components of ``E & (v > t_obj)``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from . import morphology, thresholds
+from . import distance, morphology, thresholds
 
 #: background connectivity for hole filling, foreground connectivity for components
 FULL_3D = np.ones((3, 3, 3), dtype=bool)
@@ -84,6 +96,13 @@ class SegmentOptions:
     fragment_fraction: float = 0.2
     extent_threshold: str | float | None = "multi-otsu"
     peel_level: str = "objects"
+    markers: str = "study"
+    marker_h: float = 1.0
+    distance_halo: float = 16.0
+    neck_ratio: float = 0.7
+    bulge_separation: float = 2.0
+    spacing: tuple[float, float, float] | None = None
+    phases: str | int = 3
 
 
 @dataclass
@@ -196,6 +215,50 @@ def size_lut(sizes: np.ndarray, *, min_size: int, first: int = 2) -> np.ndarray:
     return lut
 
 
+def check_range(lo: float, hi: float, *, count_nan=None) -> None:
+    """One line for a volume that cannot be segmented: NaNs or infinities in it, or a constant volume.
+
+    ``count_nan()`` counts the NaN voxels (called only when the range is not finite).
+    """
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        n = int(count_nan()) if count_nan is not None else 0
+        what = f"{n} NaN voxels" if n else "infinite values"
+        raise ValueError(f"input: the volume holds {what}; segment needs finite attenuation values "
+                         f"(check the reconstruction, or mask the NaNs to 0 first)")
+    if hi <= lo:
+        raise ValueError(f"input: the volume is constant ({lo:.6g} everywhere); there is nothing to segment")
+
+
+def resolve_phases(opts: SegmentOptions, before: np.ndarray, edges: np.ndarray) -> tuple[SegmentOptions, int]:
+    """The options for the volume's number of materials (``phases``; ``"auto"``: :func:`.thresholds.phases`).
+
+    With three (air, an envelope material such as tissue or a part, the dense
+    objects) the options stand. With two (grains in air) there is no envelope
+    material: thresholds left at ``"multi-otsu"`` become the volume's Otsu
+    threshold, for the envelope and the objects alike (:func:`objects_level`),
+    the extent ``None`` (nothing to peel against), and the
+    texture is not filled (``texture_radius = 0``: with no tissue as dark as a
+    marrow, the closing would only fill the pores between grains). Numbers given
+    by the user stand either way.
+    """
+    n = thresholds.phases(before, edges) if opts.phases == "auto" else int(opts.phases)
+    if n == 3:
+        return opts, 3
+    return replace(opts, texture_radius=0,
+                   envelope_threshold="otsu" if opts.envelope_threshold == "multi-otsu" else opts.envelope_threshold,
+                   threshold="otsu" if opts.threshold == "multi-otsu" else opts.threshold,
+                   extent_threshold=None if opts.extent_threshold == "multi-otsu" else opts.extent_threshold), 2
+
+
+def objects_level(opts: SegmentOptions, n_phases: int, t_env: float | None, after: np.ndarray,
+                  edges: np.ndarray) -> float:
+    """The objects' threshold: :func:`.thresholds.pick` of ``opts.threshold`` on the histogram inside the
+    envelope, or, in a two-phase volume at ``"otsu"``, the envelope's own (the volume's Otsu threshold)."""
+    if n_phases == 2 and t_env is not None and opts.threshold == "otsu":
+        return t_env
+    return thresholds.pick(opts.threshold, after, edges, upper=True)
+
+
 def envelope_threshold(volume: np.ndarray, opts: SegmentOptions, edges: np.ndarray, before: np.ndarray):
     if opts.envelope_threshold is None:
         return None
@@ -219,9 +282,11 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     if v.ndim != 3:
         raise ValueError(f"volume of shape {v.shape}: must be (Z, Y, X)")
     mode = opts.mode
+    check_range(float(v.min()), float(v.max()), count_nan=lambda: np.isnan(v).sum())
     edges = thresholds.histogram_edges(float(v.min()), float(v.max()))
     before = thresholds.histogram(v, edges)
-    if opts.method == "morphological":
+    opts, n_phases = resolve_phases(opts, before, edges)
+    if opts.method == "morphological" and opts.texture_radius > 0:
         grey = morphology.reconstruct_by_erosion(
             morphology.grey_dilation(v, radius=opts.texture_radius, mode=mode), v, mode=mode)
     else:
@@ -229,7 +294,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     t_env = envelope_threshold(v, opts, edges, before)
     env = v > t_env if t_env is not None else np.ones(v.shape, dtype=bool)
     after = thresholds.histogram(grey, edges, where=env)
-    t_obj = thresholds.pick(opts.threshold, after, edges, upper=True)
+    t_obj = objects_level(opts, n_phases, t_env, after, edges)
     t_ext = extent_level(opts, after, edges, t_obj)
     obj = env & (grey > (t_obj if t_ext is None else t_ext))
     if opts.fill_holes:
@@ -243,17 +308,23 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     info = SegmentInfo(edges=edges, before=before, after=thresholds.histogram(grey, edges),
                        t_envelope=t_env, t_objects=t_obj)
     info.extra["t_extent"] = t_ext
+    info.extra["phases"] = n_phases
     # what the objects' threshold finds (the extent alone does not make an object)
     info.extra["objects_voxels"] = int((obj & (grey > t_obj)).sum())
     if method_uses_watershed(opts):
-        if mode == "2d":
-            markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
-                                           min_size=opts.marker_min_size)
+        if mode == "3d" and opts.markers != "study":
+            regions, info.n_markers, _ = distance.distance_regions(
+                obj, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
+                neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, spacing=opts.spacing)
         else:
-            markers = markers_3d(obj, opts)
-        info.n_markers = int(len(np.unique(markers)) - 1)
-        grad = morphology.morphological_gradient(v, mode=mode)
-        regions = watershed(grad, markers, obj, mode=mode)
+            if mode == "2d":
+                markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
+                                               min_size=opts.marker_min_size)
+            else:
+                markers = markers_3d(obj, opts)
+            info.n_markers = int(len(np.unique(markers)) - 1)
+            grad = morphology.morphological_gradient(v, mode=mode)
+            regions = watershed(grad, markers, obj, mode=mode)
         if t_ext is not None:
             level = t_obj
             if opts.peel_level == "local":

@@ -1,0 +1,302 @@
+"""Markers from the 3D distance transform: one object per distance peak, touching objects cut at their necks.
+
+The objects' mask ``O`` (after thresholds and hole filling) is turned into
+labels in four steps, each a plain function here; the chunked stage runs the
+same functions per chunk (:mod:`ctflow.tasks.chunked.distance`):
+
+1. :func:`distance_map`: the Euclidean distance of every voxel of ``O`` to the
+   background, in units of the finest voxel spacing (anisotropic voxels are
+   honoured), **capped** at ``cap``. The cap makes the transform local: a
+   voxel whose distance is at most ``cap`` has its nearest background voxel
+   within ``cap`` of it, so a chunk grown by :func:`halo` computes it exactly.
+   Inside an object wider than ``2 cap`` the map is a plateau at ``cap``: the
+   object still gets one marker, but two such objects are only told apart
+   where the neck between them is below ``cap - h``.
+2. :func:`peak_markers`: the h-maxima of the map (Soille 2003, §6.3.4). A peak
+   seeds an object when it stands at least ``h`` voxels above the saddle
+   towards any higher peak; each marker is the peak's dome above
+   ``peak - h``. This is what separates touching grains (porespy's SNOW
+   trims peaks to the same end; ImageJ's distance watershed uses the same
+   dynamic).
+3. :func:`flood`: the marker-controlled watershed of ``-distance`` inside ``O``;
+   boundaries fall on the necks.
+4. :func:`merge_lut`: a peak region is not always an object. Two summits of
+   one blob (a rough surface gives several) lie within each other's
+   inscribed ball: they are joined (SNOW trims such "nearby peaks" the same
+   way). With ``markers = "auto"``: A bone whose ends flare has a distance peak in each end and a
+   saddle along its shaft; two grains in contact have a peak each and a
+   saddle at their contact. What tells them apart is where the peaks lie: two
+   convex objects in contact have their peaks about their two radii apart
+   (``|c_a - c_b| ~ p_a + p_b``), while the bulges of one elongated object lie
+   further apart than that, joined by a neck not much narrower than
+   themselves. Two neighbouring regions are one object when both hold:
+   the saddle between them is at least ``neck_ratio`` of the lower peak, and
+   their markers' centroids lie at least ``separation`` times the sum of their
+   peaks apart.
+
+Units: distances and ``h`` are in voxels of the finest spacing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import ndimage as ndi
+
+from . import morphology
+
+#: dome heights within this of ``h`` count as a peak's top (the map is float32)
+TOLERANCE = 1e-3
+FULL_3D = np.ones((3, 3, 3), dtype=bool)
+
+
+def sampling(spacing: Sequence[float] | None) -> tuple[float, float, float]:
+    """Voxel spacing relative to the finest axis: ``spacing / min(spacing)`` ((1, 1, 1) for None)."""
+    if spacing is None:
+        return (1.0, 1.0, 1.0)
+    s = np.asarray(spacing, dtype=np.float64)
+    if s.shape != (3,) or not np.all(s > 0):
+        raise ValueError(f"spacing = {list(spacing)}: needs three positive numbers (z, y, x)")
+    return tuple(float(x) for x in s / s.min())
+
+
+def halo(cap: float, spacing: Sequence[float] | None = None) -> tuple[int, int, int]:
+    """Voxels of halo per axis (z, y, x) that make :func:`distance_map` with ``cap`` exact in a chunk.
+
+    >>> halo(16)
+    (16, 16, 16)
+    >>> halo(16, (2.0, 1.0, 1.0))
+    (8, 16, 16)
+    """
+    return tuple(int(math.ceil(cap / s - 1e-9)) for s in sampling(spacing))
+
+
+def distance_map(mask: np.ndarray, *, cap: float, spacing: Sequence[float] | None = None) -> np.ndarray:
+    """Distance of each voxel of ``mask`` to the nearest background voxel, capped at ``cap``.
+
+    Parameters
+    ----------
+    mask : (Z, Y, X) bool ndarray
+    cap : float, voxels of the finest spacing
+    spacing : (3,) voxel size per axis (any unit), or None for cubic voxels
+
+    Returns
+    -------
+    (Z, Y, X) float32 ndarray, 0 outside ``mask``. Nothing outside the array
+    counts as background (a chunk's box is cut the same way).
+
+    >>> m = np.zeros((1, 1, 7), dtype=bool); m[0, 0, 1:6] = True
+    >>> distance_map(m, cap=2).ravel().tolist()
+    [0.0, 1.0, 2.0, 2.0, 2.0, 1.0, 0.0]
+    """
+    m = np.asarray(mask, dtype=bool)
+    if not m.any():
+        return np.zeros(m.shape, dtype=np.float32)
+    if m.all():
+        return np.full(m.shape, cap, dtype=np.float32)
+    d = ndi.distance_transform_edt(m, sampling=sampling(spacing))
+    return np.minimum(d, cap).astype(np.float32)
+
+
+def lowered(dist: np.ndarray, *, h: float) -> np.ndarray:
+    """``-R(dist - h)``: minus the reconstruction by dilation of ``dist - h`` under ``dist`` (float32).
+
+    Computed as the reconstruction by erosion of ``h - dist`` over ``-dist``,
+    so the chunked reconstruction (exact) gives the same array. ``dist +
+    lowered`` is the h-dome: ``h`` on the top of every peak that stands ``h``
+    above its saddle, less elsewhere.
+    """
+    d = np.asarray(dist, dtype=np.float32)
+    return morphology.reconstruct_by_erosion((np.float32(h) - d).astype(np.float32), -d, mode="3d")
+
+
+def dome_tops(dist: np.ndarray, low: np.ndarray) -> np.ndarray:
+    """Voxels where the h-dome ``dist + low`` is above zero (bool)."""
+    return (np.asarray(dist) + np.asarray(low)) > TOLERANCE
+
+
+def dome_max(tops_labels: np.ndarray, dist: np.ndarray, low: np.ndarray, *, n: int) -> np.ndarray:
+    """(n + 1,) the highest h-dome of each component 1..n of the dome tops (0 for 0)."""
+    out = np.zeros(n + 1, dtype=np.float64)
+    lab = np.asarray(tops_labels).ravel()
+    inside = lab > 0
+    np.maximum.at(out, lab[inside], (np.asarray(dist) + np.asarray(low)).ravel()[inside])
+    return out
+
+
+def peak_markers(dist: np.ndarray, *, h: float) -> tuple[np.ndarray, int]:
+    """The h-maxima of ``dist``: markers 1..n (int64) and n.
+
+    A component of the dome tops (26-connected) is a marker when its dome
+    reaches ``h``: a peak at least ``h`` above its saddle. Lower bumps (a
+    rough, noisy surface's) are no markers.
+    """
+    low = lowered(dist, h=h)
+    tops, n = ndi.label(dome_tops(dist, low), structure=FULL_3D)
+    keep = dome_max(tops, dist, low, n=n) >= h - TOLERANCE
+    keep[0] = False
+    lut = np.zeros(n + 1, dtype=np.int64)
+    lut[keep] = np.arange(1, int(keep.sum()) + 1)
+    return lut[tops], int(keep.sum())
+
+
+def flood(dist: np.ndarray, markers: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Marker-controlled watershed of ``-dist`` inside ``mask`` (6-connected): int64 regions."""
+    from skimage.segmentation import watershed as sk_watershed
+
+    if not np.asarray(markers).any():
+        return np.zeros(np.shape(markers), dtype=np.int64)
+    return sk_watershed(-np.asarray(dist), markers, mask=mask).astype(np.int64)
+
+
+# ------------------------------------------------------------------ tables that the merge reads
+
+
+def peak_table(regions: np.ndarray, dist: np.ndarray, markers: np.ndarray, *, n: int,
+               origin: Sequence[int] = (0, 0, 0)) -> np.ndarray:
+    """(n + 1, 5) float64 per region: its peak (max distance), its marker's voxels and coordinate sums (z, y, x).
+
+    Per-chunk tables combine by :func:`combine_peaks` (max of column 0, sum of the rest).
+    """
+    out = np.zeros((n + 1, 5), dtype=np.float64)
+    r = np.asarray(regions).ravel()
+    inside = r > 0
+    np.maximum.at(out[:, 0], r[inside], np.asarray(dist, dtype=np.float64).ravel()[inside])
+    m = np.asarray(markers)
+    where = np.nonzero(m > 0)
+    lab = m[where].astype(np.int64)
+    out[:, 1] += np.bincount(lab, minlength=n + 1)[: n + 1]
+    for a in range(3):
+        out[:, 2 + a] += np.bincount(lab, weights=where[a] + float(origin[a]), minlength=n + 1)[: n + 1]
+    return out
+
+
+def combine_peaks(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """Combine :func:`peak_table` of chunks (max of the peaks, sums of the rest)."""
+    parts = list(parts)
+    out = parts[0].copy()
+    for p in parts[1:]:
+        out[:, 0] = np.maximum(out[:, 0], p[:, 0])
+        out[:, 1:] += p[:, 1:]
+    return out
+
+
+def saddle_table(regions: np.ndarray, dist: np.ndarray, *, within: Sequence[int] | None = None) -> np.ndarray:
+    """The saddle between each pair of face-adjacent regions: (P, 3) float64 rows (a, b, saddle), a < b.
+
+    The saddle of a pair is the highest ``min(dist[u], dist[v])`` over the
+    faces (u, v) between them. With ``within = (nz, ny, nx)`` only faces whose
+    lower voxel lies in the box's first ``within`` voxels count (a chunk read
+    with one more voxel on its upper sides counts each face once).
+    """
+    r = np.asarray(regions)
+    d = np.asarray(dist, dtype=np.float64)
+    limit = r.shape if within is None else tuple(within)
+    keys, vals = [], []
+    for ax in range(3):
+        if r.shape[ax] < 2:
+            continue
+        lo = [slice(0, n) for n in limit]
+        hi = [slice(0, n) for n in limit]
+        stop = min(limit[ax], r.shape[ax] - 1)
+        lo[ax], hi[ax] = slice(0, stop), slice(1, stop + 1)
+        ra, rb = r[tuple(lo)].ravel(), r[tuple(hi)].ravel()
+        pick = (ra > 0) & (rb > 0) & (ra != rb)
+        if not pick.any():
+            continue
+        a, b = ra[pick].astype(np.int64), rb[pick].astype(np.int64)
+        keys.append((np.minimum(a, b) << 32) | np.maximum(a, b))
+        vals.append(np.minimum(d[tuple(lo)].ravel()[pick], d[tuple(hi)].ravel()[pick]))
+    if not keys:
+        return np.zeros((0, 3), dtype=np.float64)
+    return _max_by_key(np.concatenate(keys), np.concatenate(vals))
+
+
+def _max_by_key(key: np.ndarray, val: np.ndarray) -> np.ndarray:
+    order = np.lexsort((val, key))
+    key, val = key[order], val[order]
+    last = np.append(key[1:] != key[:-1], True)
+    key, val = key[last], val[last]
+    return np.stack([(key >> 32).astype(np.float64), (key & 0xFFFFFFFF).astype(np.float64), val], axis=1)
+
+
+def combine_saddles(parts: Sequence[np.ndarray]) -> np.ndarray:
+    """Combine :func:`saddle_table` of chunks: the highest saddle of each pair."""
+    allp = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 3) for p in parts]) if parts else \
+        np.zeros((0, 3))
+    if not len(allp):
+        return allp
+    key = (allp[:, 0].astype(np.int64) << 32) | allp[:, 1].astype(np.int64)
+    return _max_by_key(key, allp[:, 2])
+
+
+def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, separation: float,
+              merge_bulges: bool = True, spacing: Sequence[float] | None = None) -> np.ndarray:
+    """Join neighbouring peak regions that are one object (see the module docstring).
+
+    Two summits of one blob (their markers' centroids closer than the higher
+    peak: each lies in the other's inscribed ball) are always joined; with
+    ``merge_bulges``, so are the bulges of one elongated object.
+
+    Parameters
+    ----------
+    peaks : (n + 1, 5) :func:`peak_table` (combined)
+    saddles : (P, 3) :func:`saddle_table` (combined)
+    neck_ratio : the saddle must be at least this fraction of the lower peak
+    separation : the markers' centroids must lie this many times the sum of the two peaks apart
+    spacing : voxel spacing, for the centroids' distance in the distance map's unit
+
+    Returns
+    -------
+    (n + 1,) int64 look-up table to objects numbered 1..k by their smallest region (0 stays 0)
+    """
+    n = len(peaks) - 1
+    s = np.asarray(sampling(spacing))
+    count = np.maximum(peaks[:, 1], 1)
+    centre = peaks[:, 2:5] / count[:, None] * s
+    parent = np.arange(n + 1)
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b, saddle in np.asarray(saddles).reshape(-1, 3):
+        a, b = int(a), int(b)
+        pa, pb = peaks[a, 0], peaks[b, 0]
+        gap = np.linalg.norm(centre[a] - centre[b])
+        near = gap < max(pa, pb)
+        bulges = merge_bulges and saddle >= neck_ratio * min(pa, pb) and gap >= separation * (pa + pb)
+        if (near or bulges) and peaks[a, 1] > 0 and peaks[b, 1] > 0:
+            ra, rb = find(a), find(b)
+            parent[max(ra, rb)] = min(ra, rb)
+    roots = np.array([find(i) for i in range(n + 1)])
+    lut = np.zeros(n + 1, dtype=np.int64)
+    seen: dict[int, int] = {}
+    for i in range(1, n + 1):
+        lut[i] = seen.setdefault(int(roots[i]), len(seen) + 1)
+    return lut
+
+
+def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, neck_ratio: float,
+                     separation: float, spacing: Sequence[float] | None = None) -> tuple[np.ndarray, int, int]:
+    """Steps 1–4 on one array: (regions int64 1..k, the number of markers, k).
+
+    Parameters
+    ----------
+    objects : (Z, Y, X) bool ndarray, the objects' mask
+    h, cap : voxels (see the module docstring)
+    merge : join the bulges of one object too (``markers = "auto"``)
+    """
+    obj = np.asarray(objects, dtype=bool)
+    dist = distance_map(obj, cap=cap, spacing=spacing)
+    markers, n = peak_markers(dist, h=h)
+    regions = flood(dist, markers, obj)
+    if n < 2:
+        return regions, n, n
+    lut = merge_lut(peak_table(regions, dist, markers, n=n), saddle_table(regions, dist),
+                    neck_ratio=neck_ratio, separation=separation, merge_bulges=merge, spacing=spacing)
+    return lut[regions], n, int(lut.max())

@@ -1,0 +1,152 @@
+"""Distance-transform markers: the kernels on analytic shapes, chunked against single arrays, the phases."""
+
+from __future__ import annotations
+
+import dask.array as da
+import numpy as np
+import pytest
+from ctflow.tasks import chunked
+from ctflow.tasks.kernels import distance as kd
+from ctflow.tasks.kernels import matching, thresholds
+from ctflow.tasks.kernels import watershed as ws
+from ctflow.tasks.segment import segment_volume
+from scipy import ndimage as ndi
+
+
+@pytest.fixture(scope="module")
+def hand():
+    from segment_phantoms import hand_like
+
+    return hand_like(48)
+
+
+@pytest.fixture
+def ex(tmp_path):
+    import dask
+
+    with dask.config.set(scheduler="sync"):
+        yield chunked.Executor(tmp_path / "scratch")
+
+
+def _balls(shape, centres, radii):
+    z, y, x = np.indices(shape, dtype=np.float32)
+    out = np.zeros(shape, dtype=bool)
+    for c, r in zip(centres, radii, strict=True):
+        out |= (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 <= r * r
+    return out
+
+
+def _capsule(shape, a, b, radius_at):
+    """A tube from ``a`` to ``b`` whose radius at parameter t in [0, 1] is ``radius_at(t)``."""
+    p = np.stack(np.indices(shape, dtype=np.float32), -1)
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    t = np.clip(((p - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
+    d = np.linalg.norm(p - (a + t[..., None] * (b - a)), axis=-1)
+    return d <= radius_at(t)
+
+
+@pytest.mark.parametrize("spacing", [None, (2.0, 1.0, 1.0)])
+def test_chunked_distance_map_equals_the_single_array_exactly(spacing):
+    rng = np.random.default_rng(0)
+    mask = ndi.gaussian_filter(rng.standard_normal((40, 48, 44)), 3) > 0
+    ref = kd.distance_map(mask, cap=6, spacing=spacing)
+    chunked_map = da.map_overlap(kd.distance_map, da.from_array(mask, chunks=(13, 16, 15)),
+                                 depth=kd.halo(6, spacing), boundary="none", dtype=np.float32, cap=6,
+                                 spacing=spacing).compute()
+    np.testing.assert_array_equal(chunked_map, ref)
+    assert ref.max() == 6  # the cap is reached: the test covers the plateau
+    full = ndi.distance_transform_edt(mask, sampling=kd.sampling(spacing))
+    np.testing.assert_allclose(ref, np.minimum(full, 6), rtol=1e-6)
+
+
+def test_two_touching_balls_give_two_markers_and_a_cut_at_the_neck():
+    shape = (40, 40, 60)
+    mask = _balls(shape, [(20, 20, 20), (20, 20, 35)], [9, 8])
+    regions, n, k = kd.distance_regions(mask, h=1.0, cap=16, merge=True, neck_ratio=0.7, separation=2.0)
+    assert n == 2 and k == 2
+    # the cut sits at the neck, between the centres (x = 20 and 35), nearer the smaller ball
+    first = regions[20, 20, 15:40]
+    cut = 15 + int(np.flatnonzero(first != first[0])[0])
+    assert 27 <= cut <= 30, first
+
+
+def test_auto_joins_the_flared_ends_of_one_tube_and_distance_does_not():
+    shape = (96, 40, 40)
+    tube = _capsule(shape, (10, 20, 20), (86, 20, 20), lambda t: 6 + 2.5 * (2 * np.abs(t - 0.5)) ** 2)
+    split, n, k_distance = kd.distance_regions(tube, h=1.0, cap=16, merge=False, neck_ratio=0.7, separation=2.0)
+    joined, _, k_auto = kd.distance_regions(tube, h=1.0, cap=16, merge=True, neck_ratio=0.7, separation=2.0)
+    assert n >= 2 and k_distance >= 2  # a peak in each flared end
+    assert k_auto == 1 and (joined[tube] == 1).all()
+
+
+def test_auto_keeps_two_flared_tubes_side_by_side_apart():
+    shape = (96, 48, 64)
+    r = lambda t: 7 + 2 * (2 * np.abs(t - 0.5)) ** 2  # noqa: E731
+    a = _capsule(shape, (10, 24, 22), (86, 24, 22), r)
+    b = _capsule(shape, (10, 24, 40), (86, 24, 40), r)
+    bridge = np.zeros(shape, dtype=bool)
+    bridge[30:66, 22:27, 28:35] = True  # the gap between them filled over the middle: a neck, not a contact
+    regions, _, k = kd.distance_regions(a | b | bridge, h=1.0, cap=16, merge=True, neck_ratio=0.7,
+                                        separation=2.0)
+    assert k == 2
+    assert len(np.unique(regions[a & ~b & ~bridge])) == 1 and len(np.unique(regions[b & ~a & ~bridge])) == 1
+    assert regions[48, 24, 22] != regions[48, 24, 40]
+
+
+def test_peak_markers_ignore_bumps_lower_than_h():
+    mask = _balls((30, 30, 30), [(15, 15, 15)], [10])
+    mask[15, 15, 25:27] = True  # a bump on the surface
+    markers, n = kd.peak_markers(kd.distance_map(mask, cap=16), h=1.0)
+    assert n == 1 and markers[15, 15, 15] == 1
+
+
+def test_saddle_and_peak_tables_combine_over_chunks():
+    mask = _balls((32, 32, 48), [(16, 16, 14), (16, 16, 30)], [8, 8])
+    dist = kd.distance_map(mask, cap=16)
+    markers, n = kd.peak_markers(dist, h=1.0)
+    regions = kd.flood(dist, markers, mask)
+    whole = kd.saddle_table(regions, dist)
+    parts, peaks = [], []
+    for x0 in range(0, 48, 10):
+        x1 = min(48, x0 + 10)
+        box = np.s_[:, :, x0:min(48, x1 + 1)]
+        parts.append(kd.saddle_table(regions[box], dist[box], within=(32, 32, x1 - x0)))
+        peaks.append(kd.peak_table(regions[:, :, x0:x1], dist[:, :, x0:x1], markers[:, :, x0:x1], n=n,
+                                   origin=(0, 0, x0)))
+    np.testing.assert_array_equal(kd.combine_saddles(parts), whole)
+    np.testing.assert_allclose(kd.combine_peaks(peaks), kd.peak_table(regions, dist, markers, n=n))
+
+
+def test_phases_tell_grains_in_air_from_bones_in_tissue(hand):
+    from segment_families import sphere_packing
+
+    vol, _ = hand
+    grains, _, _ = sphere_packing(64, radii=(5, 8), seed=0)
+    for v, n in ((vol, 3), (grains, 2)):
+        edges = thresholds.histogram_edges(float(v.min()), float(v.max()))
+        assert thresholds.phases(thresholds.histogram(v, edges), edges) == n
+
+
+@pytest.mark.parametrize("markers", ["auto", "distance"])
+def test_chunked_distance_pipeline_equals_the_single_array(ex, markers):
+    from segment_families import sphere_packing
+
+    vol, truth, _ = sphere_packing(64, radii=(5, 8), seed=1)
+    opts = ws.SegmentOptions(markers=markers, min_size=20, phases="auto")
+    ref, _ = ws.segment_array(vol, opts)
+    labels, info = chunked.segment(da.from_array(vol, chunks=(32, 32, 32)), ex, opts)
+    labels = labels.compute()
+    assert info.extra["phases"] == 2 and info.n_markers >= 10
+    assert (labels == ref).mean() >= 0.9999
+    m = matching.match_objects(truth, labels, truth_ids=2, label_ids=2)
+    assert m["matched_fraction"] >= 0.95, m
+
+
+@pytest.mark.parametrize("volume, message", [
+    (np.full((16, 16, 16), 0.02, np.float32), "constant"),
+    (np.where(np.indices((16, 16, 16))[0] > 8, np.nan, 0.02).astype(np.float32), "NaN voxels"),
+])
+def test_bad_volumes_are_one_line(volume, message):
+    with pytest.raises(ValueError, match=message) as e:
+        segment_volume(volume)
+    assert "\n" not in str(e.value)

@@ -1,0 +1,75 @@
+"""Segmentation on volumes that ctflow's simulator did not make: seeded phantom families, porespy's SNOW as the yardstick.
+
+The families (:mod:`segment_families`) are built independently of the
+simulator; each seed draws its own blur (sigma 0.6-1.2 voxels), noise and
+contrast. Scores come from one metric module (:mod:`ctflow.tasks.kernels.matching`).
+"""
+
+from __future__ import annotations
+
+import pytest
+from ctflow.tasks.kernels import matching
+from ctflow.tasks.segment import segment_volume
+
+
+def _snow(volume):
+    import porespy
+    from skimage.filters import threshold_otsu
+
+    return porespy.filters.snow_partitioning(volume > threshold_otsu(volume), r_max=4, sigma=0.4).regions
+
+
+def _score(truth, labels, first=2):
+    return matching.match_objects(truth, labels, truth_ids=2, label_ids=first)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sphere_packings_auto_matches_95_percent_and_no_fewer_than_snow(seed):
+    from segment_families import sphere_packing
+
+    volume, truth, info = sphere_packing(80, radii=(6, 10), count=30, seed=seed)
+    ours = _score(truth, segment_volume(volume, markers="auto", phases="auto"))
+    snow = _score(truth, _snow(volume), first=1)
+    assert ours["matched_fraction"] >= 0.95, (info, ours)
+    assert ours["matched_fraction"] >= snow["matched_fraction"], (ours, snow)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_study_markers_merge_grains_stacked_along_z(seed):
+    """Why the distance markers exist: the study's slice-linked markers merge blobs that touch along z."""
+    from segment_families import sphere_packing
+
+    volume, truth, _ = sphere_packing(80, radii=(6, 10), count=30, seed=seed)
+    s = _score(truth, segment_volume(volume, markers="study", phases="auto"))
+    assert s["merges"] >= 3 and s["matched_fraction"] < 0.5, s
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_tilted_tube_pairs_with_a_1_5_voxel_gap_are_separated(seed):
+    from segment_families import textured_tubes
+
+    volume, truth, info = textured_tubes(96, count=2, gap=1.5, tilt_deg=40, seed=seed)
+    s = _score(truth, segment_volume(volume, markers="auto", phases="auto"))
+    assert s["matched_fraction"] == 1.0 and s["merges"] == 0, (info, s)
+    assert min(s["dice"].values()) >= 0.95, s
+
+
+@pytest.mark.xfail(strict=True, reason="tube pairs along z in a large tissue block: the extent threshold (the "
+                   "lower of three Otsu classes) falls inside the tissue, so the objects' mask holds tissue")
+def test_tube_pairs_along_z_are_separated():
+    from segment_families import textured_tubes
+
+    volume, truth, _ = textured_tubes(80, count=2, gap=1.5, seed=0)
+    s = _score(truth, segment_volume(volume, markers="auto", phases="auto"))
+    assert s["matched_fraction"] == 1.0 and min(s["dice"].values()) >= 0.95, s
+
+
+def test_grains_in_air_are_two_phases_and_keep_their_surfaces():
+    """No envelope in a powder: the grains' Otsu threshold, no peel, and the Dice of every grain stays high."""
+    from segment_families import sphere_packing
+
+    volume, truth, _ = sphere_packing(64, radii=(6, 9), count=16, seed=3)
+    labels = segment_volume(volume, markers="auto", phases="auto")
+    assert (labels == 1).mean() < 0.01  # no envelope material: at most stray voxels between the grains
+    s = _score(truth, labels)
+    assert s["matched_fraction"] == 1.0 and min(s["dice"].values()) >= 0.9, s
