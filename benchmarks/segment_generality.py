@@ -8,8 +8,8 @@ three and four, and an industrial part. Each volume is segmented by
 * **porespy's SNOW** (:func:`peers.snow`: Otsu, then
   ``snow_partitioning(binary, r_max=4, sigma=0.4)``), the yardstick;
 * **ctflow** (:func:`ctflow.tasks.segment.segment_volume`), once per marker
-  strategy of ``CTFLOW_STRATEGIES``, with ctflow's default parameters
-  otherwise (nothing is tuned per family);
+  strategy of ``CTFLOW_STRATEGIES``, with ``phases = "auto"`` and ctflow's
+  default parameters otherwise (nothing is tuned per family);
 
 and scored against the truth objects (ids >= 2; 1 is an envelope, 0 air) with
 :func:`ctflow.tasks.kernels.matching.match_objects`: one-to-one matches at
@@ -20,6 +20,11 @@ compilation excluded), on one process.
 
     python benchmarks/segment_generality.py [--n 96] [--families spheres,tubes,...]
                                             [--seeds 5] [--no-ctflow] [--no-snow]
+    python benchmarks/segment_generality.py --stage 128 [--chunk 64] [--repeat 3]
+
+``--stage`` times the chunked stage (``markers = "auto"``) on a 2-worker
+LocalCluster (1 thread each), reading the volume from zarr as the stage does,
+against SNOW in one process, on one sphere packing.
 """
 
 from __future__ import annotations
@@ -37,39 +42,22 @@ sys.path.insert(0, str(HERE.parent / "tests" / "tasks"))
 sys.path.insert(0, str(HERE))
 
 # ----------------------------------------------------------------------------------------------
-# HOOK: ctflow's marker strategies to compare (the segment stage's ``markers`` parameter).
-# Where segment_volume does not take ``markers`` yet, it runs once with its defaults, reported
-# as "study", and the other strategies are skipped with a note.
+# ctflow's marker strategies to compare (the segment stage's ``markers`` parameter)
 CTFLOW_STRATEGIES = ["auto", "study", "distance"]
 # ----------------------------------------------------------------------------------------------
 
 FAMILIES = ("spheres", "tubes", "bundle", "industrial")
 
 
-class MarkersUnsupported(Exception):
-    """segment_volume does not take a ``markers`` parameter (yet)."""
+#: the materials: "auto" (grains in air are two phases, bones in tissue three), as a user of such scans sets it
+PHASES = "auto"
 
 
-def run_ctflow(volume: np.ndarray, markers: str | None) -> np.ndarray:
-    """ctflow's segment_volume with its defaults and ``markers`` (None: not passed at all).
-
-    Raises :class:`MarkersUnsupported` when ``markers`` is given and
-    segment_volume does not know it (a TypeError, or the parameter model's
-    "extra fields not permitted" error naming it).
-    """
+def run_ctflow(volume: np.ndarray, markers: str) -> np.ndarray:
+    """ctflow's segment_volume with its defaults, ``markers`` and :data:`PHASES`."""
     from ctflow.tasks.segment import segment_volume
 
-    if markers is None:
-        return segment_volume(volume)
-    try:
-        return segment_volume(volume, markers=markers)
-    except TypeError as e:
-        raise MarkersUnsupported(str(e)) from e
-    except ValueError as e:  # pydantic's ValidationError (extra="forbid") is a ValueError
-        text = str(e)
-        if "markers" in text and ("xtra" in text or "unexpected" in text):
-            raise MarkersUnsupported(text.splitlines()[0]) from e
-        raise
+    return segment_volume(volume, markers=markers, phases=PHASES)
 
 
 def volumes(n: int, families: tuple[str, ...], seeds: int):
@@ -109,19 +97,57 @@ def methods(args) -> list[tuple[str, object]]:
         snow(warm)
         out.append(("porespy SNOW", snow))
     if not args.no_ctflow:
-        try:
-            run_ctflow(warm, CTFLOW_STRATEGIES[0])
-        except MarkersUnsupported as e:
-            print(f"note: segment_volume takes no 'markers' yet ({e}); ctflow runs once with its "
-                  f"defaults as 'study', and {', '.join(s for s in CTFLOW_STRATEGIES if s != 'study')} "
-                  f"are skipped")
-            run_ctflow(warm, None)
-            out.append(("ctflow study", lambda v: run_ctflow(v, None)))
-        else:
-            for s in CTFLOW_STRATEGIES:
-                run_ctflow(warm, s)
-                out.append((f"ctflow {s}", lambda v, s=s: run_ctflow(v, s)))
+        for strategy in CTFLOW_STRATEGIES:
+            run_ctflow(warm, strategy)
+            out.append((f"ctflow {strategy}", lambda v, s=strategy: run_ctflow(v, s)))
     return out
+
+
+def stage_time(n: int, *, chunk: int, repeat: int) -> None:
+    """The chunked stage on 2 workers (1 thread each) against SNOW in one process, on one sphere packing."""
+    import os
+    import tempfile
+
+    import dask.array as da
+    import zarr
+    from ctflow.tasks import chunked
+    from ctflow.tasks.kernels import watershed as ws
+    from ctflow.tasks.kernels.matching import match_objects
+    from distributed import Client, LocalCluster
+    from peers import snow
+    from segment_families import sphere_packing
+
+    vol, truth, info = sphere_packing(n, radii=(6, 10), count=int(40 * (n / 96) ** 3), seed=0)
+    snow(vol[:48, :48, :48])
+    snow_times = []
+    for _ in range(repeat):
+        labels, secs = timed(snow, vol)
+        snow_times.append(secs)
+    m_snow = match_objects(truth, labels, truth_ids=2, label_ids=2)
+    opts = ws.SegmentOptions(markers="auto", phases=PHASES)
+    times = []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      worker_dashboard_address=None, silence_logs=40) as cluster, Client(cluster) as client:
+        client.run(lambda: ws.segment_array(vol[:32, :32, :32], opts))  # numba's compilation, off the clock
+        for _ in range(repeat):
+            with tempfile.TemporaryDirectory() as tmp:
+                src = zarr.create_array(store=os.path.join(tmp, "volume.zarr"), shape=vol.shape, dtype=vol.dtype,
+                                        chunks=(chunk,) * 3, zarr_format=3)
+                src[...] = vol
+                ex = chunked.Executor(os.path.join(tmp, "scratch"),
+                                      compute=lambda cs: list(client.compute(cs, sync=True)))
+                t0 = time.perf_counter()
+                out, _ = chunked.segment(da.from_zarr(src), ex, opts)
+                out = ex.persist("labels", out)
+                times.append(time.perf_counter() - t0)
+                result = out.compute(scheduler="sync")
+    m = match_objects(truth, result, truth_ids=2, label_ids=2)
+    t_snow, t_ours = statistics.median(snow_times), statistics.median(times)
+    print(f"stage time at {n}^3, {len(np.unique(truth[truth >= 2]))} grains (radius 6-10, blur {info['blur']:.2f}), "
+          f"median of {repeat}")
+    print(f"{'porespy SNOW, 1 process':40s} {t_snow:7.2f} s  matched {m_snow['matched_fraction']:.3f}")
+    print(f"{f'ctflow auto, 2 workers, {chunk}^3 chunks':40s} {t_ours:7.2f} s  matched {m['matched_fraction']:.3f}"
+          f"  ({t_ours / t_snow:.2f}x SNOW's time)")
 
 
 def main(argv=None) -> None:
@@ -131,7 +157,14 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=5, help="seeds per sphere radius range (default 5)")
     ap.add_argument("--no-ctflow", action="store_true", help="porespy only")
     ap.add_argument("--no-snow", action="store_true", help="ctflow only")
+    ap.add_argument("--stage", type=int, default=0, metavar="N",
+                    help="instead: time the chunked stage on 2 workers at N^3 against SNOW (the issue's 128)")
+    ap.add_argument("--chunk", type=int, default=64, help="chunk edge for --stage (default 64)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per timing for --stage (default 3)")
     args = ap.parse_args(argv)
+    if args.stage:
+        stage_time(args.stage, chunk=args.chunk, repeat=args.repeat)
+        return
     families = tuple(f.strip() for f in args.families.split(",") if f.strip())
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:

@@ -86,9 +86,9 @@ class SegmentParams(Params):
         "objects' threshold, the half height between tissue and bone) or 'local' (per object, half way between "
         "its plateau and the envelope's material: for dense, thick objects such as a metal insert)")
     phases: Literal["auto", 2, 3] = Field(
-        3, description="materials in the volume: 3 (air, an envelope such as tissue or a part, the dense "
+        "auto", description="materials in the volume: 3 (air, an envelope such as tissue or a part, the dense "
         "objects), 2 (grains in air: no envelope; 'multi-otsu' thresholds become the objects' Otsu threshold) "
-        "or 'auto' (3 when the histogram's middle class has a mode of its own)")
+        "or 'auto' (3 when the middle class of the closed volume's histogram has a peak of its own)")
     envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
         "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
     min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")

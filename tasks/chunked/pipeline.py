@@ -102,7 +102,6 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     ws.check_range(lo, hi, count_nan=lambda: ex.compute([da.isnan(volume).sum()])[0])
     edges = thresholds.histogram_edges(lo, hi)
     before = histogram(volume, edges, ex)
-    opts, n_phases = ws.resolve_phases(opts, before, edges)
     rounds = 0
     if opts.method == "morphological" and opts.texture_radius > 0:
         if mode == "2d":
@@ -111,6 +110,9 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         else:
             grey, rounds = closing_by_reconstruction(volume, ex, radius=opts.texture_radius, mode=mode)
     else:
+        grey = volume
+    opts, n_phases = ws.resolve_phases(opts, before if grey is volume else histogram(grey, edges, ex), edges)
+    if n_phases == 2:
         grey = volume
     t_env = ws.envelope_threshold(None, opts, edges, before)
     env_raw = volume > t_env if t_env is not None else da.ones(volume.shape, dtype=bool, chunks=volume.chunks)

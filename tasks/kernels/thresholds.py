@@ -95,19 +95,22 @@ def valley(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5) -> fl
     return float(edges[i + 1])
 
 
-#: a third class is a material of its own when its histogram peak stands this many times above the
-#: counts at both of its thresholds (measured: 31-196 for tissue or a part's matrix, at most 1.4 for the
-#: partial-volume voxels between two phases)
-MODE_RATIO = 3.0
+#: a third class is a material of its own when its histogram's peak stands this much above the counts
+#: at both of its thresholds. A two-phase volume's middle class is partial volume, U-shaped, with its
+#: maximum at an end: measured at most 1.02 on 15 grain packings (of the closed volume); tissue or a
+#: part's matrix gave 1.18-64 on 20 volumes of bones, tubes, bundles and parts
+MODE_RATIO = 1.1
 
 
 def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio: float = MODE_RATIO) -> int:
     """How many materials the histogram shows: 3 when its middle Otsu class has a mode of its own, else 2.
 
     Grains in air (a powder, a sand) have two phases, and the voxels between
-    their modes are partial volume: a slope, no peak. Bones in soft tissue,
-    or a metal insert in a part, have three: the middle class (tissue, the
-    part) is a mode far above the histogram at its two thresholds.
+    their modes are partial volume: the middle class is U-shaped, its
+    maximum at an end. Bones in soft tissue, or a metal insert in a part,
+    have three: the middle class (tissue, the part) has a peak inside it.
+    Call it on the closed volume (after the reconstruction), where a
+    tissue sleeve's partial volume no longer hides the tissue's peak.
 
     >>> two = np.r_[np.full(10, 100), np.full(20, 3), np.full(10, 100)]
     >>> three = np.r_[np.full(10, 100), np.full(5, 3), np.full(10, 100), np.full(5, 3), np.full(10, 100)]

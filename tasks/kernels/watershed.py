@@ -102,7 +102,7 @@ class SegmentOptions:
     neck_ratio: float = 0.7
     bulge_separation: float = 2.0
     spacing: tuple[float, float, float] | None = None
-    phases: str | int = 3
+    phases: str | int = "auto"
 
 
 @dataclass
@@ -229,8 +229,9 @@ def check_range(lo: float, hi: float, *, count_nan=None) -> None:
         raise ValueError(f"input: the volume is constant ({lo:.6g} everywhere); there is nothing to segment")
 
 
-def resolve_phases(opts: SegmentOptions, before: np.ndarray, edges: np.ndarray) -> tuple[SegmentOptions, int]:
-    """The options for the volume's number of materials (``phases``; ``"auto"``: :func:`.thresholds.phases`).
+def resolve_phases(opts: SegmentOptions, closed: np.ndarray, edges: np.ndarray) -> tuple[SegmentOptions, int]:
+    """The options for the volume's number of materials (``phases``; ``"auto"``: :func:`.thresholds.phases`
+    of ``closed``, the histogram of the volume after the reconstruction).
 
     With three (air, an envelope material such as tissue or a part, the dense
     objects) the options stand. With two (grains in air) there is no envelope
@@ -241,7 +242,7 @@ def resolve_phases(opts: SegmentOptions, before: np.ndarray, edges: np.ndarray) 
     marrow, the closing would only fill the pores between grains). Numbers given
     by the user stand either way.
     """
-    n = thresholds.phases(before, edges) if opts.phases == "auto" else int(opts.phases)
+    n = thresholds.phases(closed, edges) if opts.phases == "auto" else int(opts.phases)
     if n == 3:
         return opts, 3
     return replace(opts, texture_radius=0,
@@ -285,11 +286,13 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     check_range(float(v.min()), float(v.max()), count_nan=lambda: np.isnan(v).sum())
     edges = thresholds.histogram_edges(float(v.min()), float(v.max()))
     before = thresholds.histogram(v, edges)
-    opts, n_phases = resolve_phases(opts, before, edges)
     if opts.method == "morphological" and opts.texture_radius > 0:
         grey = morphology.reconstruct_by_erosion(
             morphology.grey_dilation(v, radius=opts.texture_radius, mode=mode), v, mode=mode)
     else:
+        grey = v
+    opts, n_phases = resolve_phases(opts, thresholds.histogram(grey, edges), edges)
+    if n_phases == 2:
         grey = v
     t_env = envelope_threshold(v, opts, edges, before)
     env = v > t_env if t_env is not None else np.ones(v.shape, dtype=bool)
