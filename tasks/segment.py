@@ -11,7 +11,10 @@
     threshold = "multi-otsu"    # "multi-otsu" (upper of three classes) | "otsu" | "valley" | a number in 1/mm
     min_size = 100              # voxels
     fill_holes = true
-    neck_depth = 1.0            # voxels (3d): a neck this much narrower than both sides splits two objects
+    phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
+    markers = "study"           # 3d: "study" (in-plane domes linked along z) | "distance" | "auto" (3D distance peaks)
+    marker_h = 1.0              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
+    neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
 
     [stages.seg.corrections]
     drop = [7]
