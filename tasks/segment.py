@@ -13,7 +13,7 @@
     fill_holes = true
     phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
     markers = "study"           # 3d: "study" (in-plane domes linked along z) | "distance" | "auto" (3D distance peaks)
-    marker_h = 1.0              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
+    marker_h = 0.5              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
     neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
 
     [stages.seg.corrections]
@@ -102,8 +102,10 @@ class SegmentParams(Params):
         "study", description="3d watershed markers: 'distance' (peaks of the 3D distance transform, flooded on "
         "the distance: touching blobs), 'auto' (the same, with the bulges of one elongated object joined: "
         "blobs and tubes along any axis) or 'study' (in-plane distance domes linked along z, gradient watershed)")
-    marker_h: float = Field(1.0, gt=0, le=16, description="voxels ('distance', 'auto'): a distance peak must "
+    marker_h: float = Field(0.5, gt=0, le=16, description="voxels ('distance', 'auto'): a distance peak must "
                             "stand this high above its saddle to seed its own object")
+    relative_h: float = Field(0.1, ge=0, lt=1, description="('distance', 'auto'): ... and this fraction of its "
+                              "own height (a bump on a thick object is no peak)")
     distance_halo: float = Field(16.0, ge=2, le=64, description="voxels ('distance', 'auto'): the distance "
                                  "transform is capped here, which is its chunk halo; objects wider than twice "
                                  "this are told apart only where their neck is below it")
@@ -128,7 +130,7 @@ class SegmentParams(Params):
                                  fragment_fraction=self.fragment_fraction,
                                  extent_threshold=None if self.extent_threshold == "none" else self.extent_threshold,
                                  peel_level=self.peel_level, markers=self.markers, marker_h=self.marker_h,
-                                 distance_halo=self.distance_halo, neck_ratio=self.neck_ratio,
+                                 distance_halo=self.distance_halo, neck_ratio=self.neck_ratio, relative_h=self.relative_h,
                                  bulge_separation=self.bulge_separation, phases=self.phases)
 
 

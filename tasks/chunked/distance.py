@@ -62,7 +62,7 @@ def _table_task(region, *, regions, dist, markers, n, shape):
 
 
 def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge: bool, neck_ratio: float,
-                     separation: float, spacing=None, watershed_halo: int = 8) -> tuple[da.Array, int, int]:
+                     separation: float, relative_h: float = 0.1, spacing=None, watershed_halo: int = 8) -> tuple[da.Array, int, int]:
     """Chunked :func:`.kernels.distance.distance_regions` on the persisted objects' mask ``obj``.
 
     Returns
@@ -74,8 +74,8 @@ def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge
                                                   dtype=np.float32, cap=float(cap), spacing=spacing))
     negative = ex.persist("neg-distance", -dist)
     low, _ = reconstruct_by_erosion((np.float32(h) - dist).astype(np.float32), negative, ex, mode="3d")
-    low = ex.persist("lowered", low)
-    tops = ex.persist("dome-tops", da.map_blocks(kd.dome_tops, dist, low, dtype=bool))
+    # read from the reconstruction's buffers as they are (each read twice: a copy would cost a pass)
+    tops = da.map_blocks(kd.dome_tops, dist, low, dtype=bool)
     lab, lut, k = components(tops, ex, name="dome-tops")
     numbered = lab.lookup(lut)
     parts = [dask.delayed(_dome_block)(b, dd, lo, n=k) for b, dd, lo in
@@ -99,7 +99,7 @@ def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge
     peaks = kd.combine_peaks([p for p, _ in results])
     saddles = kd.combine_saddles([s for _, s in results])
     table = kd.merge_lut(peaks, saddles, neck_ratio=neck_ratio, separation=separation, merge_bulges=merge,
-                         spacing=spacing)
+                         relative_h=relative_h, spacing=spacing)
     merged = ex.persist("distance-regions", regions.map_blocks(_markers_block, keep=table, dtype=np.int64))
     return merged, n, int(table.max())
 

@@ -125,6 +125,10 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     info.extra["phases"] = n_phases
     if opts.fill_holes:
         env = fill_holes(env, ex, mode=mode)
+    # two phases: the objects' mask is the envelope's own (one threshold, the same volume), filled once
+    same_mask = n_phases == 2 and t_obj == t_env and grey is volume and ws.extent_level(
+        opts, after_env, edges, t_obj) is None
+    filled_env = env
     if t_env is not None:
         parts, lut, k = components(env, ex, name="envelope-parts")
         keep = np.bincount(lut, weights=parts.sizes, minlength=k + 1) >= opts.min_size
@@ -143,9 +147,12 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     else:
         t_ext = ws.extent_level(opts, after_env, edges, t_obj)
         info.extra["t_extent"] = t_ext
-        obj = env_raw & (grey > (t_obj if t_ext is None else t_ext))
-        if opts.fill_holes:
-            obj = fill_holes(obj, ex, mode=mode)
+        if same_mask:
+            obj = filled_env
+        else:
+            obj = env_raw & (grey > (t_obj if t_ext is None else t_ext))
+            if opts.fill_holes:
+                obj = fill_holes(obj, ex, mode=mode)
         obj = ex.persist("objects", obj)
         if t_ext is not None and opts.fill_holes:
             obj = fill_slices(obj, env, ex)
@@ -154,8 +161,8 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         if ws.method_uses_watershed(opts) and opts.markers != "study":
             regions, info.n_markers, k = distance_regions(
                 obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
-                neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, spacing=opts.spacing,
-                watershed_halo=watershed_halo)
+                neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
+                spacing=opts.spacing, watershed_halo=watershed_halo)
         elif ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)

@@ -22,7 +22,8 @@ same functions per chunk (:mod:`ctflow.tasks.chunked.distance`):
    boundaries fall on the necks.
 4. :func:`merge_lut`: a peak region is not always an object. Two summits of
    one blob (a rough surface gives several) lie within each other's
-   inscribed ball: they are joined (SNOW trims such "nearby peaks" the same
+   inscribed ball, or stand less than ``relative_h`` of their height above
+   their saddle: they are joined (SNOW trims such "nearby peaks" the same
    way). With ``markers = "auto"``: A bone whose ends flare has a distance peak in each end and a
    saddle along its shaft; two grains in contact have a peak each and a
    saddle at their contact. What tells them apart is where the peaks lie: two
@@ -233,18 +234,23 @@ def combine_saddles(parts: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, separation: float,
-              merge_bulges: bool = True, spacing: Sequence[float] | None = None) -> np.ndarray:
+              merge_bulges: bool = True, relative_h: float = 0.1,
+              spacing: Sequence[float] | None = None) -> np.ndarray:
     """Join neighbouring peak regions that are one object (see the module docstring).
 
     Two summits of one blob (their markers' centroids closer than the higher
-    peak: each lies in the other's inscribed ball) are always joined; with
-    ``merge_bulges``, so are the bulges of one elongated object.
+    peak: each lies in the other's inscribed ball), and two peaks whose
+    saddle is within ``relative_h`` of the lower one (a dynamic under that
+    fraction of the peak's height: a rough surface's bump on a thick object),
+    are always joined; with ``merge_bulges``, so are the bulges of one
+    elongated object.
 
     Parameters
     ----------
     peaks : (n + 1, 5) :func:`peak_table` (combined)
     saddles : (P, 3) :func:`saddle_table` (combined)
-    neck_ratio : the saddle must be at least this fraction of the lower peak
+    neck_ratio : the saddle must be at least this fraction of the lower peak (bulges)
+    relative_h : a peak less than this fraction of its height above the saddle is no peak of its own
     separation : the markers' centroids must lie this many times the sum of the two peaks apart
     spacing : voxel spacing, for the centroids' distance in the distance map's unit
 
@@ -268,7 +274,7 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
         a, b = int(a), int(b)
         pa, pb = peaks[a, 0], peaks[b, 0]
         gap = np.linalg.norm(centre[a] - centre[b])
-        near = gap < max(pa, pb)
+        near = gap < max(pa, pb) or saddle >= (1.0 - relative_h) * min(pa, pb)
         bulges = merge_bulges and saddle >= neck_ratio * min(pa, pb) and gap >= separation * (pa + pb)
         if (near or bulges) and peaks[a, 1] > 0 and peaks[b, 1] > 0:
             ra, rb = find(a), find(b)
@@ -282,7 +288,8 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
 
 
 def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, neck_ratio: float,
-                     separation: float, spacing: Sequence[float] | None = None) -> tuple[np.ndarray, int, int]:
+                     separation: float, relative_h: float = 0.1,
+                     spacing: Sequence[float] | None = None) -> tuple[np.ndarray, int, int]:
     """Steps 1–4 on one array: (regions int64 1..k, the number of markers, k).
 
     Parameters
@@ -298,5 +305,6 @@ def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, 
     if n < 2:
         return regions, n, n
     lut = merge_lut(peak_table(regions, dist, markers, n=n), saddle_table(regions, dist),
-                    neck_ratio=neck_ratio, separation=separation, merge_bulges=merge, spacing=spacing)
+                    neck_ratio=neck_ratio, separation=separation, merge_bulges=merge, relative_h=relative_h,
+                    spacing=spacing)
     return lut[regions], n, int(lut.max())

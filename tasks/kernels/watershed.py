@@ -22,7 +22,8 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    gap leaves no dip in ``v``, only a neck in ``O``), chosen by ``markers``:
 
    * ``"auto"`` and ``"distance"``: the peaks of ``O``'s 3D
-     distance transform that stand ``marker_h`` voxels above their saddles,
+     distance transform that stand ``marker_h`` voxels and ``relative_h`` of
+     their height above their saddles,
      flooded on ``-distance`` inside ``O`` (:mod:`.distance`): touching blobs
      are cut at their necks, whatever their orientation. ``"auto"`` then joins
      neighbouring peak regions that are the bulges of one elongated object
@@ -97,7 +98,8 @@ class SegmentOptions:
     extent_threshold: str | float | None = "multi-otsu"
     peel_level: str = "objects"
     markers: str = "study"
-    marker_h: float = 1.0
+    marker_h: float = 0.5
+    relative_h: float = 0.1
     distance_halo: float = 16.0
     neck_ratio: float = 0.7
     bulge_separation: float = 2.0
@@ -318,7 +320,8 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         if mode == "3d" and opts.markers != "study":
             regions, info.n_markers, _ = distance.distance_regions(
                 obj, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
-                neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, spacing=opts.spacing)
+                neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
+                spacing=opts.spacing)
         else:
             if mode == "2d":
                 markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
