@@ -23,6 +23,7 @@ from .executor import Executor, _block_regions
 from .flooding import watershed
 from .labelling import components
 from .reconstruction import reconstruct_by_erosion
+from .reductions import _lookup
 
 
 def _distance_block(mask, *, cap, spacing):
@@ -39,10 +40,6 @@ def _dome_block(labels, dist, low, *, n):
     out = np.zeros(len(ids))
     np.maximum.at(out, inv, (np.asarray(dist) + np.asarray(low)).ravel()[inside])
     return ids.astype(np.int64), out
-
-
-def _markers_block(labels, *, keep):
-    return keep[labels]
 
 
 def _table_task(region, *, regions, dist, markers, n, shape):
@@ -88,7 +85,7 @@ def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge
     renumber = np.zeros(k + 1, dtype=np.int64)
     renumber[keep] = np.arange(1, int(keep.sum()) + 1)
     n = int(keep.sum())
-    markers = ex.persist("distance-markers", numbered.map_blocks(_markers_block, keep=renumber, dtype=np.int64))
+    markers = ex.persist("distance-markers", numbered.map_blocks(_lookup, table=renumber, dtype=np.int64))
     regions = watershed(negative, markers, obj if ex.path_of(obj) else ex.persist("objects", obj), ex,
                         mode="3d", halo=watershed_halo, surface="given")
     if n < 2:
@@ -100,6 +97,6 @@ def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge
     saddles = kd.combine_saddles([s for _, s in results])
     table = kd.merge_lut(peaks, saddles, neck_ratio=neck_ratio, separation=separation, merge_bulges=merge,
                          relative_h=relative_h, spacing=spacing)
-    merged = ex.persist("distance-regions", regions.map_blocks(_markers_block, keep=table, dtype=np.int64))
+    merged = ex.persist("distance-regions", regions.map_blocks(_lookup, table=table, dtype=np.int64))
     return merged, n, int(table.max())
 

@@ -27,7 +27,7 @@ from .labelling import (
 )
 from .markers import markers_3d
 from .reconstruction import closing_by_reconstruction
-from .reductions import histogram, histograms, sizes
+from .reductions import histogram, sizes
 
 
 def _slab_2d(volume, grey, *, t_env, t_obj, opts):
@@ -111,14 +111,16 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             grey, rounds = closing_by_reconstruction(volume, ex, radius=opts.texture_radius, mode=mode)
     else:
         grey = volume
-    opts, n_phases = ws.resolve_phases(opts, before if grey is volume else histogram(grey, edges, ex), edges)
+    after = before if grey is volume else histogram(grey, edges, ex)
+    opts, n_phases = ws.resolve_phases(opts, after, edges)
     if n_phases == 2:
-        grey = volume
+        grey, after = volume, before
     t_env = ws.envelope_threshold(None, opts, edges, before)
     env_raw = volume > t_env if t_env is not None else da.ones(volume.shape, dtype=bool, chunks=volume.chunks)
     env = env_raw
-    after_env, after = histograms(grey, edges, ex, [env, None])
+    after_env = after if t_env is None else histogram(grey, edges, ex, where=env)
     t_obj = ws.objects_level(opts, n_phases, t_env, after_env, edges)
+    t_ext = ws.extent_level(opts, after_env, edges, t_obj)
     info = ws.SegmentInfo(edges=edges, before=before, after=after, t_envelope=t_env, t_objects=t_obj)
     info.extra["rounds"] = rounds
     info.extra["grey"] = grey
@@ -126,8 +128,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     if opts.fill_holes:
         env = fill_holes(env, ex, mode=mode)
     # two phases: the objects' mask is the envelope's own (one threshold, the same volume), filled once
-    same_mask = n_phases == 2 and t_obj == t_env and grey is volume and ws.extent_level(
-        opts, after_env, edges, t_obj) is None
+    same_mask = n_phases == 2 and t_obj == t_env and grey is volume and t_ext is None
     filled_env = env
     if t_env is not None:
         parts, lut, k = components(env, ex, name="envelope-parts")
@@ -145,7 +146,6 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         region_sizes = np.bincount(lut, weights=lab.sizes, minlength=k + 1).astype(np.int64)
         info.extra["objects_voxels"] = int(lab.sizes[1:].sum())
     else:
-        t_ext = ws.extent_level(opts, after_env, edges, t_obj)
         info.extra["t_extent"] = t_ext
         if same_mask:
             obj = filled_env

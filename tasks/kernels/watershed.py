@@ -285,17 +285,19 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     if v.ndim != 3:
         raise ValueError(f"volume of shape {v.shape}: must be (Z, Y, X)")
     mode = opts.mode
-    check_range(float(v.min()), float(v.max()), count_nan=lambda: np.isnan(v).sum())
-    edges = thresholds.histogram_edges(float(v.min()), float(v.max()))
+    lo, hi = float(v.min()), float(v.max())
+    check_range(lo, hi, count_nan=lambda: np.isnan(v).sum())
+    edges = thresholds.histogram_edges(lo, hi)
     before = thresholds.histogram(v, edges)
     if opts.method == "morphological" and opts.texture_radius > 0:
         grey = morphology.reconstruct_by_erosion(
             morphology.grey_dilation(v, radius=opts.texture_radius, mode=mode), v, mode=mode)
+        closed = thresholds.histogram(grey, edges)
     else:
-        grey = v
-    opts, n_phases = resolve_phases(opts, thresholds.histogram(grey, edges), edges)
+        grey, closed = v, before
+    opts, n_phases = resolve_phases(opts, closed, edges)
     if n_phases == 2:
-        grey = v
+        grey, closed = v, before
     t_env = envelope_threshold(v, opts, edges, before)
     env = v > t_env if t_env is not None else np.ones(v.shape, dtype=bool)
     after = thresholds.histogram(grey, edges, where=env)
@@ -310,7 +312,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         env = drop_small(lab, n, opts.min_size) > 0
     if t_ext is not None and opts.fill_holes:
         obj = fill_slices(obj, env)
-    info = SegmentInfo(edges=edges, before=before, after=thresholds.histogram(grey, edges),
+    info = SegmentInfo(edges=edges, before=before, after=closed,
                        t_envelope=t_env, t_objects=t_obj)
     info.extra["t_extent"] = t_ext
     info.extra["phases"] = n_phases

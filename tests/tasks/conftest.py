@@ -4,6 +4,8 @@
   the ``testscan`` plugin (tests/tasks/scanplugin) is on the path for it.
 * ``run_stage(task, params, ...)``: run a one-stage workflow named ``scan`` on a
   tmp_path store and return (Workflow, its opened zarr group).
+* ``hand``: the 48^3 hand-like segmentation phantom (volume, truth), per module.
+* ``ex``: a chunked executor on a tmp_path scratch directory, dask's sync scheduler.
 """
 
 from __future__ import annotations
@@ -25,6 +27,22 @@ for extra in (SCANPLUGIN, HERE):
     if str(extra) not in sys.path:
         sys.path.insert(0, str(extra))
 os.environ["PYTHONPATH"] = os.pathsep.join([str(SCANPLUGIN), *filter(None, [os.environ.get("PYTHONPATH")])])
+
+
+@pytest.fixture(scope="module")
+def hand():
+    from segment_phantoms import hand_like
+
+    return hand_like(48)
+
+
+@pytest.fixture
+def ex(tmp_path):
+    import dask
+    from ctflow.tasks import chunked
+
+    with dask.config.set(scheduler="sync"):
+        yield chunked.Executor(tmp_path / "scratch")
 
 
 @pytest.fixture

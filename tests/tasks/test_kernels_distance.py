@@ -13,21 +13,6 @@ from ctflow.tasks.segment import segment_volume
 from scipy import ndimage as ndi
 
 
-@pytest.fixture(scope="module")
-def hand():
-    from segment_phantoms import hand_like
-
-    return hand_like(48)
-
-
-@pytest.fixture
-def ex(tmp_path):
-    import dask
-
-    with dask.config.set(scheduler="sync"):
-        yield chunked.Executor(tmp_path / "scratch")
-
-
 def _balls(shape, centres, radii):
     z, y, x = np.indices(shape, dtype=np.float32)
     out = np.zeros(shape, dtype=bool)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dask
 import dask.array as da
 import numpy as np
 import pytest
@@ -13,17 +12,6 @@ from ctflow.tasks.kernels import watershed as ws
 from scipy import ndimage as ndi
 from segment_phantoms import bone_tube, hand_like, part_like
 from skimage.morphology import reconstruction
-
-
-@pytest.fixture(scope="module")
-def hand():
-    return hand_like(48)
-
-
-@pytest.fixture
-def ex(tmp_path):
-    with dask.config.set(scheduler="sync"):
-        yield chunked.Executor(tmp_path / "scratch")
 
 
 def same_partition(a, b):

@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ctflow.tasks.segment import segment_volume
-from segment_phantoms import hand_like
 
 from ctflow import Workflow
 
@@ -27,11 +26,6 @@ origin = [1.0, 2.0, 3.0]
 task = "segment"
 input = "vol"
 """
-
-
-@pytest.fixture(scope="module")
-def hand():
-    return hand_like(48)
 
 
 @pytest.fixture
