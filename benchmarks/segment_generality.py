@@ -103,51 +103,75 @@ def methods(args) -> list[tuple[str, object]]:
     return out
 
 
+STAGE_WORKFLOW = """
+[workflow]
+name = "generality-stage"
+store = "store"
+chunks = [{chunk}, {chunk}, {chunk}]
+[stages.vol]
+task = "load"
+format = "tiff-volume"
+path = "volume.tif"
+spacing_mm = [1.0, 1.0, 1.0]
+
+[stages.seg]
+task = "segment"
+input = "vol"
+markers = "auto"
+in_memory_mib = {mib}
+"""
+
+
 def stage_time(n: int, *, chunk: int, repeat: int) -> None:
-    """The chunked stage on 2 workers (1 thread each) against SNOW in one process, on one sphere packing."""
-    import os
+    """The segment stage as a user runs it (a workflow on a 2-worker LocalCluster, 1 thread each, the
+    volume read from the store) against SNOW in one process, on one sphere packing: the stage's defaults
+    (a volume this small is one task) and the chunked pipeline (``in_memory_mib = 0``). The cluster is
+    started once and warmed by one run of each (imports and numba's cache off the clock, as SNOW's)."""
     import tempfile
 
-    import dask.array as da
-    import zarr
-    from ctflow.tasks import chunked
-    from ctflow.tasks.kernels import watershed as ws
+    import tifffile
     from ctflow.tasks.kernels.matching import match_objects
-    from distributed import Client, LocalCluster
+    from distributed import LocalCluster
     from peers import snow
     from segment_families import sphere_packing
 
+    from ctflow import Workflow
+
     vol, truth, info = sphere_packing(n, radii=(6, 10), count=int(40 * (n / 96) ** 3), seed=0)
     snow(vol[:48, :48, :48])
-    snow_times = []
-    for _ in range(repeat):
-        labels, secs = timed(snow, vol)
-        snow_times.append(secs)
-    m_snow = match_objects(truth, labels, truth_ids=2, label_ids=2)
-    opts = ws.SegmentOptions(markers="auto", phases=PHASES)
-    times = []
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                      worker_dashboard_address=None, silence_logs=40) as cluster, Client(cluster) as client:
-        client.run(lambda: ws.segment_array(vol[:32, :32, :32], opts))  # numba's compilation, off the clock
-        for _ in range(repeat):
-            with tempfile.TemporaryDirectory() as tmp:
-                src = zarr.create_array(store=os.path.join(tmp, "volume.zarr"), shape=vol.shape, dtype=vol.dtype,
-                                        chunks=(chunk,) * 3, zarr_format=3)
-                src[...] = vol
-                ex = chunked.Executor(os.path.join(tmp, "scratch"),
-                                      compute=lambda cs: list(client.compute(cs, sync=True)))
-                t0 = time.perf_counter()
-                out, _ = chunked.segment(da.from_zarr(src), ex, opts)
-                out = ex.persist("labels", out)
-                times.append(time.perf_counter() - t0)
-                result = out.compute(scheduler="sync")
-    m = match_objects(truth, result, truth_ids=2, label_ids=2)
-    t_snow, t_ours = statistics.median(snow_times), statistics.median(times)
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp, LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+            worker_dashboard_address=None, silence_logs=40) as cluster:
+        address = cluster.scheduler_address
+        tifffile.imwrite(Path(tmp) / "volume.tif", vol)
+        flows = {}
+        for name, mib in (("ctflow auto, as shipped", 32), ("ctflow auto, chunked", 0)):
+            path = Path(tmp) / f"{mib}.toml"
+            path.write_text(STAGE_WORKFLOW.format(chunk=chunk, mib=mib))
+            flows[name] = Workflow.load(path)
+            assert flows[name].run(address).ok
+        rows = {"porespy SNOW, 1 process": [], **{name: [] for name in flows}}
+        results = {}
+        for _ in range(repeat):  # interleaved: the machine is shared
+            labels, secs = timed(snow, vol)
+            rows["porespy SNOW, 1 process"].append(secs)
+            results["porespy SNOW, 1 process"] = labels
+            for name, wf in flows.items():
+                r = wf.run(address, force=["seg"])
+                assert r.ok, r.stages["seg"].error
+                rows[name].append(r.stages["seg"].seconds)
+                results[name] = wf.artifact("seg")["labels"][...]
+                pipeline = wf.meta("seg")["metrics"]["pipeline"]
+                rows.setdefault(f"{name} pipeline", pipeline)
+    t_snow = statistics.median(rows["porespy SNOW, 1 process"])
     print(f"stage time at {n}^3, {len(np.unique(truth[truth >= 2]))} grains (radius 6-10, blur {info['blur']:.2f}), "
-          f"median of {repeat}")
-    print(f"{'porespy SNOW, 1 process':40s} {t_snow:7.2f} s  matched {m_snow['matched_fraction']:.3f}")
-    print(f"{f'ctflow auto, 2 workers, {chunk}^3 chunks':40s} {t_ours:7.2f} s  matched {m['matched_fraction']:.3f}"
-          f"  ({t_ours / t_snow:.2f}x SNOW's time)")
+          f"{chunk}^3 chunks, 2 workers, median of {repeat} (interleaved)")
+    for name in ("porespy SNOW, 1 process", *flows):
+        m = match_objects(truth, results[name], truth_ids=2, label_ids=2 if name in flows else 1)
+        t = statistics.median(rows[name])
+        extra = f" ({rows[name + ' pipeline']})" if name in flows else ""
+        print(f"{name + extra:44s} {t:7.2f} s  matched {m['matched_fraction']:.3f}  ({t / t_snow:.2f}x SNOW's time)")
 
 
 def main(argv=None) -> None:

@@ -119,6 +119,9 @@ class SegmentParams(Params):
     fragment_fraction: float = Field(0.2, ge=0, lt=1, description="3d: linked pieces under this fraction of the "
                                      "largest object join the object they touch most")
     watershed_halo: int = Field(8, ge=1, le=64, description="voxels of chunk overlap for the 3D watershed")
+    in_memory_mib: float = Field(32.0, ge=0, description="MiB: a volume (float32) up to this size is segmented "
+                                 "as one task by the in-memory pipeline, which the chunked one equals; below "
+                                 "it the chunks' passes cost more than their parallelism gains. 0: always chunked")
     corrections: Corrections = Field(default_factory=Corrections, description="drop, merge, split, keep_largest")
 
     def options(self) -> ws.SegmentOptions:
@@ -219,6 +222,23 @@ def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
     return tables.scores(da.from_zarr(truth_arr), labels_da, n_labels=n_labels, compute=ctx.compute)
 
 
+def _segment_whole(volume: np.ndarray, opts: ws.SegmentOptions):
+    labels, info = ws.segment_array(volume, opts)
+    info.extra["n_labels"] = max(int(labels.max()), 1)
+    return labels, info
+
+
+def _in_one_task(volume, opts: ws.SegmentOptions, ctx: StageContext):
+    """The in-memory pipeline as one task on a worker: ``(labels, info)`` as :func:`chunked.segment` gives them."""
+    import dask
+    import dask.array as da
+
+    (labels, info), = ctx.compute([dask.delayed(_segment_whole)(volume, opts)], label="segment")
+    info.extra["grey"] = da.from_array(info.extra["grey"], chunks=volume.chunks)
+    info.extra["pipeline"] = "one task"
+    return da.from_array(labels, chunks=volume.chunks), info
+
+
 def run(ctx: StageContext):
     import dask.array as da
 
@@ -231,9 +251,12 @@ def run(ctx: StageContext):
     spacing, origin = tables.geometry(group, volume.shape)
     volume = volume.astype(np.float32).rechunk(ctx.default_chunks(volume.shape))
     ex = chunked.Executor(ctx.path / "scratch", compute=ctx.compute)
+    opts = dataclasses.replace(p.options(), spacing=tuple(spacing))
     try:
-        auto, info = chunked.segment(volume, ex, dataclasses.replace(p.options(), spacing=tuple(spacing)),
-                                     watershed_halo=p.watershed_halo)
+        if volume.nbytes <= p.in_memory_mib * 2**20:
+            auto, info = _in_one_task(volume, opts, ctx)
+        else:
+            auto, info = chunked.segment(volume, ex, opts, watershed_halo=p.watershed_halo)
         n_auto = int(info.extra["n_labels"])
         _check_found(info, p, n_auto - 1)
         final = auto
@@ -276,6 +299,7 @@ def run(ctx: StageContext):
         "markers": info.n_markers,
         "threshold_envelope": info.t_envelope,
         "threshold_objects": info.t_objects,
+        "pipeline": info.extra.get("pipeline", "chunked"),
         "reconstruction_rounds": info.extra.get("rounds", 0),
         "mode": p.mode,
         "method": p.method,

@@ -316,6 +316,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
                        t_envelope=t_env, t_objects=t_obj)
     info.extra["t_extent"] = t_ext
     info.extra["phases"] = n_phases
+    info.extra["grey"] = grey
     # what the objects' threshold finds (the extent alone does not make an object)
     info.extra["objects_voxels"] = int((obj & (grey > t_obj)).sum())
     if method_uses_watershed(opts):

@@ -25,6 +25,7 @@ origin = [1.0, 2.0, 3.0]
 [stages.seg]
 task = "segment"
 input = "vol"
+in_memory_mib = 0            # the chunked pipeline, whatever the volume's size
 """
 
 
@@ -77,7 +78,22 @@ def test_stage_writes_labels_table_and_histograms(wf_path, hand):
     before, after = g["histograms/before"][...], g["histograms/after"][...]
     assert before.sum() == after.sum() == vol.size and len(g["histograms/edges"][...]) == len(before) + 1
     metrics = wf.meta("seg")["metrics"]
-    assert metrics["objects"] == 3 and metrics["reconstruction_rounds"] >= 2
+    assert metrics["objects"] == 3 and metrics["reconstruction_rounds"] >= 2 and metrics["pipeline"] == "chunked"
+
+
+def test_a_small_volume_is_segmented_in_one_task_as_the_chunked_stage_does(wf_path, hand):
+    chunked_labels = None
+    for mib in (0, 32):
+        wf_path.write_text(WORKFLOW.replace("in_memory_mib = 0", f"in_memory_mib = {mib}"))
+        wf = Workflow.load(wf_path)
+        assert wf.run("sync").ok
+        labels = wf.artifact("seg")["labels"][...]
+        metrics = wf.meta("seg")["metrics"]
+        assert metrics["pipeline"] == ("chunked" if mib == 0 else "one task")
+        if chunked_labels is None:
+            chunked_labels = labels
+    assert (labels == chunked_labels).mean() >= 0.999
+    assert metrics["objects"] == 3 and metrics["score"]["scored"] is False
 
 
 def test_corrections_rerun_only_the_segmentation(wf_path, hand):
