@@ -107,6 +107,24 @@ class _Progress:
 
 
 @app.command()
+def init(
+    folder: Annotated[Path, typer.Argument(help="where to write them (created when missing)")],
+    force: Annotated[bool, typer.Option("--force", help="overwrite files that exist")] = False,
+) -> None:
+    """Write the example workflows (quick, hand, industrial, from-tiff, sweep-cutoff, large) and the sample data
+    into a folder, with paths that work there."""
+    from .examples import init as write_examples
+
+    written = write_examples(folder, force=force)
+    flows = [p for p in written if p.suffix == ".toml"]
+    print(f"wrote {len(flows)} workflows and {len(written) - len(flows)} sample files into {folder}:")
+    for p in flows:
+        print(f"  {p}")
+    print(f"  {folder / 'data' / 'sample'}/ (the samples that from-tiff.toml loads)")
+    print(f"next: ctflow run {folder / 'quick.toml'}")
+
+
+@app.command()
 def run(
     workflow: WorkflowArg,
     set_: SetOpt = None,

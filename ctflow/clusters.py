@@ -33,7 +33,7 @@ def _import(module: str, package: str, kind: str):
         return importlib.import_module(module)
     except ImportError as e:
         raise WorkflowError(f"[workflow.cluster] kind = {kind!r} needs the {package} package "
-                            f"(pip install {package}): {e}") from e
+                            f"(pip install 'ctflow[cluster]'): {e}") from e
 
 
 def _jobqueue(spec) -> Any:

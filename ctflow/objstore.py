@@ -163,7 +163,7 @@ class ObjectStore(Store):
             self.fs = self.root.fs
         except (ImportError, ValueError) as e:
             raise StoreError(f"store {str(root)!r}: cannot open the object store ({e}); "
-                             "the s3:// scheme needs the s3fs package") from e
+                             "the s3:// scheme needs the s3 extra: pip install 'ctflow[s3]'") from e
 
     def _listing(self, base) -> dict[str, dict[str, Any]]:
         """``{relative name: info}`` of every object under ``base``."""

@@ -19,8 +19,18 @@ from pathlib import Path
 import numba
 import numpy as np
 
-#: where the attenuation tables live; ``CTFLOW_DATA`` overrides the repository's ``data/``
-DATA_DIR = Path(os.environ.get("CTFLOW_DATA", Path(__file__).resolve().parents[2] / "data"))
+
+def _data_dir() -> Path:
+    """``CTFLOW_DATA``, else the package data ``ctflow.data`` (the repository's ``data/``, or the wheel's copy)."""
+    if os.environ.get("CTFLOW_DATA"):
+        return Path(os.environ["CTFLOW_DATA"])
+    from importlib import resources
+
+    return Path(str(resources.files("ctflow.data")))
+
+
+#: where the attenuation tables live
+DATA_DIR = _data_dir()
 TABLE = DATA_DIR / "attenuation" / "nist_xray_mass_attenuation.csv"
 MATERIALS = DATA_DIR / "attenuation" / "materials.csv"
 

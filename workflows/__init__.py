@@ -1,0 +1,1 @@
+"""The example workflows, installed as the package ``ctflow.workflows``; ``ctflow init DIR`` copies them out."""
