@@ -192,8 +192,126 @@ def open_artifact(entry: Path, storage: str):
 
 # ---------------------------------------------------------------- export
 
+
+def image_geometry(group, name: str) -> dict[str, Any]:
+    """``{"axes", "scale", "translation", "unit"}`` of array ``name`` from its group's NGFF ``multiscales``.
+
+    Arrays without an NGFF entry get unit scale, zero translation and no unit.
+    """
+    leaf = name.rpartition("/")[2]
+    parent = group[name.rpartition("/")[0]] if "/" in name else group
+    ndim = parent[leaf].ndim
+    for ms in dict(parent.attrs).get("ome", {}).get("multiscales", []):
+        for ds in ms.get("datasets", []):
+            if ds.get("path") == leaf:
+                geo = {"axes": [a["name"] for a in ms["axes"]], "scale": [1.0] * ndim,
+                       "translation": [0.0] * ndim, "unit": next((a.get("unit") for a in ms["axes"] if "unit" in a), None)}
+                for t in ds.get("coordinateTransformations", []):
+                    if t["type"] in ("scale", "translation"):
+                        geo[t["type"]] = [float(v) for v in t[t["type"]]]
+                return geo
+    return {"axes": list("zyx"[-ndim:]) if ndim <= 3 else [f"d{i}" for i in range(ndim)],
+            "scale": [1.0] * ndim, "translation": [0.0] * ndim, "unit": None}
+
+
+def _slabs(arr):
+    """Boxes of whole rows of chunks along the first axis: what an export holds in memory at once."""
+    step = arr.chunks[0] if arr.ndim else 1
+    if arr.ndim == 0:
+        yield ()
+        return
+    for start in range(0, arr.shape[0], step):
+        yield (slice(start, min(start + step, arr.shape[0])),)
+
+
+def _volume(arr, ext: str, out: Path) -> None:
+    if arr.ndim != 3:
+        raise ArtifactError(f"{out}: {ext} holds a 3D volume; this array has shape {list(arr.shape)}; "
+                            "use .npy or .zarr")
+
+
+#: NRRD's and MetaImage's names of the dtypes they hold
+NRRD_TYPES = {"uint8": "uchar", "int8": "signed char", "uint16": "ushort", "int16": "short", "uint32": "uint",
+              "int32": "int", "uint64": "unsigned long long int", "int64": "long long int", "float32": "float",
+              "float64": "double"}
+MET_TYPES = {"uint8": "MET_UCHAR", "int8": "MET_CHAR", "uint16": "MET_USHORT", "int16": "MET_SHORT",
+             "uint32": "MET_UINT", "int32": "MET_INT", "uint64": "MET_ULONG_LONG", "int64": "MET_LONG_LONG",
+             "float32": "MET_FLOAT", "float64": "MET_DOUBLE"}
+
+
+def _raw_slabs(f, arr) -> None:
+    import numpy as np
+
+    for box in _slabs(arr):
+        np.ascontiguousarray(arr[box]).astype(arr.dtype.newbyteorder("<"), copy=False).tofile(f)
+
+
+def _write_nrrd(out: Path, arr, geo: dict[str, Any]) -> None:
+    """NRRD (raw, little-endian), x fastest: sizes, spacing and origin in (x, y, z), units from the metadata."""
+    _volume(arr, ".nrrd", out)
+    dz, dy, dx = geo["scale"]
+    oz, oy, ox = geo["translation"]
+    unit = _short_unit(geo["unit"])
+    lines = ["NRRD0004", f"type: {NRRD_TYPES[str(arr.dtype)]}", "dimension: 3", "space dimension: 3",
+             f"sizes: {arr.shape[2]} {arr.shape[1]} {arr.shape[0]}",
+             f"space directions: ({dx!r},0,0) (0,{dy!r},0) (0,0,{dz!r})", f"space origin: ({ox!r},{oy!r},{oz!r})",
+             "kinds: domain domain domain", "endian: little", "encoding: raw"]
+    if unit:
+        lines.insert(6, f'space units: "{unit}" "{unit}" "{unit}"')
+    with open(out, "wb") as f:
+        f.write(("\n".join(lines) + "\n\n").encode("ascii"))
+        _raw_slabs(f, arr)
+
+
+def _write_mha(out: Path, arr, geo: dict[str, Any]) -> None:
+    """MetaImage with its data in the same file (``.mha``), x fastest; ITK's unit is the millimetre."""
+    _volume(arr, ".mha", out)
+    scale, origin = geo["scale"][::-1], geo["translation"][::-1]
+    factor = _to_mm(geo["unit"])
+    lines = ["ObjectType = Image", "NDims = 3", "BinaryData = True", "BinaryDataByteOrderMSB = False",
+             "CompressedData = False", "TransformMatrix = 1 0 0 0 1 0 0 0 1",
+             "Offset = " + " ".join(repr(v * factor) for v in origin),
+             "ElementSpacing = " + " ".join(repr(v * factor) for v in scale),
+             f"DimSize = {arr.shape[2]} {arr.shape[1]} {arr.shape[0]}", f"ElementType = {MET_TYPES[str(arr.dtype)]}",
+             "ElementDataFile = LOCAL"]
+    with open(out, "wb") as f:
+        f.write(("\n".join(lines) + "\n").encode("ascii"))
+        _raw_slabs(f, arr)
+
+
+def _write_ome_tiff(out: Path, arr, geo: dict[str, Any]) -> None:
+    """OME-TIFF, one page per slice, written slice by slice, with PhysicalSize{X,Y,Z} and their unit."""
+    import tifffile
+
+    if arr.ndim != 3:
+        tifffile.imwrite(out, arr[...], ome=True, photometric="minisblack")
+        return
+    (dz, dy, dx), unit = geo["scale"], _short_unit(geo["unit"]) or "pixel"
+    metadata = {"axes": "ZYX", "PhysicalSizeX": dx, "PhysicalSizeY": dy, "PhysicalSizeZ": dz,
+                "PhysicalSizeXUnit": unit, "PhysicalSizeYUnit": unit, "PhysicalSizeZUnit": unit}
+
+    def pages():
+        for box in _slabs(arr):
+            yield from arr[box]
+
+    tifffile.imwrite(out, pages(), shape=arr.shape, dtype=arr.dtype, ome=True, metadata=metadata,
+                     photometric="minisblack")
+
+
+#: NGFF's unit names and their short forms (OME-TIFF, NRRD) and factor to millimetres (MetaImage)
+UNITS = {"millimeter": ("mm", 1.0), "micrometer": ("µm", 1e-3), "nanometer": ("nm", 1e-6),
+         "centimeter": ("cm", 10.0), "meter": ("m", 1e3)}
+
+
+def _short_unit(unit: str | None) -> str | None:
+    return UNITS.get(unit, (unit, 1.0))[0] if unit else None
+
+
+def _to_mm(unit: str | None) -> float:
+    return UNITS.get(unit, (unit, 1.0))[1] if unit else 1.0
+
 EXPORTS = {
-    "zarr": (".zarr", ".npy", ".tif", ".tiff", ".raw"),
+    "zarr": (".zarr", ".npy", ".tif", ".tiff", ".nrrd", ".mha", ".raw"),
     "mesh": (".ply", ".stl", ".obj", ".vtk", ".vtu", ".off", ".inp", ".msh", ".xdmf"),
     "table": (".json", ".csv"),
 }
@@ -218,16 +336,21 @@ def export_artifact(entry: Path, storage: str, out: Path, *, what: str = "the st
         import numpy as np
 
         group = open_zarr(entry)
-        arr = group[main_array_name(group)]
-        data = arr[...]
+        name = main_array_name(group)
+        arr = group[name]
         if ext == ".npy":
-            np.save(out, data)
+            out_arr = np.lib.format.open_memmap(out, mode="w+", dtype=arr.dtype, shape=arr.shape)
+            for box in _slabs(arr):
+                out_arr[box] = arr[box]
+            out_arr.flush()
+            del out_arr
         elif ext == ".raw":
-            data.tofile(out)
+            with open(out, "wb") as f:
+                for box in _slabs(arr):
+                    np.ascontiguousarray(arr[box]).tofile(f)
         else:
-            import tifffile
-
-            tifffile.imwrite(out, data)
+            geometry = image_geometry(group, name)
+            {".nrrd": _write_nrrd, ".mha": _write_mha}.get(ext, _write_ome_tiff)(out, arr, geometry)
         return [out]
     if storage == "mesh":
         import meshio
