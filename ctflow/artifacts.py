@@ -371,3 +371,114 @@ def export_artifact(entry: Path, storage: str, out: Path, *, what: str = "the st
             raise ArtifactError(f"{out}: {what}'s table has no rows to write as CSV; use .json")
         out.write_bytes(src.read_bytes())
     return [out]
+
+
+# ---------------------------------------------------------------- OME-Zarr with pyramids
+
+#: a pyramid halves its levels while the longest axis exceeds this and the next level's shortest stays
+#: at least :data:`PYRAMID_MIN`
+PYRAMID_ABOVE, PYRAMID_MIN = 32, 16
+
+
+def pyramid_shapes(shape: Sequence[int]) -> list[tuple[int, ...]]:
+    """The levels' shapes of a 3D volume: each half the last (rounded down)."""
+    levels = [tuple(int(s) for s in shape)]
+    while max(levels[-1]) > PYRAMID_ABOVE and min(s // 2 for s in levels[-1]) >= PYRAMID_MIN:
+        levels.append(tuple(s // 2 for s in levels[-1]))
+    return levels
+
+
+def _mode_2x2x2(block):
+    """The most frequent of each 2x2x2 cell's eight labels (ties: the smallest); never an average."""
+    import numpy as np
+
+    z, y, x = (s // 2 for s in block.shape)
+    cells = block[: 2 * z, : 2 * y, : 2 * x].reshape(z, 2, y, 2, x, 2).transpose(0, 2, 4, 1, 3, 5).reshape(z, y, x, 8)
+    cells = np.sort(cells, axis=-1)
+    counts = (cells[..., :, None] == cells[..., None, :]).sum(-1)
+    return np.take_along_axis(cells, counts.argmax(-1)[..., None], -1)[..., 0]
+
+
+def _levels(arr, *, labels: bool):
+    """Dask arrays of the pyramid: 2x2x2 means of an image, 2x2x2 modes of labels, chunk by chunk."""
+    import dask.array as da
+    import numpy as np
+
+    level = da.from_zarr(arr)
+    out = [level]
+    for shape in pyramid_shapes(arr.shape)[1:]:
+        prev = out[-1][tuple(slice(0, 2 * s) for s in shape)]
+        prev = prev.rechunk(tuple(max(2, c - c % 2) for c in (ch[0] for ch in prev.chunks)))
+        if labels:
+            nxt = prev.map_blocks(_mode_2x2x2, dtype=prev.dtype,
+                                  chunks=tuple(tuple(c // 2 for c in ch) for ch in prev.chunks))
+        else:
+            nxt = da.coarsen(np.mean, prev, {0: 2, 1: 2, 2: 2}).astype(prev.dtype)
+        out.append(nxt)
+    return out
+
+
+def _palette(n: int) -> list[dict[str, Any]]:
+    """Distinct colours for labels 1..n (golden-ratio hues), 0 transparent."""
+    import colorsys
+
+    colours = [{"label-value": 0, "rgba": [0, 0, 0, 0]}]
+    for v in range(1, n + 1):
+        r, g, b = colorsys.hsv_to_rgb((v * 0.618033988749895) % 1.0, 0.65, 0.95)
+        colours.append({"label-value": v, "rgba": [int(255 * r), int(255 * g), int(255 * b), 255]})
+    return colours
+
+
+def _write_multiscale(group, arr, geo: dict[str, Any], *, name: str, labels: bool) -> tuple[dict[str, Any], int]:
+    """The pyramid of ``arr`` as arrays ``0``, ``1``, ... of ``group`` with its ``multiscales``; the levels."""
+    import dask.array as da
+
+    levels = _levels(arr, labels=labels)
+    datasets = []
+    for i, level in enumerate(levels):
+        factor = 2 ** i
+        scale = [s * factor for s in geo["scale"]]
+        translation = [t + (s * factor - s) / 2 for t, s in zip(geo["translation"], geo["scale"], strict=True)]
+        target = group.create_array(str(i), shape=level.shape, dtype=level.dtype, fill_value=0,
+                                    chunks=tuple(min(64, s) for s in level.shape),
+                                    dimension_names=tuple(geo["axes"]))
+        da.to_zarr(level.rechunk(target.chunks), target, compute=True)
+        datasets.append({"path": str(i), "coordinateTransformations": [
+            {"type": "scale", "scale": scale}, {"type": "translation", "translation": translation}]})
+    entry = ngff_multiscale("0", axes=geo["axes"], scale=geo["scale"], unit=geo["unit"] or "millimeter",
+                            name=name)
+    entry["datasets"] = datasets
+    return entry, len(levels)
+
+
+def write_ngff(out: Path, image, geo: dict[str, Any], *, name: str, labels: Mapping[str, Any] | None = None) -> Path:
+    """An OME-Zarr (NGFF 0.5, zarr v3) of a 3D ``image`` (a zarr array) with its pyramid, and
+    ``labels`` (``{name: zarr array}`` of the same shape) as its ``labels/`` with colours.
+
+    Levels are computed chunk by chunk (dask); each group holds one multiscale; the arrays carry
+    ``dimension_names``. napari opens the result with napari-ome-zarr.
+    """
+    import dask.array as da
+    import zarr
+
+    if image.ndim != 3 or len(geo["axes"]) != 3:
+        raise ArtifactError(f"{out}: .ome.zarr holds a 3D volume; this array has shape {list(image.shape)}; "
+                            "use .zarr")
+    if out.exists():
+        raise ArtifactError(f"{out}: already exists; choose a new path")
+    root = zarr.open_group(str(out), mode="w", zarr_format=3)
+    entry, _ = _write_multiscale(root, image, geo, name=name, labels=False)
+    root.attrs["ome"] = {"version": "0.5", "multiscales": [entry]}
+    if labels:
+        holder = root.create_group("labels")
+        holder.attrs["ome"] = {"version": "0.5", "labels": list(labels)}
+        for label_name, arr in labels.items():
+            if tuple(arr.shape) != tuple(image.shape):
+                raise ArtifactError(f"{out}: labels {label_name!r} of shape {list(arr.shape)} do not match the "
+                                    f"image's {list(image.shape)}")
+            g = holder.create_group(label_name)
+            lentry, _ = _write_multiscale(g, arr, geo, name=label_name, labels=True)
+            n = int(da.from_zarr(arr).max().compute())
+            g.attrs["ome"] = {"version": "0.5", "multiscales": [lentry],
+                              "image-label": {"version": "0.5", "colors": _palette(n), "source": {"image": "../../"}}}
+    return out

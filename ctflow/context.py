@@ -239,8 +239,9 @@ class StageContext:
         dtype = np.dtype(dtype or data.dtype)
         zchunks = tuple(chunks) if chunks is not None else self.default_chunks(data.shape)
         zchunks = tuple(max(1, min(int(c), int(s))) for c, s in zip(zchunks, data.shape, strict=True)) if data.ndim else ()
+        names = tuple(image["axes"]) if image is not None and len(image["axes"]) == data.ndim else None
         arr = parent.create_array(leaf, shape=data.shape, chunks=zchunks or None, dtype=dtype,
-                                  fill_value=0, overwrite=True)
+                                  fill_value=0, overwrite=True, dimension_names=names)
         if attrs:
             arr.attrs.update(dict(attrs))
         if isinstance(data, np.ndarray):

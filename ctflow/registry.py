@@ -87,6 +87,10 @@ class Task:
     #: the metrics (dotted names inside the stage's metrics) that summarise it:
     #: sweeps show these first
     headline: tuple[str, ...] = ()
+    #: the input whose image this task's main array labels (0 background, 1, 2, ... its objects):
+    #: ``ctflow export WORKFLOW STAGE -o x.ome.zarr`` then writes that image with these labels as
+    #: its NGFF ``labels/``
+    labels_of: str | None = None
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
     description: str = ""

@@ -115,12 +115,31 @@ class Workflow:
     def export(self, stage: str, out: str | Path) -> list[Path]:
         path = self.artifact_path(stage)
         out = Path(out)
+        if out.name.lower().endswith(".ome.zarr"):
+            return [self._export_ngff(stage, out)]
         own = self.config.stages[stage].task.exporters.get(out.suffix.lower())
         if own is not None:
             out.parent.mkdir(parents=True, exist_ok=True)
             return [Path(p) for p in own(path, out)]
         return artifacts.export_artifact(path, self.config.stages[stage].storage, Path(out),
                                          what=f"stage {stage!r}")
+
+    def _export_ngff(self, stage: str, out: Path) -> Path:
+        """An OME-Zarr (NGFF 0.5) image with its pyramid; a labelling task's stage writes the image it
+        labels (:attr:`Task.labels_of`) with its labels as the image's ``labels/``."""
+        spec = self.config.stages[stage]
+        if spec.storage != "zarr":
+            raise ArtifactError(f"{out}: stage {stage!r} makes a {spec.storage} artifact; "
+                                          "only volumes export as .ome.zarr")
+        group = self.artifact(stage)
+        name = artifacts.main_array_name(group)
+        source = spec.task.labels_of and spec.inputs.get(spec.task.labels_of)
+        if not source:
+            return artifacts.write_ngff(out, group[name], artifacts.image_geometry(group, name), name=stage)
+        image = self.artifact(source)
+        image_name = artifacts.main_array_name(image)
+        return artifacts.write_ngff(out, image[image_name], artifacts.image_geometry(image, image_name),
+                                    name=source, labels={stage: group[name]})
 
     def _check(self, stage: str) -> None:
         if stage not in self.config.stages:

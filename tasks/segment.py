@@ -319,6 +319,7 @@ task = Task(
     inputs={"input": "zarr/volume"},
     output="zarr/labels",
     run=run,
+    labels_of="input",
     headline=("score.min_object_dice", "score.merged", "score.split", "objects"),
     description="morphological watershed (2D or 3D) with corrections as data, scored against the truth",
 )
