@@ -317,6 +317,58 @@ EXPORTS = {
 }
 
 
+#: mesh formats that hold node and element sets as such (meshio writes them there)
+SET_FORMATS = (".inp", ".msh", ".med")
+#: mesh formats that hold named data arrays (VTK's, XDMF): sets become arrays there
+ARRAY_FORMATS = (".vtu", ".vtk", ".xdmf")
+
+
+def sets_as_arrays(mesh, *, keep: bool = True):
+    """A copy of ``mesh`` for formats without sets: each node set as a 0/1 point array ``set_<name>``, each
+    element set as a 0/1 cell array ``set_<name>`` unless an integer cell array already says it (such as
+    ``label == 2`` for the set ``label-2``); with ``keep=False`` (PLY, STL, ...) the sets are left out.
+
+    meshio would otherwise fold all node sets into one array named after all of them joined.
+    """
+    import meshio
+    import numpy as np
+
+    point_data = dict(mesh.point_data)
+    cell_data = {k: list(v) for k, v in mesh.cell_data.items()}
+    if keep:
+        for name, idx in (mesh.point_sets or {}).items():
+            flag = np.zeros(len(mesh.points), np.uint8)
+            flag[np.asarray(idx, dtype=np.int64)] = 1
+            point_data[f"set_{name}"] = flag
+        for name, blocks in (mesh.cell_sets or {}).items():
+            flags = []
+            for block, idx in zip(mesh.cells, blocks, strict=False):
+                flag = np.zeros(len(block.data), np.uint8)
+                flag[np.asarray(idx if idx is not None else [], dtype=np.int64)] = 1
+                flags.append(flag)
+            if not _said_by(flags, cell_data):
+                cell_data[f"set_{name}"] = flags
+    return meshio.Mesh(mesh.points, mesh.cells, point_data=point_data, cell_data=cell_data,
+                       field_data=dict(mesh.field_data))
+
+
+def _said_by(flags, cell_data) -> bool:
+    """Whether some integer-valued cell array equals one value exactly on the cells flagged."""
+    import numpy as np
+
+    for arrays in cell_data.values():
+        if len(arrays) != len(flags):
+            continue
+        values = [np.asarray(a) for a in arrays]
+        if any(v.ndim != 1 or not np.all(np.mod(v, 1) == 0) for v in values):
+            continue
+        inside = np.concatenate([v[f == 1] for v, f in zip(values, flags, strict=True)])
+        if len(inside) and np.all(inside == inside[0]) and all(
+                np.array_equal(v == inside[0], f == 1) for v, f in zip(values, flags, strict=True)):
+            return True
+    return False
+
+
 def export_artifact(entry: Path, storage: str, out: Path, *, what: str = "the stage") -> list[Path]:
     """Write the artifact in the format that ``out``'s extension names."""
     ext = "".join(out.suffixes[-1:]).lower()
@@ -359,7 +411,7 @@ def export_artifact(entry: Path, storage: str, out: Path, *, what: str = "the st
         written = []
         for name, mesh in meshes.items():
             target = out if len(meshes) == 1 else out.with_name(f"{out.stem}_{name}{ext}")
-            meshio.write(target, mesh)
+            meshio.write(target, mesh if ext in SET_FORMATS else sets_as_arrays(mesh, keep=ext in ARRAY_FORMATS))
             written.append(target)
         return written
     table = open_table(entry)
