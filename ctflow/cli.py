@@ -172,6 +172,10 @@ def run(
             table.add_row(name, s.task, s.status + (f" ({s.error or s.note})" if s.error or s.note else ""),
                           f"{s.seconds:.2f}", s.key[:12])
         Console().print(table)
+        if result.ok:
+            from .summary import lines
+
+            print("\n".join(lines(wf, result)))
     if result.record_error:
         _err(result.record_error)
     if not result.ok:

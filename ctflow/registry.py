@@ -87,6 +87,9 @@ class Task:
     #: the metrics (dotted names inside the stage's metrics) that summarise it:
     #: sweeps show these first
     headline: tuple[str, ...] = ()
+    #: ``{what: path inside the entry}``: files a user opens in other programs (a ``.vtu`` for ParaView, a
+    #: deck for a solver), named at the end of ``ctflow run``
+    opens: Mapping[str, str] = field(default_factory=dict)
     #: the input whose image this task's main array labels (0 background, 1, 2, ... its objects):
     #: ``ctflow export WORKFLOW STAGE -o x.ome.zarr`` then writes that image with these labels as
     #: its NGFF ``labels/``

@@ -426,6 +426,8 @@ task = Task(
     output="mesh/fe",
     run=fem_stage,
     exporters={".inp": export_deck},
+    headline=("stiffness_N_per_mm", "reaction_force_N", "max_von_mises_MPa", "max_displacement_mm"),
+    opens={"ParaView (displacement, stress, von Mises)": "meshes/result.vtu", "CalculiX deck": DECK},
     uses_chunks=False,
     description="solve the hexahedral mesh (scikit-fem and/or CalculiX): displacement, stress, stiffness, modes",
 )

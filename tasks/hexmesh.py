@@ -772,6 +772,8 @@ task = Task(
     output="mesh/hex",
     run=run,
     exporters={".inp": export_inp, ".xdmf": export_xdmf},
+    headline=("elements", "min_scaled_jacobian"),
+    opens={"ParaView (scaled Jacobian)": "meshes/hex.vtu"},
     uses_chunks=False,
     description="all-hex meshes: a swept O-grid template along a spine, or smoothed voxels",
 )

@@ -443,6 +443,7 @@ task = Task(
     inputs={"input": "zarr/labels"},
     output="mesh/surface",
     run=surface_stage,
+    headline=("labels", "faces"),
     uses_chunks=False,
     description="one closed, checked triangle surface per label: chunked marching cubes, "
                 "smoothing, decimation",

@@ -93,3 +93,15 @@ def test_vtk_reads_clean_arrays_hexahedra_and_ctflows_scaled_jacobian(wf, tmp_pa
     points = _arrays(_read(out).GetPointData())
     flags = vtk_to_numpy(points["set_zmin"])
     assert set(np.unique(flags).tolist()) == {0, 1} and flags.sum() == len(wf.artifact(stage).point_sets["zmin"])
+
+
+def test_run_ends_by_saying_what_it_made(wf, cli):
+    r = cli("run", wf.config.path, "--scheduler", "sync")
+    assert r.returncode == 0, r.stderr
+    text = r.stdout
+    assert "results:" in text and "fe: stiffness_N_per_mm" in text and "mesh: elements" in text
+    assert str(wf.artifact_path("fe") / "meshes" / "result.vtu") in text
+    assert str(wf.artifact_path("fe") / "calculix" / "fem.inp") in text
+    assert f"ctflow dashboard {wf.config.path}" in text and "ctflow report" in text
+    r = cli("run", wf.config.path, "--scheduler", "sync", "--json")
+    assert r.returncode == 0 and "results:" not in r.stdout
