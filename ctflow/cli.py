@@ -323,7 +323,8 @@ def gc(
     json_: JsonOpt = False,
 ) -> None:
     """Remove store entries that no kept run uses, least recently used first."""
-    from .store import Store, parse_size
+    from .store import parse_size
+    from .stores import open_store
 
     if store is None:
         if workflow is None:
@@ -331,7 +332,7 @@ def gc(
         store_root = _load(workflow, None).config.store_url
     else:
         store_root = str(store)
-    st = Store(store_root)
+    st = open_store(store_root)
     if not st.root.is_dir():
         raise CtflowError(f"{st.root}: no such store")
     report = st.gc(keep_runs=keep_runs, max_size=parse_size(max_size) if max_size else None, dry_run=dry_run)

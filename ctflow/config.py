@@ -22,8 +22,9 @@ from typing import Any
 import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from .artifacts import kind_fits
 from .errors import RegistryError, WorkflowError
-from .registry import Params, Task, get_task, kind_fits
+from .registry import Params, Task, get_task
 
 OVERRIDE_SOURCE = "--set"
 RESERVED_STAGE_KEYS = ("task", "input", "inputs")

@@ -43,9 +43,9 @@ class InputArtifact:
         Walks the ``inputs`` recorded in each entry's meta.json, so a stage can
         reach, say, the scan that its volume came from without a slot for it.
         """
-        from .store import Store
+        from .stores import open_store
 
-        store = Store(self.path.parent.parent)
+        store = open_store(self.path.parent.parent)
         seen: set[str] = set()
         todo = [self]
         while todo:
@@ -66,10 +66,8 @@ class InputArtifact:
 
     def find_upstream(self, kind: str):
         """The nearest artifact (this one included) whose kind fits ``kind``, or None."""
-        from .registry import kind_fits
-
         for art in self.ancestors():
-            if kind_fits(art.kind, kind):
+            if artifacts.kind_fits(art.kind, kind):
                 return art
         return None
 

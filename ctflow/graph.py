@@ -14,6 +14,7 @@ from typing import Any
 from .config import WorkflowConfig
 from .keys import canonical, key_of, key_parts
 from .store import Store
+from .stores import open_store
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,7 @@ def plan(config: WorkflowConfig) -> dict[str, StagePlan]:
 def status(config: WorkflowConfig, plans: dict[str, StagePlan] | None = None) -> dict[str, dict[str, Any]]:
     """``cached``, ``stale`` (an older artifact of the stage exists) or ``missing``."""
     plans = plans or plan(config)
-    store = Store(config.store_url)
+    store = open_store(config.store_url)
     history = _history(store, config.workflow.name)
     out: dict[str, dict[str, Any]] = {}
     for name in config.order:
@@ -128,7 +129,7 @@ def explain(config: WorkflowConfig, stage: str, plans: dict[str, StagePlan] | No
     """Lines saying why ``stage`` is not cached (or that it is)."""
     plans = plans or plan(config)
     p = plans[stage]
-    store = Store(config.store_url)
+    store = open_store(config.store_url)
     indent = "  " * _depth
     if store.has(p.task, p.key):
         return [f"{indent}{stage} ({p.task}) is cached: {p.task}/{p.key[:12]}"]

@@ -13,9 +13,9 @@ atomic and S3 offers conditional writes (``If-None-Match: *`` to create only,
   ``verify`` needs no download and a changed, truncated or missing object is
   found.
 * **Locks** are objects with a lease: created with ``If-None-Match: *``,
-  renewed every :data:`~ctflow.store.HEARTBEAT_S` seconds with ``If-Match``
+  renewed every :data:`~ctflow.locks.HEARTBEAT_S` seconds with ``If-Match``
   on their last ETag, stale when not renewed for
-  :data:`~ctflow.store.STALE_AFTER_S` (by the store's clock) or when their
+  :data:`~ctflow.locks.STALE_AFTER_S` (by the store's clock) or when their
   process is gone (same host); a stale lock is deleted with ``If-Match``, so
   of two processes that find it stale only one takes it over.
 
@@ -28,130 +28,15 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import socket
-import threading
-import time
 import uuid
-from datetime import UTC, datetime
 from typing import Any
 
-from .errors import LockTimeout, StoreError
+from .errors import StoreError
+from .locks import ObjectLock, now_iso
 from .paths import as_path, rmtree
-from .store import (
-    HEARTBEAT_S,
-    META,
-    META_FORMAT,
-    RESERVED,
-    STALE_AFTER_S,
-    Store,
-    _process_start,
-    holder_process_gone,
-    now_iso,
-)
+from .store import META, META_FORMAT, RESERVED, Store
 
-_PRECONDITION = (FileExistsError, OSError)
-
-
-class ObjectLock:
-    """An exclusive lock on one entry of an object store: an object with a lease."""
-
-    def __init__(self, fs, path):
-        self.fs = fs
-        self.path = path
-        self.bucket, self.key, _ = fs.split_path(path.path)
-        self.token = uuid.uuid4().hex
-        self.etag: str | None = None
-        self.waited = 0.0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def _body(self) -> bytes:
-        return json.dumps({"token": self.token, "pid": os.getpid(), "host": socket.gethostname(),
-                           "process_start": _process_start(os.getpid()), "since": now_iso(),
-                           "renewed": time.time(), "lease_s": STALE_AFTER_S}).encode()
-
-    def _put(self, **condition) -> str:
-        return self.fs.call_s3("put_object", Bucket=self.bucket, Key=self.key, Body=self._body(),
-                               **condition)["ETag"]
-
-    def _try_create(self) -> bool:
-        try:
-            self.etag = self._put(IfNoneMatch="*")
-        except FileExistsError:
-            return False
-        return True
-
-    def holder(self) -> tuple[dict[str, Any], str, float] | None:
-        """The lock's content, ETag and age in seconds (by the store's clock), or None."""
-        try:
-            info = self.fs.info(self.path.path)
-            body = json.loads(self.fs.cat_file(self.path.path))
-        except (FileNotFoundError, ValueError):
-            return None
-        age = (datetime.now(UTC) - info["LastModified"]).total_seconds()
-        return body, info["ETag"], age
-
-    def is_stale(self) -> tuple[bool, str, str | None]:
-        seen = self.holder()
-        if seen is None:
-            return False, "gone", None
-        info, etag, age = seen
-        gone = holder_process_gone(info)
-        if gone:
-            return True, gone, etag
-        if age > STALE_AFTER_S:
-            return True, f"no renewal for {age:.0f} s", etag
-        return False, "held", etag
-
-    def _break(self, etag: str) -> None:
-        # only if it is still the lock we judged stale: a renewal changes its ETag
-        with contextlib.suppress(*_PRECONDITION):
-            self.fs.call_s3("delete_object", Bucket=self.bucket, Key=self.key, IfMatch=etag)
-
-    def acquire(self, timeout: float | None = None) -> None:
-        start = time.monotonic()
-        delay = 0.05
-        while not self._try_create():
-            stale, _why, etag = self.is_stale()
-            if stale and etag is not None:
-                self._break(etag)
-                continue
-            if timeout is not None and time.monotonic() - start > timeout:
-                seen = self.holder()
-                info = seen[0] if seen else {}
-                raise LockTimeout(f"{self.path}: held by pid {info.get('pid')} on {info.get('host')} "
-                                  f"since {info.get('since')}; gave up after {timeout:.0f} s")
-            time.sleep(delay)
-            delay = min(delay * 1.5, 0.5)
-        self.waited = time.monotonic() - start
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._renew, name=f"ctflow-lock-{self.path.name}", daemon=True)
-        self._thread.start()
-
-    def _renew(self) -> None:
-        while not self._stop.wait(HEARTBEAT_S):
-            try:
-                self.etag = self._put(IfMatch=self.etag)
-            except _PRECONDITION:
-                return  # taken over after a lapse: nothing of ours to renew
-            except Exception:  # the store unreachable for a moment: try again at the next beat
-                continue
-
-    def release(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-        if self.etag is not None:
-            with contextlib.suppress(*_PRECONDITION):
-                self.fs.call_s3("delete_object", Bucket=self.bucket, Key=self.key, IfMatch=self.etag)
-
-    def __enter__(self) -> ObjectLock:
-        self.acquire()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.release()
+__all__ = ["ObjectStore"]
 
 
 class ObjectStore(Store):

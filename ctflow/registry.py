@@ -47,24 +47,6 @@ class Params(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def kind_fits(produced: str, accepted: str | tuple[str, ...]) -> bool:
-    """Whether an artifact of kind ``produced`` fits a slot that takes ``accepted``.
-
-    Kinds are paths such as ``zarr/volume``; a slot that takes ``zarr`` takes
-    every zarr kind, and ``*`` takes anything.
-
-    >>> kind_fits("zarr/volume", "zarr")
-    True
-    >>> kind_fits("mesh", ("zarr/volume", "zarr/labels"))
-    False
-    """
-    options = (accepted,) if isinstance(accepted, str) else tuple(accepted)
-    for option in options:
-        if option == "*" or produced == option or produced.startswith(option + "/"):
-            return True
-    return False
-
-
 @dataclass(frozen=True)
 class Task:
     """One registered task: see the module docstring."""

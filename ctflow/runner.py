@@ -33,7 +33,9 @@ from typing import Any
 from .config import WorkflowConfig
 from .errors import WorkflowError
 from .graph import StagePlan, plan
-from .store import Store, now_iso
+from .locks import now_iso
+from .store import Store
+from .stores import open_store
 
 LIBRARIES = ("ctflow", "numpy", "scipy", "dask", "distributed", "zarr", "numcodecs", "scikit-image",
              "pydantic", "meshio", "pymeshlab", "numba", "scikit-fem")
@@ -63,7 +65,7 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
     from .registry import get_task
 
     task_name, key, stage = job["task"], job["key"], job["stage"]
-    store = Store(job["store"])
+    store = open_store(job["store"])
     base = {"stage": stage, "task": task_name, "key": key,
             "artifact": str(store.entry_path(task_name, key))}
     for up in upstream:
@@ -298,7 +300,7 @@ def _prepare(config: WorkflowConfig, only: list[str], force: list[str], schedule
     for s in force:
         forced.update(config.downstream(s))
     forced &= set(selected)
-    store = Store(config.store_url)
+    store = open_store(config.store_url)
     store.root.mkdir(parents=True, exist_ok=True)
     run_id = store.new_run_id()
     record = {"id": run_id, "workflow": config.workflow.name, "file": str(config.path), "started": now_iso(),

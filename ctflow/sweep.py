@@ -23,7 +23,7 @@ from typing import Any
 from .config import load_workflow, parse_value
 from .errors import WorkflowError
 from .runner import run_many
-from .store import Store
+from .stores import open_store
 
 PARAM_SOURCE = "--param"
 
@@ -218,7 +218,7 @@ def sweep(path: str | Path, params: Mapping[str, Sequence[Any]] | None = None, *
     out = SweepResult(base.workflow.name, {k: list(v) for k, v in params.items()},
                       headline=[f"{name}.{h}" for name in base.order for h in base.stages[name].task.headline])
     for combo, config, result in zip(combos, configs, results, strict=True):
-        store = Store(config.store_url)
+        store = open_store(config.store_url)
         metrics: dict[str, Any] = {}
         for name, st in result.stages.items():
             meta = store.meta(st.task, st.key)
@@ -233,9 +233,10 @@ def sweep(path: str | Path, params: Mapping[str, Sequence[Any]] | None = None, *
         })
     out.seconds = time.perf_counter() - t0
     # kept in the store too, where the dashboard and the report find it
-    from .store import atomic_write_text, now_iso
+    from .locks import now_iso
+    from .store import atomic_write_text
 
-    out_dir = Store(base.store_url).root / "sweeps"
-    atomic_write_text(out_dir / f"{Store(base.store_url).new_run_id()}.json",
+    out_dir = open_store(base.store_url).root / "sweeps"
+    atomic_write_text(out_dir / f"{open_store(base.store_url).new_run_id()}.json",
                       json.dumps({**out.to_json(), "finished": now_iso()}, indent=1))
     return out

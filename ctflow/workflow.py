@@ -10,6 +10,7 @@ from . import artifacts, graph, runner
 from .config import WorkflowConfig, load_workflow
 from .errors import ArtifactError, WorkflowError
 from .store import Store
+from .stores import open_store
 
 
 class Workflow:
@@ -39,7 +40,7 @@ class Workflow:
 
     @property
     def store(self) -> Store:
-        return Store(self.config.store_url)
+        return open_store(self.config.store_url)
 
     def plans(self) -> dict[str, graph.StagePlan]:
         if self._plans is None:

@@ -39,8 +39,10 @@ from urllib.parse import parse_qs, urlparse
 from .. import artifacts, graph
 from ..config import RESERVED_STAGE_KEYS, _strip_optional, explain_validation, load_workflow
 from ..errors import ArtifactError, CorrectionError, CtflowError, WorkflowError
+from ..locks import Lock
 from ..render import COLOURS, layers
-from ..store import Lock, Store
+from ..store import Store
+from ..stores import open_store
 from . import previews
 
 STATIC = Path(__file__).parent / "static"
@@ -163,7 +165,7 @@ def find_sweeps(config, extra: Sequence[Path] = ()) -> list[dict[str, Any]]:
     """Sweep results of this workflow: ``extra`` files, ``<store>/sweeps/*.json``, and
     JSON results beside the workflow file (what ``ctflow sweep -o results.csv`` writes)."""
     candidates = [Path(p) for p in extra]
-    sdir = Store(config.store_url).root / "sweeps"
+    sdir = open_store(config.store_url).root / "sweeps"
     if sdir.is_dir():
         candidates += sorted(sdir.glob("*.json"))
     candidates += sorted(config.directory.glob("*.json"))
@@ -275,7 +277,7 @@ class DashboardState:
 
     @property
     def store(self) -> Store:
-        return Store(self.config.store_url)
+        return open_store(self.config.store_url)
 
     def plans(self) -> dict[str, graph.StagePlan]:
         with self.lock:

@@ -187,9 +187,9 @@ def test_slurm_cluster_from_the_workflow_table_submits_jobs_and_cancels_them(wri
     assert proc.returncode == 0, proc.stderr[-3000:]
     stages = json.loads(proc.stdout)["stages"]
     assert {n: s["status"] for n, s in stages.items()} == {"a": "computed", "b": "computed"}
-    from ctflow.store import Store
+    from ctflow.stores import open_store
 
-    run = Store(tmp_path / "store").runs()[-1]
+    run = open_store(tmp_path / "store").runs()[-1]
     assert run["cluster"]["scheduler"].startswith("tcp://127.0.0.1:")
     submitted = (bin_dir / "submitted").read_text().split()
     assert len(submitted) == 2  # two jobs, one worker each

@@ -72,7 +72,7 @@ def _statuses(proc) -> dict[str, str]:
 
 def test_quick_workflow_on_s3_computes_then_is_cached_and_reads_back(s3, tmp_path, cli):
     from ctflow import Workflow
-    from ctflow.store import Store
+    from ctflow.stores import open_store
 
     url = f"s3://{BUCKET}/runs/quick"
     text = (Path(__file__).parents[2] / "workflows" / "quick.toml").read_text()
@@ -86,7 +86,7 @@ def test_quick_workflow_on_s3_computes_then_is_cached_and_reads_back(s3, tmp_pat
 
     # nothing was written locally: the entries are objects under the prefix
     assert not (tmp_path / ".ctflow").exists()
-    store = Store(url)
+    store = open_store(url)
     wf = Workflow.load(wf_file)
     entries = {(e.task, e.key) for e in store.entries()}
     assert len(entries) == len(first)
@@ -121,11 +121,10 @@ def test_quick_workflow_on_s3_computes_then_is_cached_and_reads_back(s3, tmp_pat
 
 
 def test_object_locks_are_exclusive_leased_and_taken_over_when_stale(s3, monkeypatch):
-    from ctflow import objstore
-    from ctflow import store as store_mod
-    from ctflow.store import Store
+    from ctflow import locks
+    from ctflow.stores import open_store
 
-    st = Store(f"s3://{BUCKET}/locks-test")
+    st = open_store(f"s3://{BUCKET}/locks-test")
     first = st.lock("task", "k1")
     first.acquire()
     try:
@@ -150,8 +149,7 @@ def test_object_locks_are_exclusive_leased_and_taken_over_when_stale(s3, monkeyp
 
     # a lease not renewed for STALE_AFTER_S (another host) is taken over; a renewed one is not
     # (S3 keeps LastModified to the second: a lease of 3 s reads as 2-3 s at once)
-    monkeypatch.setattr(objstore, "STALE_AFTER_S", 3.0)
-    monkeypatch.setattr(store_mod, "STALE_AFTER_S", 3.0)
+    monkeypatch.setattr(locks, "STALE_AFTER_S", 3.0)
     body = json.dumps({"token": "elsewhere", "pid": 1, "host": "another-host", "process_start": 0.0})
     st.fs.pipe_file(st.lock_path("task", "k3").path, body.encode())
     lapsed = st.lock("task", "k3")
@@ -170,9 +168,9 @@ def test_object_locks_are_exclusive_leased_and_taken_over_when_stale(s3, monkeyp
 
 
 def test_a_killed_writer_leaves_no_entry_and_gc_clears_its_objects(s3):
-    from ctflow.store import Store
+    from ctflow.stores import open_store
 
-    st = Store(f"s3://{BUCKET}/gc-test")
+    st = open_store(f"s3://{BUCKET}/gc-test")
     lock = st.lock("task", "abc")
     lock.acquire()
     entry = st.begin("task", "abc")

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from ctflow import Workflow
-from ctflow.store import Lock, Store
+from ctflow.locks import Lock
+from ctflow.stores import open_store
 
 KILL = """
 [workflow]
@@ -128,7 +129,7 @@ def test_live_lock_makes_others_wait(tmp_path):
 
 
 def test_lock_without_heartbeat_is_stale(tmp_path, monkeypatch):
-    import ctflow.store as st
+    import ctflow.locks as st
 
     path = tmp_path / "l.lock"
     path.write_text(json.dumps({"token": "x", "pid": 1, "host": "another-host"}))
@@ -139,7 +140,7 @@ def test_lock_without_heartbeat_is_stale(tmp_path, monkeypatch):
 
 
 def test_entry_without_meta_does_not_exist(tmp_path):
-    store = Store(tmp_path)
+    store = open_store(tmp_path)
     d = store.entry_path("t", "k")
     d.mkdir(parents=True)
     (d / "data.bin").write_bytes(b"partial")
@@ -306,3 +307,20 @@ def test_four_concurrent_runs_with_overlapping_workflows(write_workflow, tmp_pat
     assert set(computed.values()) == {1}, computed
     keys = {s["key"] for d in docs for s in d["stages"].values()}
     assert set(computed) == keys
+
+
+def test_open_store_picks_the_implementation_and_the_interface_is_abstract(tmp_path):
+    from ctflow.errors import StoreError
+    from ctflow.localstore import LocalStore
+    from ctflow.objstore import ObjectStore
+    from ctflow.store import Store
+
+    local = open_store(tmp_path / "s")
+    assert type(local) is LocalStore and isinstance(local, Store) and local.root == (tmp_path / "s").resolve()
+    assert type(open_store(f"file://{tmp_path}/t")) is LocalStore
+    remote = open_store("s3://bucket/prefix")
+    assert type(remote) is ObjectStore and remote.url.startswith("s3://bucket/prefix")
+    with pytest.raises(TypeError, match="abstract"):
+        Store()
+    with pytest.raises(StoreError, match="unknown scheme.*s3://bucket/prefix"):
+        open_store("gs://bucket/prefix")
