@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from . import artifacts
-from .errors import ArtifactError
+from .errors import ArtifactError, StageError
 
 
 @dataclass
@@ -95,6 +95,32 @@ class InputArtifact:
         return da.from_zarr(arr)
 
 
+def _dotted(params: Any, key: str) -> tuple[bool, Any]:
+    """``(True, value)`` of a dotted key inside a parameter model, or ``(False, None)``."""
+    value = params
+    for part in key.split("."):
+        if isinstance(value, Mapping) and part in value:
+            value = value[part]
+        elif hasattr(value, part):
+            value = getattr(value, part)
+        else:
+            return False, None
+    return True, value
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """A parameter's value as it reads in TOML, cut at ``limit`` characters."""
+    import json
+
+    if hasattr(value, "model_dump"):
+        value = value.model_dump(exclude_none=True)
+    try:
+        text = json.dumps(value, default=str) if not isinstance(value, str) else repr(value)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _block_slices(chunks: Sequence[Sequence[int]]) -> list[tuple[slice, ...]]:
     edges = []
     for c in chunks:
@@ -126,10 +152,32 @@ class StageContext:
     scheduler: str  # "distributed" | "threads" | "sync"
     workflow_dir: Path
     run_id: str = ""
+    #: the workflow file the stage comes from (its name starts every :meth:`fail` message)
+    workflow_file: str = ""
     metrics: dict[str, Any] = field(default_factory=dict)
     _store: Any = None
     _group: Any = None
     _last_progress: float = 0.0
+
+    # ------------------------------------------------------------ errors
+
+    def fail(self, message: str, *, key: str | None = None) -> StageError:
+        """The error to raise when the stage cannot go on: one line naming file, stage and key.
+
+        ``key`` is the dotted parameter at fault (``"beam_hardening.coefficients"``); its
+        value is shown when the parameters hold it. ``message`` says what is wrong and
+        what would be accepted.
+
+        >>> ctx.fail("needs a parallel-beam scan; use 'fbp'", key="algorithm")  # doctest: +SKIP
+        StageError("quick.toml: stage 'recon' (reconstruct): stages.recon.algorithm = 'gridrec': needs ...")
+        """
+        where = f"{Path(self.workflow_file).name or 'the workflow file'}: stage {self.stage!r} ({self.task})"
+        if key is not None:
+            where += f": stages.{self.stage}.{key}"
+            found, value = _dotted(self.params, key)
+            if found:
+                where += f" = {_short(value)}"
+        return StageError(f"{where}: {message}")
 
     # ------------------------------------------------------------ progress
 

@@ -69,6 +69,12 @@ class Task:
     #: the metrics (dotted names inside the stage's metrics) that summarise it:
     #: sweeps show these first
     headline: tuple[str, ...] = ()
+    #: mesh cell or point fields (names, or parts of names) that measure element
+    #: quality: the report shows their histogram
+    quality_fields: tuple[str, ...] = ()
+    #: mesh fields that hold stresses: the report draws the mesh coloured by
+    #: them, and the dashboard colours by the first of them it finds
+    stress_fields: tuple[str, ...] = ()
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
     description: str = ""

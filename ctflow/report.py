@@ -4,11 +4,14 @@ The report holds the stage graph and every stage's parameters and metrics,
 then one section per kind of artifact the workflow has: slice pictures of its
 volumes and labels (labels over the nearest volume of their shape), the
 histograms of its zarr groups, pictures of its surfaces and meshes, the
-histogram of a mesh-quality cell field (``scaled_jacobian``), pictures
-coloured by a stress field (``von_mises``), its tables (an FE summary, say)
+histograms of the mesh fields that a stage's task declares as quality fields
+(:attr:`ctflow.Task.quality_fields`), pictures coloured by those it declares as
+stresses (:attr:`ctflow.Task.stress_fields`), its tables (an FE summary, say)
 and its sweep results. Each section appears only when the workflow has such
 artifacts. Pictures are PNG inlined as base64, so a reviewer reads it offline.
-Like the dashboard, it reads one slice of a volume at a time.
+Like the dashboard, it reads one slice of a volume at a time. The page is
+``templates/report.html`` (a :class:`string.Template`); each section is made by
+one function here.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import string
 import tempfile
 from collections.abc import Mapping
 from datetime import UTC, datetime
@@ -26,23 +30,20 @@ from . import artifacts
 from .errors import ArtifactError, CtflowError
 from .render import COLOURS, draw
 
-#: cell or point fields shown as a quality histogram, and as a stress picture
-QUALITY_FIELDS = ("scaled_jacobian",)
-STRESS_FIELDS = ("von_mises",)
+#: the page: ``templates/report.html``, a :class:`string.Template` whose fields are the sections
+PAGE = string.Template((Path(__file__).parent / "templates" / "report.html").read_text(encoding="utf-8"))
 
-CSS = """
-body { font: 14px/1.45 system-ui, Helvetica, Arial, sans-serif; color: #222; max-width: 1100px; margin: 1.5em auto; padding: 0 1em; }
-h1 { font-size: 1.5em; } h2 { font-size: 1.2em; border-bottom: 1px solid #ccd; padding-bottom: .2em; margin-top: 2em; }
-h3 { font-size: 1em; margin: 1.2em 0 .4em; }
-table { border-collapse: collapse; font-size: 13px; margin: .4em 0; }
-th, td { border: 1px solid #ccd; padding: 2px 7px; text-align: left; vertical-align: top; }
-th { background: #f1f3f6; }
-code, pre { font: 12px/1.35 ui-monospace, Menlo, monospace; }
-pre { background: #f5f6f8; padding: .5em; overflow: auto; }
-img { max-width: 100%; }
-.muted { color: #667; }
-.status { padding: 0 .4em; border: 1px solid #555; border-radius: 3px; }
-"""
+STAGE_ROW = string.Template(
+    '<tr><td><b>$stage</b></td><td>$task</td><td>$kind</td>'
+    '<td><span class="status" style="background:$colour">$status</span></td>'
+    "<td><code>$key</code></td><td>$seconds</td><td>$size</td></tr>")
+STAGE_TABLE = string.Template(
+    "<table><tr><th>stage</th><th>task</th><th>kind</th><th>status</th><th>key</th><th>seconds</th>"
+    "<th>size</th></tr>\n$rows\n</table>")
+PARAMETERS = string.Template(
+    "<h3>$stage <span class='muted'>($task; inputs: $inputs)</span></h3>\n<pre>$params</pre>$metrics")
+FIGURE = string.Template("<h3>$title</h3>$body")
+SECTION = string.Template("<h2>$title</h2>$intro\n$body")
 
 
 def _e(text: Any) -> str:
@@ -91,58 +92,42 @@ def _graph_png(config, states) -> bytes:
         return out.read_bytes()
 
 
-def build_report(wf, *, sweeps: list[Path] | tuple = ()) -> str:
-    """The report of a loaded :class:`ctflow.Workflow`, as HTML text."""
-    from .dashboard import previews
-    from .dashboard.server import find_sweeps, nearest_volume
+def _section(title: str, parts: list[str], intro: str = "") -> str:
+    return SECTION.substitute(title=title, intro=intro, body="\n".join(parts)) if parts else ""
 
-    config = wf.config
-    plans = wf.plans()
-    states = wf.status()
-    store = wf.store
-    cached = [s for s in config.order if states[s]["status"] == "cached"]
-    body: list[str] = []
-    add = body.append
-    now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
-    add(f"<h1>ctflow report: {_e(config.workflow.name)}</h1>")
-    add(f'<p class="muted">workflow file <code>{_e(config.path)}</code>, store <code>{_e(config.store_url)}</code>, '
-        f"written {now}.</p>")
-    if config.workflow.description:
-        add(f"<p>{_e(config.workflow.description)}</p>")
 
-    # ------------------------------------------------------------ graph and parameters
-    add("<h2>Stages</h2>")
-    add(_img(_graph_png(config, states), "the stage graph"))
-    add("<table><tr><th>stage</th><th>task</th><th>kind</th><th>status</th><th>key</th><th>seconds</th>"
-        "<th>size</th></tr>")
-    metas: dict[str, dict[str, Any]] = {}
+def _stage_table(config, states, store) -> tuple[str, dict[str, dict[str, Any]]]:
+    """The table of stages, and the metadata of those computed for their current keys."""
+    rows, metas = [], {}
     for name in config.order:
         st = states[name]
         meta = store.meta(st["task"], st["key"]) if st["status"] == "cached" else None
         if meta is not None:
             metas[name] = meta
-        colour = COLOURS.get(st["status"], "#fff")
-        add(f"<tr><td><b>{_e(name)}</b></td><td>{_e(st['task'])}</td><td>{_e(config.stages[name].kind)}</td>"
-            f'<td><span class="status" style="background:{colour}">{_e(st["status"])}</span></td>'
-            f"<td><code>{_e(st['key'][:16])}</code></td>"
-            f"<td>{_e(_fmt(meta['seconds'])) if meta else ''}</td>"
-            f"<td>{_e(_size(meta.get('size_bytes'))) if meta else ''}</td></tr>")
-    add("</table>")
-    missing = [s for s in config.order if s not in metas]
-    if missing:
-        add(f'<p class="muted">Not computed for their current keys (no pictures): {_e(", ".join(missing))}. '
-            f"Run <code>ctflow run {_e(config.path.name)}</code> first.</p>")
-    add("<h2>Parameters and metrics</h2>")
+        rows.append(STAGE_ROW.substitute(
+            stage=_e(name), task=_e(st["task"]), kind=_e(config.stages[name].kind),
+            colour=COLOURS.get(st["status"], "#fff"), status=_e(st["status"]), key=_e(st["key"][:16]),
+            seconds=_e(_fmt(meta["seconds"])) if meta else "", size=_e(_size(meta.get("size_bytes"))) if meta else ""))
+    return STAGE_TABLE.substitute(rows="\n".join(rows)), metas
+
+
+def _parameters(config, metas) -> str:
+    parts = []
     for name in config.order:
         spec = config.stages[name]
         inputs = ", ".join(f"{slot} ← {up}" for slot, up in spec.inputs.items()) or "none"
-        add(f"<h3>{_e(name)} <span class='muted'>({_e(spec.task.name)}; inputs: {_e(inputs)})</span></h3>")
-        add(f"<pre>{_e(json.dumps(spec.param_dict, indent=1))}</pre>")
         metrics = metas.get(name, {}).get("metrics")
-        if metrics:
-            add(_kv_table(metrics))
+        parts.append(PARAMETERS.substitute(stage=_e(name), task=_e(spec.task.name), inputs=_e(inputs),
+                                           params=_e(json.dumps(spec.param_dict, indent=1)),
+                                           metrics="\n" + _kv_table(metrics) if metrics else ""))
+    return "\n".join(parts)
 
-    # ------------------------------------------------------------ volumes, labels, histograms
+
+def _volume_sections(config, plans, store, cached) -> tuple[str, str]:
+    """Slices of every volume and label array (labels over the nearest volume), and histograms."""
+    from .dashboard import previews
+    from .dashboard.lookups import nearest_volume
+
     slices, hists = [], []
     for name in cached:
         spec = config.stages[name]
@@ -156,33 +141,46 @@ def build_report(wf, *, sweeps: list[Path] | tuple = ()) -> str:
             slices.append(f'<p class="muted">{_e(name)}: {_e(e)}</p>')
             continue
         for item in items:
-            if item["type"] in ("volume", "labels"):
-                arr = group[item["array"]]
-                title = f"{name}: {item['array']} {'×'.join(map(str, item['shape']))} {item['dtype']}"
-                if item["type"] == "labels":
-                    under = nearest_volume(config, plans, store, name, item["shape"])
-                    if under is not None:
-                        up = plans[under[0]]
-                        vol = artifacts.open_zarr(store.entry_path(up.task, up.key))[under[1]]
-                        title += f", over {under[0]}"
-                        png = previews.three_slices_png(vol, labels_arr=arr, spacing=item["spacing"], title=title)
-                    else:
-                        png = previews.three_slices_png(arr, labels_only=True, spacing=item["spacing"], title=title)
-                else:
-                    png = previews.three_slices_png(arr, spacing=item["spacing"], title=title)
-                slices.append(f"<h3>{_e(title)}</h3>" + _img(png, title))
+            if item["type"] not in ("volume", "labels"):
+                continue
+            arr = group[item["array"]]
+            title = f"{name}: {item['array']} {'×'.join(map(str, item['shape']))} {item['dtype']}"
+            under = nearest_volume(config, plans, store, name, item["shape"]) if item["type"] == "labels" else None
+            if under is not None:
+                up = plans[under[0]]
+                vol = artifacts.open_zarr(store.entry_path(up.task, up.key))[under[1]]
+                title += f", over {under[0]}"
+                png = previews.three_slices_png(vol, labels_arr=arr, spacing=item["spacing"], title=title)
+            else:
+                png = previews.three_slices_png(arr, labels_only=item["type"] == "labels", spacing=item["spacing"],
+                                                title=title)
+            slices.append(FIGURE.substitute(title=_e(title), body=_img(png, title)))
         for h in previews.histograms(group):
-            hists.append(f"<h3>{_e(name)}: {_e(h['name'])}</h3>"
-                         + _img(previews.histogram_png(h, title=f"{name}: {h['name']}"), h["name"]))
-    if slices:
-        add("<h2>Slices</h2><p class='muted'>The three central orthogonal slices; y and x slices with z upwards; "
-            "grey values windowed to the 0.5–99.5 percentiles.</p>")
-        body.extend(slices)
-    if hists:
-        add("<h2>Histograms</h2>")
-        body.extend(hists)
+            hists.append(FIGURE.substitute(title=f"{_e(name)}: {_e(h['name'])}",
+                                           body=_img(previews.histogram_png(h, title=f"{name}: {h['name']}"),
+                                                     h["name"])))
+    intro = ("<p class='muted'>The three central orthogonal slices; y and x slices with z upwards; "
+             "grey values windowed to the 0.5–99.5 percentiles.</p>")
+    return _section("Slices", slices, intro), _section("Histograms", hists)
 
-    # ------------------------------------------------------------ meshes
+
+def _quality_figure(name: str, field: str, values) -> str:
+    stats = {"cells": int(values.size), "min": float(values.min()), "mean": float(values.mean()),
+             "max": float(values.max()), "below 0.2": int((values < 0.2).sum()), "below 0.5": int((values < 0.5).sum())}
+    from .dashboard import previews
+
+    return FIGURE.substitute(title=f"{_e(name)}: {_e(field)}",
+                             body=_kv_table(stats) + _img(previews.values_histogram_png(values, field), field))
+
+
+def _mesh_sections(config, plans, store, cached) -> tuple[str, str, list[str]]:
+    """Pictures of every mesh, the histograms of its quality fields, and its stress pictures.
+
+    Which fields are quality and which stresses, each stage's task says
+    (:attr:`ctflow.Task.quality_fields`, :attr:`ctflow.Task.stress_fields`).
+    """
+    from .dashboard import previews
+
     surfaces, quality, stress = [], [], []
     for name in cached:
         spec = config.stages[name]
@@ -197,68 +195,81 @@ def build_report(wf, *, sweeps: list[Path] | tuple = ()) -> str:
         surf = previews.mesh_surface(meshes)
         counts = ", ".join(f"{n} {t}" for t, n in surf["cells"].items())
         title = f"{name}: {len(meshes)} mesh{'es' if len(meshes) != 1 else ''} ({counts})"
-        surfaces.append(f"<h3>{_e(title)}</h3>" + _img(previews.mesh_picture_png(surf, "label", title=f"{name}, by label"),
-                                                         title))
+        surfaces.append(FIGURE.substitute(
+            title=_e(title), body=_img(previews.mesh_picture_png(surf, "label", title=f"{name}, by label"), title)))
         for field in surf["fields"]:
             low = field.lower()
-            if any(q in low for q in QUALITY_FIELDS):
+            if any(q in low for q in spec.task.quality_fields):
                 values = previews.cell_values(meshes, field)
                 if values is not None and values.size:
-                    stats = {"cells": int(values.size), "min": float(values.min()), "mean": float(values.mean()),
-                             "max": float(values.max()),
-                             "below 0.2": int((values < 0.2).sum()), "below 0.5": int((values < 0.5).sum())}
-                    quality.append(f"<h3>{_e(name)}: {_e(field)}</h3>" + _kv_table(stats)
-                                   + _img(previews.values_histogram_png(values, field), field))
-            if any(q in low for q in STRESS_FIELDS):
-                stress.append(f"<h3>{_e(name)}: coloured by {_e(field)}</h3>"
-                              + _img(previews.mesh_picture_png(surf, field, title=f"{name}: {field}"), field))
-    if surfaces:
-        add("<h2>Surfaces and meshes</h2><p class='muted'>Boundary faces, coloured by mesh (label) number; "
-            "large meshes are drawn with a random subset of faces.</p>")
-        body.extend(surfaces)
-    if quality:
-        add("<h2>Mesh quality</h2>")
-        body.extend(quality)
+                    quality.append(_quality_figure(name, field, values))
+            if any(q in low for q in spec.task.stress_fields):
+                stress.append(FIGURE.substitute(
+                    title=f"{_e(name)}: coloured by {_e(field)}",
+                    body=_img(previews.mesh_picture_png(surf, field, title=f"{name}: {field}"), field)))
+    intro = ("<p class='muted'>Boundary faces, coloured by mesh (label) number; "
+             "large meshes are drawn with a random subset of faces.</p>")
+    return _section("Surfaces and meshes", surfaces, intro), _section("Mesh quality", quality), stress
 
-    # ------------------------------------------------------------ tables (an FE summary), stress pictures
+
+def _results(config, plans, store, cached, stress: list[str]) -> str:
+    """The tables (an FE summary, say) and the stress pictures."""
     tables = []
     for name in cached:
         spec = config.stages[name]
         if spec.storage == "table":
             p = plans[name]
-            tables.append(f"<h3>{_e(name)} ({_e(spec.kind)})</h3>"
-                          + _table_html(artifacts.open_table(store.entry_path(p.task, p.key))))
-    if tables or stress:
-        add("<h2>Results</h2>")
-        body.extend(tables)
-        body.extend(stress)
+            tables.append(FIGURE.substitute(title=f"{_e(name)} ({_e(spec.kind)})",
+                                            body=_table_html(artifacts.open_table(store.entry_path(p.task, p.key)))))
+    return _section("Results", tables + stress)
 
-    # ------------------------------------------------------------ sweeps
-    found = find_sweeps(config, sweeps)
-    if found:
-        add("<h2>Sweeps</h2>")
-        for s in found:
-            doc = s["doc"]
-            keys = list(doc["sweep"])
-            grid = "; ".join(f"{k} = {', '.join(map(str, v))}" for k, v in doc["sweep"].items())
-            add(f"<h3>{_e(grid)} <span class='muted'>({len(doc['variants'])} variants, {_e(s['path'])})</span></h3>")
-            cols = [*keys, "status", *s["metrics"]]
-            add("<table><tr>" + "".join(f"<th>{_e(c)}</th>" for c in cols) + "</tr>")
-            for v in doc["variants"]:
-                cells = [v["params"].get(k, "") for k in keys] + [v.get("status", "")]
-                cells += [v.get("metrics", {}).get(m, "") for m in s["metrics"]]
-                add("<tr>" + "".join(f"<td>{_e(_fmt(c))}</td>" for c in cells) + "</tr>")
-            add("</table>")
-            png = previews.sweep_plot_png(doc)
-            if png:
-                add(_img(png, "sweep plot"))
 
+def _sweeps(config, sweeps) -> str:
+    from .dashboard import previews
+    from .dashboard.lookups import find_sweeps
+
+    parts = []
+    for s in find_sweeps(config, sweeps):
+        doc = s["doc"]
+        keys = list(doc["sweep"])
+        grid = "; ".join(f"{k} = {', '.join(map(str, v))}" for k, v in doc["sweep"].items())
+        parts.append(f"<h3>{_e(grid)} <span class='muted'>({len(doc['variants'])} variants, {_e(s['path'])})</span></h3>")
+        cols = [*keys, "status", *s["metrics"]]
+        rows = ["<tr>" + "".join(f"<th>{_e(c)}</th>" for c in cols) + "</tr>"]
+        for v in doc["variants"]:
+            cells = [v["params"].get(k, "") for k in keys] + [v.get("status", "")]
+            cells += [v.get("metrics", {}).get(m, "") for m in s["metrics"]]
+            rows.append("<tr>" + "".join(f"<td>{_e(_fmt(c))}</td>" for c in cells) + "</tr>")
+        parts.append("<table>" + "\n".join(rows) + "\n</table>")
+        png = previews.sweep_plot_png(doc)
+        if png:
+            parts.append(_img(png, "sweep plot"))
+    return _section("Sweeps", parts)
+
+
+def build_report(wf, *, sweeps: list[Path] | tuple = ()) -> str:
+    """The report of a loaded :class:`ctflow.Workflow`, as HTML text."""
+    config = wf.config
+    plans = wf.plans()
+    states = wf.status()
+    store = wf.store
+    cached = [s for s in config.order if states[s]["status"] == "cached"]
+    stage_table, metas = _stage_table(config, states, store)
+    missing = [s for s in config.order if s not in metas]
+    not_computed = (f'<p class="muted">Not computed for their current keys (no pictures): {_e(", ".join(missing))}. '
+                    f"Run <code>ctflow run {_e(config.path.name)}</code> first.</p>") if missing else ""
+    slices, histograms = _volume_sections(config, plans, store, cached)
+    meshes, quality, stress = _mesh_sections(config, plans, store, cached)
     versions = next(iter(metas.values()), {}).get("versions", {})
-    if versions:
-        add("<h2>Software</h2>" + _kv_table(versions))
-    return ("<!doctype html>\n<html lang='en'><head><meta charset='utf-8'>"
-            f"<title>ctflow report: {_e(config.workflow.name)}</title><style>{CSS}</style></head><body>\n"
-            + "\n".join(body) + "\n</body></html>\n")
+    description = config.workflow.description
+    return PAGE.substitute(
+        title=_e(config.workflow.name), workflow_file=_e(config.path), store=_e(config.store_url),
+        written=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        description=f"<p>{_e(description)}</p>" if description else "",
+        graph=_img(_graph_png(config, states), "the stage graph"), stage_table=stage_table,
+        not_computed=not_computed, parameters=_parameters(config, metas), slices=slices, histograms=histograms,
+        meshes=meshes, quality=quality, results=_results(config, plans, store, cached, stress),
+        sweeps=_sweeps(config, sweeps), software=_section("Software", [_kv_table(versions)]) if versions else "")
 
 
 def _size(n: Any) -> str:

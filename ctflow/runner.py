@@ -94,7 +94,8 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
                                              meta=meta)
             ctx = StageContext(stage=stage, task=task_name, key=key, params=params, path=tmp, inputs=inputs,
                                chunks=tuple(job["chunks"]), scheduler=job["scheduler"],
-                               workflow_dir=Path(job["workflow_dir"]), run_id=job["run_id"], _store=store)
+                               workflow_dir=Path(job["workflow_dir"]), run_id=job["run_id"], _store=store,
+                               workflow_file=job.get("workflow_file", ""))
             returned = task.run(ctx)
             metrics = {**ctx.metrics, **dict(returned or {})}
             seconds = time.perf_counter() - t0
@@ -260,6 +261,7 @@ def _jobs(config: WorkflowConfig, plans: Mapping[str, StagePlan], run_id: str, m
             "store": config.store_url, "run_id": run_id, "chunks": list(config.workflow.chunks),
             "scheduler": "distributed" if mode in ("local", "address") else mode,
             "workflow": config.workflow.name, "workflow_dir": str(config.directory), "force": name in force,
+            "workflow_file": str(config.path),
         }
     return jobs
 

@@ -40,7 +40,6 @@ import numpy as np
 from pydantic import Field
 
 from ctflow import Params, StageContext, Task, paths
-from ctflow.errors import StageError
 
 from .kernels import calculix, skfem_solver
 from .kernels import materials as mat
@@ -303,10 +302,6 @@ class FemParams(Params):
     threads: int = Field(1, ge=1, description="ccx's OpenMP threads")
 
 
-def _fail(ctx: StageContext, message: str) -> StageError:
-    return StageError(f"stage {ctx.stage!r} (fem): {message}")
-
-
 def _volume_for(ctx: StageContext, density: DensityMapping) -> CTVolume:
     art = ctx.input()
     found = None
@@ -316,7 +311,7 @@ def _volume_for(ctx: StageContext, density: DensityMapping) -> CTVolume:
             break
     if found is None:
         which = f"stage {density.volume!r}" if density.volume else "a zarr/volume stage"
-        raise _fail(ctx, f"materials.density: no upstream {which} to sample densities from")
+        raise ctx.fail(f"no upstream {which} to sample densities from", key="materials.density")
     group = found.group()
     from ctflow import artifacts
 
@@ -374,7 +369,7 @@ def fem_stage(ctx: StageContext):
     mesh = ctx.input().open()
     if isinstance(mesh, dict):
         if "hex" not in mesh:
-            raise _fail(ctx, f"the input has meshes {', '.join(mesh)}; the fem stage needs one named 'hex'")
+            raise ctx.fail(f"the input has meshes {', '.join(mesh)}; the fem stage needs one named 'hex'")
         mesh = mesh["hex"]
     _, density = parse_materials(p.materials)
     volume = _volume_for(ctx, density) if density is not None else None
@@ -385,7 +380,7 @@ def fem_stage(ctx: StageContext):
                            modes=p.modes, volume=volume, rtol=p.rtol, timeout=p.timeout, threads=p.threads,
                            workdir=workdir)
         except FEModelError as e:
-            raise _fail(ctx, str(e)) from e
+            raise ctx.fail(str(e)) from e
         # keep the deck (for `ctflow export ... .inp`), not ccx's bulky result files
         deck = workdir / Path(DECK).name
         if not deck.exists():
@@ -427,5 +422,7 @@ task = Task(
     run=fem_stage,
     exporters={".inp": export_deck},
     uses_chunks=False,
+    quality_fields=("scaled_jacobian",),  # carried over from the hex mesh
+    stress_fields=("von_mises",),
     description="solve the hexahedral mesh (scikit-fem and/or CalculiX): displacement, stress, stiffness, modes",
 )

@@ -368,5 +368,6 @@ task = Task(
     run=run,
     exporters={".inp": export_inp, ".xdmf": export_xdmf},
     uses_chunks=False,
+    quality_fields=("scaled_jacobian",),
     description="all-hex meshes: a swept O-grid template along a spine, or smoothed voxels",
 )

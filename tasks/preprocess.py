@@ -36,7 +36,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ctflow import Params, StageContext, Task
 from ctflow.artifacts import ZARR_DIR
-from ctflow.errors import StageError
 
 from .kernels import correct, rings
 
@@ -191,19 +190,19 @@ def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
     record = {"method": "polynomial", "order": bh.order, "source": source}
     if source == "coefficients":
         if not bh.coefficients or len(bh.coefficients) != bh.order - 1:
-            raise _fail(ctx, f"beam_hardening.coefficients must list {bh.order - 1} values [a2 .. a{bh.order}]")
+            raise ctx.fail(f"must list {bh.order - 1} values [a2 .. a{bh.order}]", key="beam_hardening.coefficients")
         coef = np.asarray(bh.coefficients, float)
     elif source == "calibration":
         if bh.calibration is None or len(bh.calibration.path_mm) < bh.order:
-            raise _fail(ctx, f"beam_hardening.calibration needs at least {bh.order} (path_mm, attenuation) pairs")
+            raise ctx.fail(f"needs at least {bh.order} (path_mm, attenuation) pairs", key="beam_hardening.calibration")
         coef, mu0 = correct.fit_polynomial_from_paths(bh.calibration.attenuation, bh.calibration.path_mm,
                                                       order=bh.order)
         record["mu0_per_mm"] = mu0
     elif source == "spectrum":
         spec = np.asarray(scanner.get("spectrum") or [], dtype=float)
         if spec.ndim != 2 or spec.shape[0] < 2:
-            raise _fail(ctx, "beam_hardening.source = 'spectrum' needs a polychromatic 'spectrum' in the scan's "
-                             "scanner attributes; use 'calibration', 'auto' or 'coefficients'")
+            raise ctx.fail("needs a polychromatic 'spectrum' in the scan's scanner attributes; use "
+                           "'calibration', 'auto' or 'coefficients'", key="beam_hardening.source")
         from .kernels import spectrum as spectrum_tables
 
         try:
@@ -211,7 +210,7 @@ def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
             e_eff = float(scanner.get("effective_energy_kev") or np.sum(spec[:, 0] * spec[:, 1]) / spec[:, 1].sum())
             mu_ref = float(spectrum_tables.mu(bh.material, np.array([e_eff]))[0])
         except ValueError as e:
-            raise _fail(ctx, f"beam_hardening.material: {e}") from e
+            raise ctx.fail(str(e), key="beam_hardening.material") from e
         longest = float(np.hypot(*geometry["volume_shape"][1:]) * geometry["voxel_size_mm"])
         measured, ideal = correct.spectrum_curve(spec[:, 0], spec[:, 1], mu_e, mu_reference=mu_ref,
                                                  max_path_mm=longest)
@@ -237,8 +236,8 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
     from .kernels.fbp import fbp_parallel
 
     if geometry["type"] != "parallel":
-        raise _fail(ctx, "beam_hardening.source = 'auto' needs a parallel-beam scan; use 'spectrum' or "
-                         "'calibration'")
+        raise ctx.fail("'auto' needs a parallel-beam scan; use 'spectrum' or 'calibration'",
+                       key="beam_hardening.source")
     sino = sample()  # (K, rows, n_det)
     col_pitch = float(geometry["pixel_pitch_mm"][1])
     center = float(geometry.get("center_col", (sino.shape[2] - 1) / 2))
@@ -255,10 +254,6 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
 
 # ---------------------------------------------------------------- the stage
 
-def _fail(ctx: StageContext, message: str) -> StageError:
-    return StageError(f"stage {ctx.stage!r} (preprocess): {message}")
-
-
 def run(ctx: StageContext) -> dict:
     p: PreprocessParams = ctx.params
     src = ctx.input()
@@ -266,7 +261,7 @@ def run(ctx: StageContext) -> dict:
     attrs = dict(group.attrs)
     geometry = attrs.get("geometry")
     if not geometry:
-        raise _fail(ctx, "the scan has no 'geometry' attribute")
+        raise ctx.fail("the scan has no 'geometry' attribute")
     proj = src.array("projections")
     n_angles, n_rows, n_cols = proj.shape
     theta = np.asarray(group["angles"][...], dtype=np.float64)

@@ -25,7 +25,6 @@ from dask import delayed
 from pydantic import Field
 
 from ctflow import Params, StageContext, Task
-from ctflow.errors import StageError
 
 from .kernels.fbp import (
     cone_rows_needed,
@@ -164,10 +163,6 @@ def _fdk_block(sub, theta, row0, z_rows, geo):
 
 # ---------------------------------------------------------------- the stage
 
-def _fail(ctx: StageContext, message: str) -> StageError:
-    return StageError(f"stage {ctx.stage!r} (reconstruct): {message}")
-
-
 def run(ctx: StageContext) -> dict:
     p: ReconstructParams = ctx.params
     src = ctx.input()
@@ -175,24 +170,24 @@ def run(ctx: StageContext) -> dict:
     attrs = dict(group.attrs)
     g = attrs.get("geometry")
     if not g:
-        raise _fail(ctx, "the input has no 'geometry' attribute; feed it a preprocess stage's sinograms")
+        raise ctx.fail("the input has no 'geometry' attribute; feed it a preprocess stage's sinograms")
     sino = src.array("sinograms")
     theta = np.asarray(group["angles"][...], dtype=np.float64)
     n_angles, n_rows, n_det = sino.shape
     beam = g["type"]
     if p.algorithm == "gridrec" and beam != "parallel":
-        raise _fail(ctx, f"algorithm 'gridrec' needs a parallel-beam scan; this one is {beam!r}: use 'fbp'")
+        raise ctx.fail(f"needs a parallel-beam scan; this one is {beam!r}: use 'fbp'", key="algorithm")
     if p.algorithm == "fdk" and beam != "cone":
-        raise _fail(ctx, f"algorithm 'fdk' needs a cone-beam scan; this one is {beam!r}: use 'fbp'")
+        raise ctx.fail(f"needs a cone-beam scan; this one is {beam!r}: use 'fbp'", key="algorithm")
     if p.algorithm == "fbp" and beam == "cone":
-        raise _fail(ctx, "a cone-beam scan needs algorithm 'fdk'")
+        raise ctx.fail("a cone-beam scan needs algorithm 'fdk'", key="algorithm")
     row_pitch, col_pitch = (float(v) for v in g["pixel_pitch_mm"])
     voxel = float(p.voxel_mm or g["voxel_size_mm"])
     nz, ny, nx = (int(v) for v in (p.shape or g["volume_shape"]))
     center_row = float(g.get("center_row", (n_rows - 1) / 2.0))
     if p.center == "auto":
         if beam != "parallel":
-            raise _fail(ctx, f"center = 'auto' needs a parallel-beam scan; give the column for {beam!r} beam")
+            raise ctx.fail(f"'auto' needs a parallel-beam scan; give the column for {beam!r} beam", key="center")
         (mid,) = ctx.compute([sino[:, int(round(center_row)) if 0 <= center_row < n_rows else n_rows // 2, :]],
                              label="centre")
         center = find_center(mid, theta)
@@ -217,7 +212,7 @@ def run(ctx: StageContext) -> dict:
     if beam in ("parallel", "fan"):
         rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
         if rows_all.min() < -1e-6 or rows_all.max() > n_rows - 1 + 1e-6:
-            raise _fail(ctx, f"the volume's {nz} slices of {voxel} mm reach detector rows "
+            raise ctx.fail(f"the volume's {nz} slices of {voxel} mm reach detector rows "
                              f"{rows_all.min():.1f}..{rows_all.max():.1f}, outside 0..{n_rows - 1}")
         rows_all = np.clip(rows_all, 0, n_rows - 1)
         for z0 in range(0, nz, per_chunk):

@@ -44,6 +44,7 @@ from ..render import COLOURS, layers
 from ..store import Store
 from ..stores import open_store
 from . import previews
+from .lookups import find_sweeps, nearest_volume
 
 STATIC = Path(__file__).parent / "static"
 POLL_S = 1.0
@@ -161,69 +162,7 @@ def write_corrections(path: Path, stage: str, drop: Any, merge: Any, *, version:
     return _sha(new)
 
 
-def find_sweeps(config, extra: Sequence[Path] = ()) -> list[dict[str, Any]]:
-    """Sweep results of this workflow: ``extra`` files, ``<store>/sweeps/*.json``, and
-    JSON results beside the workflow file (what ``ctflow sweep -o results.csv`` writes)."""
-    candidates = [Path(p) for p in extra]
-    sdir = open_store(config.store_url).root / "sweeps"
-    if sdir.is_dir():
-        candidates += sorted(sdir.glob("*.json"))
-    candidates += sorted(config.directory.glob("*.json"))
-    out, seen, contents = [], set(), set()
-    for path in candidates:
-        path = path.resolve()
-        if path in seen or not path.is_file() or path.stat().st_size > 20_000_000:
-            continue
-        seen.add(path)
-        try:
-            text = path.read_text()
-            doc = json.loads(text)
-        except (OSError, ValueError):
-            continue
-        if _sha(json.dumps(doc, sort_keys=True).encode()) in contents:
-            continue  # the same result saved twice (beside the workflow and in the store)
-        contents.add(_sha(json.dumps(doc, sort_keys=True).encode()))
-        if not (isinstance(doc, dict) and isinstance(doc.get("sweep"), dict) and isinstance(doc.get("variants"), list)):
-            continue
-        if doc.get("workflow") not in (None, config.workflow.name):
-            continue
-        out.append({"id": len(out), "path": str(path), "doc": doc, "metrics": previews.sweep_numeric_metrics(doc)})
-    return out
-
-
 # ---------------------------------------------------------------- state
-
-
-def nearest_volume(config, plans: Mapping[str, graph.StagePlan], store: Store, stage: str, shape: Sequence[int], *,
-                   open_group=None) -> tuple[str, str] | None:
-    """The nearest upstream (else any) cached volume stage whose main 3D array has ``shape``.
-
-    Returns ``(stage, array path)``: what labels of ``stage`` are laid over.
-    """
-    order: list[str] = []
-    todo = list(config.stages[stage].inputs.values())
-    while todo:
-        s = todo.pop(0)
-        if s not in order:
-            order.append(s)
-            todo.extend(config.stages[s].inputs.values())
-    order += [s for s in config.order if s not in order and s != stage]
-    for s in order:
-        spec = config.stages[s]
-        if spec.storage != "zarr" or spec.kind.startswith("zarr/labels"):
-            continue
-        p = plans[s]
-        if not store.has(p.task, p.key):
-            continue
-        try:
-            group = open_group(s) if open_group else artifacts.open_zarr(store.entry_path(p.task, p.key))
-            main = artifacts.main_array_name(group)
-            if list(group[main].shape) == list(shape):
-                return s, main
-        except (CtflowError, KeyError):
-            continue
-    return None
-
 
 
 class DashboardState:
@@ -461,6 +400,7 @@ class DashboardState:
             meshes = artifacts.open_meshes(entry)
             items = previews.mesh_previews(meshes)
             items[0]["fields"] = previews.mesh_fields_info(self.surface(name, key))
+            items[0]["preferred_fields"] = [*spec.task.stress_fields, *spec.task.quality_fields]
             return items
         if spec.storage == "table":
             table = artifacts.open_table(entry)

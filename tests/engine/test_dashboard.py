@@ -225,6 +225,8 @@ def test_api_previews_read_from_the_store(server, toy):
     mesh = get_json(base + "api/stage?stage=mesh")
     fields = {f["name"] for f in mesh["previews"][0]["fields"]}
     assert {"label", "scaled_jacobian", "von_mises"} <= fields
+    # the task says which fields the view colours by first: its stresses, then its quality fields
+    assert mesh["previews"][0]["preferred_fields"] == ["von_mises", "scaled_jacobian"]
     assert get(base + "api/histogram.png?stage=seg&name=histograms")[1] == "image/png"
     assert mesh["previews"][0]["meshes"][0]["cells"] == {"hexahedron": wf.meta("mesh")["metrics"]["cells"]}
 
@@ -373,6 +375,8 @@ def test_page_in_chromium(browser_page, tmp_path):
             return n / (px.length / 4);
         }""")
         assert painted > 0.01, painted
+        # coloured first by the stress field its task declares
+        assert page.eval_on_selector(".colour-by", "s => s.value") == "von_mises"
         page.select_option(".colour-by", "scaled_jacobian")
         page.screenshot(path=str(tmp_path / "mesh.png"))
 

@@ -467,7 +467,8 @@ function meshView(sec, stage, p) {
   const names = p.meshes.map((m) => `${m.name} (${Object.entries(m.cells).map(([t, c]) => `${c} ${t}`).join(', ')})`).join('; ');
   sec.append(el('h3', { text: `Mesh: ${names}` }));
   const fields = p.fields.map((f) => f.name);
-  const preferred = ['von_mises', 'scaled_jacobian', 'label'].find((f) => fields.includes(f)) || fields[0];
+  // the stage's task names its stress and quality fields first (Task.stress_fields, Task.quality_fields)
+  const preferred = [...(p.preferred_fields || []), 'label'].find((f) => fields.includes(f)) || fields[0];
   const select = el('select', { class: 'colour-by' }, ...fields.map((f) => el('option', { value: f, text: f, selected: f === preferred ? 'selected' : null })));
   const bar = el('div', { class: 'colourbar' });
   sec.append(el('div', { class: 'controls' }, el('label', {}, 'colour by', select), bar, el('span', { class: 'muted', text: 'drag to rotate, wheel to zoom, right-drag to pan' })));

@@ -211,4 +211,5 @@ def voxel_hex(ctx: StageContext):
 threshold_task = Task(name="threshold", version="1", params=ThresholdParams, inputs={"input": "zarr/volume"},
                       output="zarr/labels", run=threshold)
 voxelhex_task = Task(name="voxelhex", version="1", params=VoxelHexParams, inputs={"input": "zarr/labels"},
-                     output="mesh/hex", run=voxel_hex, uses_chunks=False)
+                     output="mesh/hex", run=voxel_hex, uses_chunks=False,
+                     quality_fields=("scaled_jacobian",), stress_fields=("von_mises",))
