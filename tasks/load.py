@@ -42,25 +42,21 @@ file, says what is wrong and what would be accepted.
 
 from __future__ import annotations
 
-import glob as globlib
 import math
 import os
-import re
 from pathlib import Path
 from typing import Any, Literal
 
-import dask.array as da
 import numpy as np
-from dask import delayed
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ctflow import Params, StageContext, Task
 
+from .kernels import readers
+
 VERSION = "1"
 PROJECTION_FORMATS = ("tiff", "dxchange", "npy", "zarr")
 VOLUME_FORMATS = ("dicom", "tiff-volume")
-ACCEPTED_DTYPES = ("uint8", "uint16", "uint32", "int16", "int32", "float32", "float64")
-TIFF_SUFFIXES = (".tif", ".tiff")
 
 
 class GeometryParams(BaseModel):
@@ -103,7 +99,7 @@ class LoadParams(Params):
     @classmethod
     def _absolute_paths_exist(cls, v: str | None) -> str | None:
         # relative paths are checked when the stage runs, against the workflow's folder
-        if v is not None and os.path.isabs(v) and not _has_magic(v) and not os.path.exists(v):
+        if v is not None and os.path.isabs(v) and not readers.has_magic(v) and not os.path.exists(v):
             raise ValueError(f"{v}: no such file or folder")
         return v
 
@@ -128,35 +124,6 @@ def output_kind(params: LoadParams) -> str:
 # ---------------------------------------------------------------- files
 
 
-def _has_magic(p: str) -> bool:
-    return any(ch in p for ch in "*?[")
-
-
-def _natural(p: Path):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
-
-
-def resolve(spec: str, base: Path, *, what: str, suffixes: tuple[str, ...] | None = None) -> list[Path]:
-    """The files that ``spec`` (a file, a folder or a glob) names, in natural order."""
-    full = spec if os.path.isabs(spec) else str(base / spec)
-    if _has_magic(full):
-        files = sorted((Path(f) for f in globlib.glob(full)), key=_natural)
-        if not files:
-            raise FileNotFoundError(f"{full}: no file matches this {what} pattern")
-        return files
-    p = Path(full)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no such file or folder ({what})")
-    if p.is_dir() and not (p / "zarr.json").exists() and not (p / ".zarray").exists() and not (p / ".zgroup").exists():
-        files = sorted((f for f in p.iterdir() if f.is_file() and (suffixes is None or f.suffix.lower() in suffixes)),
-                       key=_natural)
-        if not files:
-            accepted = " or ".join(suffixes) if suffixes else "any"
-            raise FileNotFoundError(f"{p}: the {what} folder holds no {accepted} files")
-        return files
-    return [p]
-
-
 def fingerprint(params: LoadParams, workflow_dir) -> dict:
     """Path, size and mtime of every input file (stat only, never content)."""
     base = Path(workflow_dir)
@@ -166,7 +133,7 @@ def fingerprint(params: LoadParams, workflow_dir) -> dict:
         if spec is None:
             continue
         try:
-            files = resolve(spec, base, what=slot)
+            files = readers.resolve(spec, base, what=slot)
         except (FileNotFoundError, OSError):
             out[slot] = ["missing", spec]
             continue
@@ -178,140 +145,6 @@ def fingerprint(params: LoadParams, workflow_dir) -> dict:
                 stats.append([str(q), st.st_size, st.st_mtime_ns])
         out[slot] = stats
     return out
-
-
-# ---------------------------------------------------------------- opening arrays
-
-
-class Source:
-    """A lazily read (n, rows, cols) stack and the file it came from."""
-
-    def __init__(self, label: str, shape: tuple[int, ...], dtype: np.dtype, reader, args: tuple):
-        self.label, self.shape, self.dtype = label, tuple(int(s) for s in shape), np.dtype(dtype)
-        self.reader, self.args = reader, args
-
-    def check(self, what: str) -> None:
-        if len(self.shape) == 2:  # one image: every reader returns it as a stack of one
-            self.shape = (1, *self.shape)
-        if len(self.shape) != 3:
-            raise ValueError(f"{self.label}: {what} must be a stack of 2D images; found shape {list(self.shape)}")
-        if self.dtype.name not in ACCEPTED_DTYPES:
-            raise ValueError(f"{self.label}: {what} have dtype {self.dtype.name}, which is not supported; "
-                             f"accepted: {', '.join(ACCEPTED_DTYPES)}")
-
-    def dask(self, block: int) -> da.Array:
-        n = self.shape[0]
-        parts = []
-        for a0 in range(0, n, block):
-            a1 = min(n, a0 + block)
-            d = delayed(self.reader, pure=True)(*self.args, a0, a1)
-            parts.append(da.from_delayed(d, shape=(a1 - a0, *self.shape[1:]), dtype=self.dtype))
-        return da.concatenate(parts, axis=0)
-
-    def read(self) -> np.ndarray:
-        return np.asarray(self.reader(*self.args, 0, self.shape[0]))
-
-
-def _read_tiff(files: tuple[str, ...], a0: int, a1: int) -> np.ndarray:
-    import tifffile
-    import zarr
-
-    store = tifffile.imread(list(files) if len(files) > 1 else files[0], aszarr=True)
-    try:
-        arr = zarr.open(store, mode="r")
-        if hasattr(arr, "array_keys"):  # a pyramid: its level 0
-            arr = arr[sorted(arr.array_keys())[0]]
-        return np.asarray(arr[a0:a1]) if arr.ndim == 3 else np.asarray(arr[...])[None]
-    finally:
-        store.close()
-
-
-def _open_tiff(files: list[Path], label: str) -> Source:
-    import tifffile
-
-    try:
-        if len(files) == 1:
-            with tifffile.TiffFile(files[0]) as tf:
-                series = tf.series[0]
-                shape, dtype = series.shape, series.dtype
-        else:
-            with tifffile.TiffFile(files[0]) as tf:
-                page = tf.series[0]
-                if len(page.shape) != 2:
-                    raise ValueError(f"{files[0]}: a TIFF in a folder of projections must hold one 2D image; "
-                                     f"it holds shape {list(page.shape)}")
-                shape, dtype = (len(files), *page.shape), page.dtype
-    except (tifffile.TiffFileError, OSError) as e:
-        raise ValueError(f"{files[0]}: not a readable TIFF file ({e})") from e
-    return Source(label, shape, dtype, _read_tiff, (tuple(str(f) for f in files),))
-
-
-def _read_npy(path: str, a0: int, a1: int) -> np.ndarray:
-    arr = np.load(path, mmap_mode="r")
-    return np.array(arr[a0:a1]) if arr.ndim == 3 else np.array(arr)[None]
-
-
-def _open_npy(files: list[Path], label: str) -> Source:
-    if len(files) != 1 or files[0].suffix.lower() != ".npy":
-        raise ValueError(f"{files[0]}: format 'npy' takes one .npy file per array")
-    try:
-        arr = np.load(files[0], mmap_mode="r")
-    except (ValueError, OSError) as e:
-        raise ValueError(f"{files[0]}: not a readable .npy file ({e})") from e
-    return Source(str(files[0]), arr.shape, arr.dtype, _read_npy, (str(files[0]),))
-
-
-def _read_zarr(path: str, name: str, a0: int, a1: int) -> np.ndarray:
-    import zarr
-
-    arr = zarr.open_array(path if not name else f"{path}/{name}", mode="r")
-    return np.asarray(arr[a0:a1]) if arr.ndim == 3 else np.asarray(arr[...])[None]
-
-
-def _open_zarr_array(path: Path, name: str, label: str) -> Source:
-    import zarr
-
-    try:
-        arr = zarr.open_array(str(path) if not name else f"{path}/{name}", mode="r")
-    except Exception as e:  # zarr raises several kinds
-        raise ValueError(f"{path}{'/' + name if name else ''}: not a readable zarr array ({type(e).__name__})") from e
-    return Source(f"{path}{'/' + name if name else ''}", arr.shape, arr.dtype, _read_zarr, (str(path), name))
-
-
-def _read_h5(path: str, key: str, a0: int, a1: int) -> np.ndarray:
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        ds = f[key]
-        return np.asarray(ds[a0:a1]) if ds.ndim == 3 else np.asarray(ds[...])[None]
-
-
-def _open_h5(path: Path, key: str) -> Source:
-    import h5py
-
-    try:
-        with h5py.File(path, "r") as f:
-            if key not in f:
-                raise ValueError(f"{path}: no dataset {key} (DXchange needs /exchange/data, /exchange/data_white, "
-                                 "/exchange/data_dark and /exchange/theta)")
-            ds = f[key]
-            shape, dtype = ds.shape, ds.dtype
-    except OSError as e:
-        raise ValueError(f"{path}: not a readable HDF5 file ({e})") from e
-    return Source(f"{path}:{key}", shape, dtype, _read_h5, (str(path), key))
-
-
-def _open(fmt: str, spec: str, base: Path, what: str) -> Source:
-    if fmt == "tiff":
-        files = resolve(spec, base, what=what, suffixes=TIFF_SUFFIXES)
-        src = _open_tiff(files, str(files[0].parent if len(files) > 1 else files[0]))
-    elif fmt == "npy":
-        src = _open_npy(resolve(spec, base, what=what), what)
-    else:  # zarr array paths
-        p = resolve(spec, base, what=what)[0]
-        src = _open_zarr_array(p, "", what)
-    src.check(what)
-    return src
 
 
 # ---------------------------------------------------------------- angles
@@ -327,7 +160,7 @@ def _angles(params: LoadParams, base: Path, n: int, label: str, from_data: np.nd
             raise ValueError(f"{label}: no angles; give angles = [start, stop], a list, or a file")
         values, unit, source = np.asarray(from_data, dtype=np.float64).ravel(), data_unit, label
     elif isinstance(spec, str):
-        path = resolve(spec, base, what="angles")[0]
+        path = readers.resolve(spec, base, what="angles")[0]
         source = str(path)
         try:
             values = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, ndmin=1)
@@ -375,11 +208,13 @@ def _geometry(params: LoadParams, n_angles: int, n_rows: int, n_cols: int, theta
 
 def _projection_sources(p: LoadParams, base: Path):
     if p.format == "dxchange":
-        files = resolve(p.path, base, what="DXchange file")
+        files = readers.resolve(p.path, base, what="DXchange file")
         path = files[0]
-        proj = _open_h5(path, "/exchange/data")
-        flats = _open_h5(path, "/exchange/data_white") if p.flats is None else _open("npy", p.flats, base, "flats")
-        darks = _open_h5(path, "/exchange/data_dark") if p.darks is None else _open("npy", p.darks, base, "darks")
+        proj = readers.open_h5(path, "/exchange/data")
+        flats = (readers.open_h5(path, "/exchange/data_white") if p.flats is None
+                 else readers.open_stack("npy", p.flats, base, "flats"))
+        darks = (readers.open_h5(path, "/exchange/data_dark") if p.darks is None
+                 else readers.open_stack("npy", p.darks, base, "darks"))
         for s, what in ((proj, "projections"), (flats, "flats"), (darks, "darks")):
             s.check(what)
         theta = None
@@ -394,7 +229,7 @@ def _projection_sources(p: LoadParams, base: Path):
     if p.format == "zarr":
         import zarr
 
-        root = resolve(p.path, base, what="zarr store")[0]
+        root = readers.resolve(p.path, base, what="zarr store")[0]
         try:
             node = zarr.open(str(root), mode="r")
         except Exception as e:
@@ -405,21 +240,24 @@ def _projection_sources(p: LoadParams, base: Path):
                 if need not in names:
                     raise ValueError(f"{root}: the zarr group has no {need!r} array; it has "
                                      f"{', '.join(sorted(names)) or 'none'}")
-            proj = _open_zarr_array(root, "projections", "projections")
-            flats = _open_zarr_array(root, "flats", "flats") if not p.flats else _open("zarr", p.flats, base, "flats")
-            darks = _open_zarr_array(root, "darks", "darks") if not p.darks else _open("zarr", p.darks, base, "darks")
+            proj = readers.open_zarr_array(root, "projections", "projections")
+            flats = (readers.open_zarr_array(root, "flats", "flats") if not p.flats
+                     else readers.open_stack("zarr", p.flats, base, "flats"))
+            darks = (readers.open_zarr_array(root, "darks", "darks") if not p.darks
+                     else readers.open_stack("zarr", p.darks, base, "darks"))
             theta = np.asarray(node["angles"][...]) if "angles" in names and p.angles is None else None
         else:
             if not (p.flats and p.darks):
                 raise ValueError(f"{root}: a bare zarr array needs flats and darks given as paths")
-            proj = _open_zarr_array(root, "", "projections")
-            flats, darks, theta = _open("zarr", p.flats, base, "flats"), _open("zarr", p.darks, base, "darks"), None
+            proj = readers.open_zarr_array(root, "", "projections")
+            flats = readers.open_stack("zarr", p.flats, base, "flats")
+            darks, theta = readers.open_stack("zarr", p.darks, base, "darks"), None
         for s, what in ((proj, "projections"), (flats, "flats"), (darks, "darks")):
             s.check(what)
         return proj, flats, darks, theta, "rad"
-    proj = _open(p.format, p.path, base, "projections")
-    flats = _open(p.format, p.flats, base, "flats")
-    darks = _open(p.format, p.darks, base, "darks")
+    proj = readers.open_stack(p.format, p.path, base, "projections")
+    flats = readers.open_stack(p.format, p.flats, base, "flats")
+    darks = readers.open_stack(p.format, p.darks, base, "darks")
     return proj, flats, darks, None, "deg"
 
 
@@ -454,39 +292,10 @@ def load_projections(ctx: StageContext) -> dict:
 # ---------------------------------------------------------------- volumes
 
 
-def _dicom_headers(files: list[Path]):
-    import pydicom
-
-    heads = []
-    for f in files:
-        try:
-            ds = pydicom.dcmread(f, stop_before_pixels=True)
-        except Exception as e:  # pydicom raises several kinds
-            raise ValueError(f"{f}: not a readable DICOM file ({type(e).__name__}: {e})") from e
-        for tag in ("ImagePositionPatient", "PixelSpacing", "Rows", "Columns"):
-            if tag not in ds:
-                raise ValueError(f"{f}: the DICOM file has no {tag}; a CT series needs ImagePositionPatient, "
-                                 "PixelSpacing, Rows and Columns")
-        heads.append(ds)
-    return heads
-
-
-def _read_dicom(files: tuple[str, ...], a0: int, a1: int) -> np.ndarray:
-    import pydicom
-
-    out = []
-    for f in files[a0:a1]:
-        ds = pydicom.dcmread(f)
-        slope = float(getattr(ds, "RescaleSlope", 1.0))
-        intercept = float(getattr(ds, "RescaleIntercept", 0.0))
-        out.append(ds.pixel_array.astype(np.float32) * slope + intercept)
-    return np.stack(out)
-
-
 def load_dicom(ctx: StageContext) -> dict:
     p: LoadParams = ctx.params
-    files = resolve(p.path, Path(ctx.workflow_dir), what="DICOM series")
-    heads = _dicom_headers(files)
+    files = readers.resolve(p.path, Path(ctx.workflow_dir), what="DICOM series")
+    heads = readers.dicom_headers(files)
     uids = {}
     for f, ds in zip(files, heads, strict=True):
         uids.setdefault(str(getattr(ds, "SeriesInstanceUID", "")), []).append(f)
@@ -520,7 +329,8 @@ def load_dicom(ctx: StageContext) -> dict:
         dz = float(getattr(heads[0], "SliceThickness", 1.0) or 1.0)
     dy, dx = (float(v) for v in heads[0].PixelSpacing)
     ny, nx = shapes.pop()
-    src = Source(str(files[0].parent), (len(files), ny, nx), np.float32, _read_dicom, (tuple(map(str, files)),))
+    src = readers.Source(str(files[0].parent), (len(files), ny, nx), np.float32, readers.read_dicom,
+                         (tuple(map(str, files)),))
     zc = max(1, ctx.chunks[0])
     origin = np.asarray(heads[0].ImagePositionPatient, float)
     ctx.write_array("volume", src.dask(zc), dtype=np.float32, main=True,
@@ -535,8 +345,8 @@ def load_dicom(ctx: StageContext) -> dict:
 
 def load_tiff_volume(ctx: StageContext) -> dict:
     p: LoadParams = ctx.params
-    files = resolve(p.path, Path(ctx.workflow_dir), what="TIFF slices", suffixes=TIFF_SUFFIXES)
-    src = _open_tiff(files, str(files[0].parent if len(files) > 1 else files[0]))
+    files = readers.resolve(p.path, Path(ctx.workflow_dir), what="TIFF slices", suffixes=readers.TIFF_SUFFIXES)
+    src = readers.open_tiff(files, str(files[0].parent if len(files) > 1 else files[0]))
     src.check("slices")
     ctx.write_array("volume", src.dask(max(1, ctx.chunks[0])), dtype=np.float32, main=True,
                     image={"axes": ("z", "y", "x"), "scale": list(p.spacing_mm)}, attrs={"units": p.units or ""})

@@ -498,7 +498,7 @@ class Handler(BaseHTTPRequestHandler):
         if path.suffix == ".js":
             ctype = "text/javascript"
         self._send(200, path.read_bytes(), ctype + ("; charset=utf-8" if ctype.startswith("text/") else ""),
-                   cache=rel.startswith("three"))
+                   cache=rel.startswith("vendor/"))
 
     # ------------------------------------------------------------ routes
 

@@ -415,3 +415,26 @@ def test_page_in_chromium(browser_page, tmp_path):
             shutil.copy(tmp_path / "page.png", Path(os.environ["CTFLOW_SCREENSHOTS"]) / "dashboard.png")
             shutil.copy(tmp_path / "mesh.png", Path(os.environ["CTFLOW_SCREENSHOTS"]) / "dashboard-mesh.png")
     assert page.errors == []
+
+
+def test_vendored_code_is_marked_and_the_page_uses_it():
+    """Third-party code lives under static/vendor/<name>-<version>/ with its licence and a note of its source."""
+    import re
+
+    static = Path(previews.__file__).parent / "static"
+    vendored = sorted(p for p in (static / "vendor").iterdir() if p.is_dir())
+    assert [p.name for p in vendored] == ["three-r187"]
+    for d in vendored:
+        assert (d / "LICENSE").read_text().startswith("The MIT License")
+        note = (d / "VENDORED.md").read_text()
+        assert "three@0.187.0" in note and "registry.npmjs.org" in note
+        assert sorted(js.name for js in d.glob("*.js")) == ["OrbitControls.min.js", "three.core.min.js",
+                                                            "three.module.min.js"]
+        for js in d.glob("three.*.js"):  # the builds keep their licence header
+            assert "@license" in js.read_text()[:400]
+    # nothing but the project's own files beside it
+    assert sorted(p.name for p in static.iterdir()) == ["app.js", "index.html", "style.css", "vendor"]
+    page = (static / "index.html").read_text()
+    imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', page, re.S).group(1))["imports"]
+    for url in imports.values():
+        assert (static / url.removeprefix("/static/")).is_file(), url
