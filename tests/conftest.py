@@ -6,7 +6,9 @@ import os
 import subprocess
 import sys
 import textwrap
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -31,14 +33,35 @@ def cluster_address():
     cluster.close()
 
 
+def write_workflow_files(directory: Path, text: str, *, arrays: Mapping[str, Any] | None = None,
+                         name: str = "workflow.toml") -> Path:
+    """Write a workflow file (``text``, dedented) and the ``.npy`` arrays it reads into ``directory``."""
+    import numpy as np
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    for file, array in (arrays or {}).items():
+        np.save(directory / file, array)
+    path = directory / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.fixture(scope="session")
+def workflow_files():
+    """workflow_files(directory, text, arrays={"vol.npy": array}, name="workflow.toml") -> the file's path.
+
+    Session-scoped, so that module-scoped fixtures (a computed toy workflow) use it too.
+    """
+    return write_workflow_files
+
+
 @pytest.fixture
 def write_workflow(tmp_path):
-    """write_workflow(text, name="workflow.toml") -> path of a workflow file in tmp_path."""
+    """write_workflow(text, name="workflow.toml", arrays=None) -> path of a workflow file in tmp_path."""
 
-    def write(text: str, name: str = "workflow.toml") -> Path:
-        path = tmp_path / name
-        path.write_text(textwrap.dedent(text))
-        return path
+    def write(text: str, name: str = "workflow.toml", arrays: Mapping[str, Any] | None = None) -> Path:
+        return write_workflow_files(tmp_path, text, arrays=arrays, name=name)
 
     return write
 

@@ -71,12 +71,9 @@ def phantom(shape=(16, 24, 32)) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory):
+def toy(tmp_path_factory, workflow_files):
     """A computed toy workflow: a volume, its labels (with corrections), a hex mesh, a table."""
-    d = tmp_path_factory.mktemp("dash")
-    np.save(d / "vol.npy", phantom())
-    path = d / "workflow.toml"
-    path.write_text(WORKFLOW)
+    path = workflow_files(tmp_path_factory.mktemp("dash"), WORKFLOW, arrays={"vol.npy": phantom()})
     result = Workflow.load(path).run("sync")
     assert result.ok, result.to_json()
     return path
@@ -161,10 +158,8 @@ def test_hex_boundary_is_the_outer_quads():
 # ---------------------------------------------------------------- corrections
 
 
-def test_corrections_keep_comments_and_reject_bad_input(tmp_path, toy):
-    path = tmp_path / "workflow.toml"
-    shutil.copy(toy.parent / "vol.npy", tmp_path / "vol.npy")
-    path.write_text(WORKFLOW)
+def test_corrections_keep_comments_and_reject_bad_input(tmp_path, workflow_files):
+    path = workflow_files(tmp_path, WORKFLOW, arrays={"vol.npy": phantom()})
     version = write_corrections(path, "seg", [3], [[1, 2]])
     text = path.read_text()
     assert "# labels to remove after a look at the slices" in text
@@ -337,12 +332,10 @@ def browser_page(require):
     shutil.rmtree(profile, ignore_errors=True)
 
 
-def test_page_in_chromium(browser_page, tmp_path):
+def test_page_in_chromium(browser_page, tmp_path, workflow_files):
     page = browser_page
     # its own workflow, so that the correction made here leaves the module's one alone
-    np.save(tmp_path / "vol.npy", phantom())
-    path = tmp_path / "workflow.toml"
-    path.write_text(WORKFLOW)
+    path = workflow_files(tmp_path, WORKFLOW, arrays={"vol.npy": phantom()})
     wf = Workflow.load(path)
     assert wf.run("sync").ok
     with DashboardServer(path, port=0) as srv:

@@ -46,11 +46,8 @@ def _phantom(shape=(12, 16, 20)) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory):
-    d = tmp_path_factory.mktemp("report")
-    np.save(d / "vol.npy", _phantom())
-    path = d / "workflow.toml"
-    path.write_text(WORKFLOW)
+def toy(tmp_path_factory, workflow_files):
+    path = workflow_files(tmp_path_factory.mktemp("report"), WORKFLOW, arrays={"vol.npy": _phantom()})
     assert Workflow.load(path).run("sync").ok
     return path
 

@@ -29,11 +29,8 @@ input = "vol"
 
 
 @pytest.fixture
-def wf_path(tmp_path, hand):
-    np.save(tmp_path / "vol.npy", hand[0])
-    path = tmp_path / "workflow.toml"
-    path.write_text(WORKFLOW)
-    return path
+def wf_path(tmp_path, hand, workflow_files):
+    return workflow_files(tmp_path, WORKFLOW, arrays={"vol.npy": hand[0]})
 
 
 def statuses(result):
