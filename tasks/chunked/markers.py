@@ -7,6 +7,7 @@ import functools
 import dask.array as da
 import numpy as np
 
+from ..kernels import slicelinks as sl
 from ..kernels import watershed as ws
 from .executor import Executor, slabs_of
 from .labelling import label_chunks
@@ -15,7 +16,7 @@ from .reductions import _bincount, _lookup
 
 
 def _slab_regions(objects, *, depth):
-    return ws.slice_regions(objects, depth=depth)[0]
+    return sl.slice_regions(objects, depth=depth)[0]
 
 
 def _slab_tables(objects, regions):
@@ -45,7 +46,7 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
         inpl[:, :2] += off
         parts.append((ov, inpl))
     bounds = [int(b) for b in np.cumsum(regions.chunks[0])[:-1]]
-    reach = max(ws.LINK_STEPS)
+    reach = max(sl.LINK_STEPS)
     windows = [(max(0, b - reach), min(obj.shape[0], b + reach)) for b in bounds]
     across = []
     prev = 0
@@ -53,14 +54,14 @@ def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da
     for b, (lo, _), win in zip(bounds, windows, planes, strict=True):
         # the pairs (i, j) with prev <= i < b <= j <= i + reach: each pair once, at the first boundary after i
         for i in range(max(lo, prev), b):
-            for step in ws.LINK_STEPS:
+            for step in sl.LINK_STEPS:
                 j = i + step
                 if b <= j < lo + len(win):
-                    p = ws.count_pairs(win[i - lo], win[j - lo])
+                    p = sl.count_pairs(win[i - lo], win[j - lo])
                     across.append(np.concatenate([np.full((len(p), 1), step, dtype=np.int64), p], axis=1))
         prev = b
-    overlaps = ws.sum_rows([p[0] for p in parts] + across, 4)
-    inplane = ws.sum_pairs([p[1] for p in parts])
+    overlaps = sl.sum_rows([p[0] for p in parts] + across, 4)
+    inplane = sl.sum_pairs([p[1] for p in parts])
     lut = ws.link_objects(overlaps, inplane, lab.sizes, fraction=opts.fragment_fraction)
     # the objects' linked regions inside the eroded objects, on the slabs; back to obj's chunks through
     # the disk (a rechunk of slabs would hold a row of them per chunk), counted as they are written; the
