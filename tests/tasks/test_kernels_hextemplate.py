@@ -109,14 +109,42 @@ def test_quality_floor_is_one_line_naming_where():
     assert "\n" not in str(e.value)
 
 
-@pytest.mark.parametrize("element_size", [None, 1.0, 1.2, 1.5])
-def test_template_volume_bar_on_the_voxel_cylinder(element_size):
-    """The bar: on a voxel cylinder of R = 10 voxels, within 1% of pi R^2 L and min SJ >= 0.5."""
+@pytest.mark.parametrize("inner, element_size", [(0, None), (0, 1.0), (0, 1.2), (0, 1.5), (5, None), (5, 1.2)])
+def test_template_volume_bar_on_the_voxel_cylinder(inner, element_size):
+    """The bar: on a voxel cylinder (and tube) of R = 10 voxels, within 1% of pi R^2 L and min SJ >= 0.5."""
     r, length = 10, 24
     mask = voxel_cylinder(r, length)
+    if inner:
+        n = mask.shape[1]
+        y, x = np.mgrid[:n, :n]
+        mask &= ((x - (n - 1) / 2) ** 2 + (y - (n - 1) / 2) ** 2 >= inner ** 2)[None]
     v, f = mc_surface(mask)
     points, hexes, sets = hextemplate.template_hexes(mask, v, f, spacing=(1, 1, 1), element_size=element_size)
     volume = hexquality.hex_volume(points[hexes]).sum()
-    assert volume == pytest.approx(np.pi * r * r * length, rel=0.01)
+    assert volume == pytest.approx(np.pi * (r * r - inner * inner) * length, rel=0.01)
     assert hexquality.scaled_jacobian(points[hexes]).min() >= 0.5
     assert set(sets) == {"end0", "end1", "surface"}
+
+
+def test_side_rings_keep_the_section_area():
+    """A ring of n nodes on a circle bounds less than the circle; the rings are set so that it does not."""
+    mask = voxel_cylinder(6, 12)
+    v, f = mc_surface(mask)
+    surf = hexfit.TriangleSurface(v, f)
+    st = stations.spine_stations(mask, v, np.ones(3), element_size=1.5)
+    secs, _, _ = sections.cut_sections(mask, st, np.ones(3))
+    tpl = sweep.choose_template(secs, element_size=1.5, core=0.55)
+    block = sweep.sweep_sections(tpl, secs, st, {}, surf, core=0.55)
+    x = fit.fit_to_surface(block, surf, voxel=1.0)
+    kept = fit.keep_section_areas(x, block)
+
+    def ring_area(p, k):
+        ring = p[k * len(tpl["uv"]) + tpl["outer"], :2]
+        return 0.5 * abs(np.sum(ring[:, 0] * np.roll(ring[:, 1], -1) - np.roll(ring[:, 0], -1) * ring[:, 1]))
+
+    k = len(st) // 2
+    n, t = tpl["n_around"], 2 * np.pi / tpl["n_around"]
+    assert ring_area(kept, k) / ring_area(x, k) == pytest.approx(t / np.sin(t), rel=1e-9)
+    radius = np.hypot(*(x[k * len(tpl["uv"]) + tpl["outer"], :2] - 8.5).T).mean()
+    assert ring_area(kept, k) == pytest.approx(np.pi * radius ** 2, rel=2e-3) and n >= 16
+

@@ -6,7 +6,8 @@ The steps, one module each, in the order they run:
 2. :mod:`.sections` -- the object cut at each station, its contours, the stretch that can be swept;
 3. :mod:`.caps` -- which ends are rounded, where their caps begin (the butterfly itself is built in 4);
 4. :mod:`.sweep` -- the template sized to the sections, swept into hexahedra, closed by the caps;
-5. :mod:`.fit` -- boundary nodes onto the surface, interior nodes carried with them, relaxed;
+5. :mod:`.fit` -- boundary nodes onto the surface, interior nodes carried with them, relaxed,
+   the side rings set so that each section keeps its area;
 6. :mod:`.quality` -- the floor of the scaled Jacobian.
 
 Every step raises :class:`ctflow.tasks.kernels.spine.SpineError` with one line
@@ -22,7 +23,7 @@ import numpy as np
 
 from .. import hexfit, spine
 from .caps import choose_caps
-from .fit import fit_to_surface, relax
+from .fit import fit_to_surface, keep_section_areas, relax
 from .quality import check_floor
 from .sections import cut_sections, sweepable_stretch
 from .stations import spine_stations
@@ -76,6 +77,7 @@ def template_hexes(mask: np.ndarray, verts: np.ndarray, faces: np.ndarray, *, sp
     x = fit_to_surface(block, surf, voxel=stations.voxel)
     on_surface = block.side | block.end
     x = relax(x, block.hexes, on_surface, block.side & ~block.end, surf, iterations=relax_iterations)
+    x = keep_section_areas(x, block)
     check_floor(x, block.hexes, floor=floor, origin_xyz=origin_xyz)
     sets = {"end0": block.end_sets[0], "end1": block.end_sets[1], "surface": np.nonzero(on_surface)[0]}
     return origin_xyz + x, block.hexes, sets

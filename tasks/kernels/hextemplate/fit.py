@@ -17,7 +17,7 @@ import numpy as np
 from .. import hexfit, hexquality
 from .sweep import SweptBlock
 
-__all__ = ["fit_to_surface", "relax"]
+__all__ = ["fit_to_surface", "keep_section_areas", "relax"]
 
 HEX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
 
@@ -34,6 +34,14 @@ def fit_to_surface(block: SweptBlock, surf: hexfit.TriangleSurface, *, voxel: fl
     axial = np.einsum("ij,ij->i", disp, block.tangents)
     flat_end = block.end & (np.abs(axial) <= 0.5 * voxel)
     disp[flat_end] -= axial[flat_end, None] * block.tangents[flat_end]
+    # the rim of a flat end continues the side wall: it moves in its plane as the side does one
+    # station in, not into the chamfer with which a voxel surface rounds the edge
+    rim = np.r_[tpl["outer"], tpl["inner"]].astype(np.int64)
+    for k, k_in in ((0, 1), (block.n_stations - 1, block.n_stations - 2)):
+        ids, ids_in = k * n_tpl + rim, k_in * n_tpl + rim
+        if block.end[ids].all() and not block.end[ids_in].any():
+            d_in = disp[ids_in]
+            disp[ids] = d_in - np.einsum("ij,ij->i", d_in, block.tangents[ids])[:, None] * block.tangents[ids]
     node_tpl = np.tile(np.arange(n_tpl), block.n_stations)
     station_of = np.repeat(np.arange(block.n_stations), n_tpl)
     ring = np.r_[tpl["ring"][node_tpl], np.full(n_cap, -1)]
@@ -85,3 +93,29 @@ def relax(x: np.ndarray, hexes: np.ndarray, on_surface: np.ndarray, side: np.nda
         x = y
         best, best_sj = y, sj
     return best
+
+
+def keep_section_areas(x: np.ndarray, block: SweptBlock) -> np.ndarray:
+    """The side rings moved out so that their chords enclose the section's area, not less.
+
+    A ring of ``n`` nodes on a circle of radius ``r`` bounds a polygon of area
+    ``(n / 2) r^2 sin(2 pi / n)``, short of ``pi r^2`` by ``1 - sin(t) / t`` with
+    ``t = 2 pi / n`` (0.64 % for 32 nodes, 0.24 % for 52): the trilinear faces
+    between side nodes are chords. Scaling each station's rings about their
+    centre by ``sqrt(t / sin t)`` (for 52 nodes, 0.12 %: 0.012 voxel at R = 10)
+    puts the chords across the surface instead, so that each section keeps its
+    area. For a tube the hole's ring moves out by the same factor, so that the
+    hole keeps its area too.
+    """
+    tpl = block.template
+    n_tpl, t = len(tpl["uv"]), 2 * np.pi / int(tpl["n_around"])
+    factor = np.sqrt(t / np.sin(t))
+    out = x.copy()
+    for k in range(block.n_stations):
+        outer = k * n_tpl + tpl["outer"]
+        centre = x[outer].mean(axis=0)
+        for ring in (tpl["outer"], tpl["inner"]):
+            ids = k * n_tpl + np.asarray(ring, np.int64)
+            out[ids] = centre + (x[ids] - centre) * factor
+    return out
+
