@@ -71,12 +71,9 @@ def phantom(shape=(16, 24, 32)) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def toy(tmp_path_factory):
+def toy(tmp_path_factory, workflow_files):
     """A computed toy workflow: a volume, its labels (with corrections), a hex mesh, a table."""
-    d = tmp_path_factory.mktemp("dash")
-    np.save(d / "vol.npy", phantom())
-    path = d / "workflow.toml"
-    path.write_text(WORKFLOW)
+    path = workflow_files(tmp_path_factory.mktemp("dash"), WORKFLOW, arrays={"vol.npy": phantom()})
     result = Workflow.load(path).run("sync")
     assert result.ok, result.to_json()
     return path
@@ -161,10 +158,8 @@ def test_hex_boundary_is_the_outer_quads():
 # ---------------------------------------------------------------- corrections
 
 
-def test_corrections_keep_comments_and_reject_bad_input(tmp_path, toy):
-    path = tmp_path / "workflow.toml"
-    shutil.copy(toy.parent / "vol.npy", tmp_path / "vol.npy")
-    path.write_text(WORKFLOW)
+def test_corrections_keep_comments_and_reject_bad_input(tmp_path, workflow_files):
+    path = workflow_files(tmp_path, WORKFLOW, arrays={"vol.npy": phantom()})
     version = write_corrections(path, "seg", [3], [[1, 2]])
     text = path.read_text()
     assert "# labels to remove after a look at the slices" in text
@@ -225,6 +220,8 @@ def test_api_previews_read_from_the_store(server, toy):
     mesh = get_json(base + "api/stage?stage=mesh")
     fields = {f["name"] for f in mesh["previews"][0]["fields"]}
     assert {"label", "scaled_jacobian", "von_mises"} <= fields
+    # the task says which fields the view colours by first: its stresses, then its quality fields
+    assert mesh["previews"][0]["preferred_fields"] == ["von_mises", "scaled_jacobian"]
     assert get(base + "api/histogram.png?stage=seg&name=histograms")[1] == "image/png"
     assert mesh["previews"][0]["meshes"][0]["cells"] == {"hexahedron": wf.meta("mesh")["metrics"]["cells"]}
 
@@ -335,12 +332,10 @@ def browser_page(require):
     shutil.rmtree(profile, ignore_errors=True)
 
 
-def test_page_in_chromium(browser_page, tmp_path):
+def test_page_in_chromium(browser_page, tmp_path, workflow_files):
     page = browser_page
     # its own workflow, so that the correction made here leaves the module's one alone
-    np.save(tmp_path / "vol.npy", phantom())
-    path = tmp_path / "workflow.toml"
-    path.write_text(WORKFLOW)
+    path = workflow_files(tmp_path, WORKFLOW, arrays={"vol.npy": phantom()})
     wf = Workflow.load(path)
     assert wf.run("sync").ok
     with DashboardServer(path, port=0) as srv:
@@ -373,6 +368,8 @@ def test_page_in_chromium(browser_page, tmp_path):
             return n / (px.length / 4);
         }""")
         assert painted > 0.01, painted
+        # coloured first by the stress field its task declares
+        assert page.eval_on_selector(".colour-by", "s => s.value") == "von_mises"
         page.select_option(".colour-by", "scaled_jacobian")
         page.screenshot(path=str(tmp_path / "mesh.png"))
 
@@ -411,3 +408,26 @@ def test_page_in_chromium(browser_page, tmp_path):
             shutil.copy(tmp_path / "page.png", Path(os.environ["CTFLOW_SCREENSHOTS"]) / "dashboard.png")
             shutil.copy(tmp_path / "mesh.png", Path(os.environ["CTFLOW_SCREENSHOTS"]) / "dashboard-mesh.png")
     assert page.errors == []
+
+
+def test_vendored_code_is_marked_and_the_page_uses_it():
+    """Third-party code lives under static/vendor/<name>-<version>/ with its licence and a note of its source."""
+    import re
+
+    static = Path(previews.__file__).parent / "static"
+    vendored = sorted(p for p in (static / "vendor").iterdir() if p.is_dir())
+    assert [p.name for p in vendored] == ["three-r187"]
+    for d in vendored:
+        assert (d / "LICENSE").read_text().startswith("The MIT License")
+        note = (d / "VENDORED.md").read_text()
+        assert "three@0.187.0" in note and "registry.npmjs.org" in note
+        assert sorted(js.name for js in d.glob("*.js")) == ["OrbitControls.min.js", "three.core.min.js",
+                                                            "three.module.min.js"]
+        for js in d.glob("three.*.js"):  # the builds keep their licence header
+            assert "@license" in js.read_text()[:400]
+    # nothing but the project's own files beside it
+    assert sorted(p.name for p in static.iterdir()) == ["app.js", "index.html", "style.css", "vendor"]
+    page = (static / "index.html").read_text()
+    imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', page, re.S).group(1))["imports"]
+    for url in imports.values():
+        assert (static / url.removeprefix("/static/")).is_file(), url

@@ -30,11 +30,8 @@ in_memory_mib = 0            # the chunked pipeline, whatever the volume's size
 
 
 @pytest.fixture
-def wf_path(tmp_path, hand):
-    np.save(tmp_path / "vol.npy", hand[0])
-    path = tmp_path / "workflow.toml"
-    path.write_text(WORKFLOW)
-    return path
+def wf_path(tmp_path, hand, workflow_files):
+    return workflow_files(tmp_path, WORKFLOW, arrays={"vol.npy": hand[0]})
 
 
 def statuses(result):
