@@ -1,8 +1,11 @@
 """Leaving a process that loaded a native library with faulty exit handlers.
 
-pymeshlab's plugin manager frees Qt objects twice in its C-level exit handlers
-(a use-after-free that aborts the process at random). Once it is loaded, and
-Python's own clean-up is done, a process leaves without running them.
+Some native libraries free their objects twice in their C-level exit handlers
+(pymeshlab's plugin manager and its Qt objects, for one: a use-after-free that
+aborts the process at random). The code that loads such a library names it
+with :func:`skip_exit_handlers_of` (the engine names none itself); once one is
+loaded, and Python's own clean-up is done, a process leaves without running
+them.
 """
 
 from __future__ import annotations
@@ -10,7 +13,13 @@ from __future__ import annotations
 import os
 import sys
 
-FAULTY_AT_EXIT = ("pymeshlab",)
+#: the modules whose C-level exit handlers must not run, as the code that loads them names them
+FAULTY_AT_EXIT: set[str] = set()
+
+
+def skip_exit_handlers_of(module: str) -> None:
+    """Say that the native library ``module`` (a module name) must not run its exit handlers."""
+    FAULTY_AT_EXIT.add(module)
 
 
 def leave_if_needed(code: int) -> None:

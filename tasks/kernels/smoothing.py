@@ -57,7 +57,7 @@ def _one_at_a_time(fn):
 def missing_filters() -> tuple[str, ...]:
     """The filters of :data:`FILTERS` that this pymeshlab lacks (all of them without pymeshlab)."""
     try:
-        import pymeshlab
+        pymeshlab = _pymeshlab()
     except ImportError:
         return FILTERS
     ms = pymeshlab.MeshSet()
@@ -74,8 +74,18 @@ def require_pymeshlab() -> None:
         )
 
 
-def _meshset(verts: np.ndarray, faces: np.ndarray):
+def _pymeshlab():
+    """pymeshlab, its faulty exit handlers skipped at the process's end (see ctflow._native)."""
+    from ctflow._native import skip_exit_handlers_of
+
+    skip_exit_handlers_of("pymeshlab")
     import pymeshlab
+
+    return pymeshlab
+
+
+def _meshset(verts: np.ndarray, faces: np.ndarray):
+    pymeshlab = _pymeshlab()
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(verts, dtype=np.float64),
@@ -216,7 +226,7 @@ def hausdorff(
         maximum) and ``rms``, in the vertices' unit.
     """
     require_pymeshlab()
-    import pymeshlab
+    pymeshlab = _pymeshlab()
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.ascontiguousarray(verts_a, np.float64), np.ascontiguousarray(faces_a, np.int32)))
