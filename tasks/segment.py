@@ -15,6 +15,7 @@
     markers = "study"           # 3d: "study" (in-plane domes linked along z) | "distance" | "auto" (3D distance peaks)
     marker_h = 0.5              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
     neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
+    in_memory_mib = 32          # a volume up to this size is one task (the in-memory pipeline); 0: always chunked
 
     [stages.seg.corrections]
     drop = [7]
