@@ -21,8 +21,8 @@ import hashlib
 import importlib.util
 import json
 import math
+import os
 import sys
-from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +95,18 @@ def key_of(parts: dict[str, Any]) -> str:
 
 
 # ---------------------------------------------------------------- code versions
+#
+# Parsing and unparsing the sources costs tens of milliseconds per module, so a
+# file's digest and imports are cached by its path, size, modification and
+# change times and inode: in memory for this process, and in
+# ``code-versions.json`` under the user's cache directory
+# (``$CTFLOW_CACHE_DIR``, else ``$XDG_CACHE_HOME/ctflow``, else
+# ``~/.cache/ctflow``) for the next one. Any edit of a file changes its stat,
+# so it is parsed again; an unchanged file never is. Module files are found
+# from their package's directory, without importing anything.
+
+CODE_CACHE_TAG = "ctflow.code-cache/1"
+CODE_CACHE_FILE = "code-versions.json"
 
 
 class _StripDocstrings(ast.NodeTransformer):
@@ -122,53 +134,12 @@ def normalised_source(source: str) -> str:
     return ast.unparse(tree)
 
 
-def _module_file(name: str) -> Path | None:
-    mod = sys.modules.get(name)
-    if mod is not None and getattr(mod, "__file__", None):
-        return Path(mod.__file__)
-    try:
-        spec = importlib.util.find_spec(name)
-    except (ImportError, ValueError):
-        return None
-    if spec is None or not spec.origin or spec.origin in ("built-in", "frozen"):
-        return None
-    return Path(spec.origin)
-
-
-def _local_imports(tree: ast.Module, module: str, package_root: str) -> set[str]:
-    """Modules of ``package_root`` that ``module`` imports."""
-    path = _module_file(module)
-    package = module if path is not None and path.name == "__init__.py" else module.rpartition(".")[0]
-    inside = lambda name: name == package_root or name.startswith(package_root + ".")  # noqa: E731
-    found: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            found.update(alias.name for alias in node.names if inside(alias.name))
-        elif isinstance(node, ast.ImportFrom):
-            try:
-                target = importlib.util.resolve_name("." * node.level + (node.module or ""), package)
-            except ImportError:
-                continue
-            if not inside(target):
-                continue
-            found.add(target)
-            for alias in node.names:  # "from pkg import submodule"
-                sub = f"{target}.{alias.name}"
-                if _module_file(sub) is not None:
-                    found.add(sub)
-    found.discard(module)
-    return found
-
-
-@cache
-def _module_digest(name: str, mtime_ns: int) -> tuple[str, tuple[str, ...], str]:
-    path = _module_file(name)
-    assert path is not None
-    source = path.read_text(encoding="utf-8")
-    tree = ast.parse(source)
-    return hashlib.sha256(normalised_source(source).encode()).hexdigest(), tuple(
-        sorted(_local_imports(tree, name, _package_root(name)))
-    ), str(path)
+def cache_dir() -> Path:
+    """The user's cache directory for ctflow (code versions)."""
+    if os.environ.get("CTFLOW_CACHE_DIR"):
+        return Path(os.environ["CTFLOW_CACHE_DIR"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or "~/.cache"
+    return Path(base).expanduser() / "ctflow"
 
 
 def _package_root(name: str) -> str:
@@ -180,8 +151,124 @@ def _package_root(name: str) -> str:
     return parts[0]
 
 
+def _root_dirs(root: str) -> tuple[Path, ...]:
+    """The directories of package ``root`` (several for a namespace package)."""
+    mod = sys.modules.get(root)
+    locations = getattr(mod, "__path__", None) if mod is not None else None
+    if locations is None:
+        try:
+            spec = importlib.util.find_spec(root)
+        except (ImportError, ValueError):
+            return ()
+        if spec is None:
+            return ()
+        if not spec.submodule_search_locations:  # a plain module: its own directory
+            return (Path(spec.origin).parent,) if spec.origin and spec.origin.endswith(".py") else ()
+        locations = spec.submodule_search_locations
+    return tuple(Path(p) for p in locations)
+
+
+def _module_file(name: str) -> Path | None:
+    """The source file of module ``name`` inside its package root, found without importing it."""
+    mod = sys.modules.get(name)
+    if mod is not None and getattr(mod, "__file__", None):
+        return Path(mod.__file__)
+    root = _package_root(name)
+    if name == root or "." not in name:
+        mod_dirs = _root_dirs(root)
+        candidates = [d / "__init__.py" for d in mod_dirs] + [d / f"{name}.py" for d in mod_dirs]
+    else:
+        rel = name[len(root) + 1:].split(".")
+        candidates = []
+        for d in _root_dirs(root):
+            base = d.joinpath(*rel[:-1])
+            candidates += [base / f"{rel[-1]}.py", base / rel[-1] / "__init__.py"]
+    for path in candidates:
+        if path.is_file():
+            return path
+    return None
+
+
+def _imports(tree: ast.Module, module: str, is_package: bool) -> tuple[list[str], list[str]]:
+    """What ``module`` imports: (modules, names that may be submodules), absolute."""
+    package = module if is_package else module.rpartition(".")[0]
+    modules: set[str] = set()
+    maybe: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            modules.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            try:
+                target = importlib.util.resolve_name("." * node.level + (node.module or ""), package)
+            except ImportError:
+                continue
+            modules.add(target)
+            maybe.update(f"{target}.{alias.name}" for alias in node.names)  # "from pkg import submodule"
+    return sorted(modules), sorted(maybe - modules)
+
+
+class _CodeCache:
+    """Each source file's digest and imports, by its stat (see above)."""
+
+    def __init__(self) -> None:
+        self.entries: dict[str, dict[str, Any]] | None = None
+        self.dirty = False
+
+    @property
+    def path(self) -> Path:
+        return cache_dir() / CODE_CACHE_FILE
+
+    def _load(self) -> dict[str, dict[str, Any]]:
+        if self.entries is None:
+            self.entries = {}
+            try:
+                doc = json.loads(self.path.read_text(encoding="utf-8"))
+                if doc.get("tag") == CODE_CACHE_TAG and isinstance(doc.get("files"), dict):
+                    self.entries = doc["files"]
+            except (OSError, ValueError, AttributeError):
+                pass
+        return self.entries
+
+    def file(self, path: Path, module: str) -> dict[str, Any]:
+        st = path.stat()
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+        entries = self._load()
+        hit = entries.get(str(path))
+        if hit is not None and hit.get("stat") == stamp and hit.get("module") == module:
+            return hit
+        source = path.read_text(encoding="utf-8")
+        tree = ast.parse(source)
+        modules, maybe = _imports(tree, module, path.name == "__init__.py")
+        entry = {"stat": stamp, "module": module,
+                 "digest": hashlib.sha256(normalised_source(source).encode()).hexdigest(),
+                 "imports": modules, "maybe": maybe}
+        entries[str(path)] = entry
+        self.dirty = True
+        return entry
+
+    def save(self) -> None:
+        """Write the cache (temporary file, then rename); an unwritable cache is skipped."""
+        if not self.dirty or self.entries is None:
+            return
+        path = self.path
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"tag": CODE_CACHE_TAG, "files": self.entries}, separators=(",", ":")),
+                           encoding="utf-8")
+            os.replace(tmp, path)
+            self.dirty = False
+        except OSError:
+            pass
+
+
+_CODE_CACHE = _CodeCache()
+
+
 def module_closure(name: str) -> dict[str, str]:
     """Digest of ``name`` and of every same-package module it imports."""
+    root = _package_root(name)
+    inside = lambda mod: mod == root or mod.startswith(root + ".")  # noqa: E731
     seen: dict[str, str] = {}
     todo = [name]
     while todo:
@@ -191,9 +278,11 @@ def module_closure(name: str) -> dict[str, str]:
         path = _module_file(mod)
         if path is None or path.suffix != ".py":
             continue
-        digest, deps, _ = _module_digest(mod, path.stat().st_mtime_ns)
-        seen[mod] = digest
-        todo.extend(deps)
+        entry = _CODE_CACHE.file(path, mod)
+        seen[mod] = entry["digest"]
+        todo.extend(m for m in entry["imports"] if inside(m) and m != mod)
+        todo.extend(m for m in entry["maybe"] if inside(m) and m != mod and _module_file(m) is not None)
+    _CODE_CACHE.save()
     return seen
 
 

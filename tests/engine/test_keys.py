@@ -108,3 +108,38 @@ def test_helper_module_edits_change_the_code_version(package):
 
 def test_declared_version_is_part_of_the_code_version(package):
     assert keys.code_version("1", "kvpkg.stage") != keys.code_version("2", "kvpkg.stage")
+
+
+def test_code_versions_are_cached_by_file_stat(package, tmp_path, monkeypatch):
+    # a fresh process reads each unchanged file's digest from the cache file,
+    # and parses a file again as soon as its stat changes
+    import json
+
+    monkeypatch.setenv("CTFLOW_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(keys, "_CODE_CACHE", keys._CodeCache())
+    v1 = keys.code_version("1", "kvpkg.stage")
+    cache_file = tmp_path / "cache" / keys.CODE_CACHE_FILE
+    doc = json.loads(cache_file.read_text())
+    entry = doc["files"][str(package / "helper.py")]
+    assert entry["module"] == "kvpkg.helper" and len(entry["digest"]) == 64
+
+    entry["digest"] = "0" * 64  # what the next process will believe, as long as the stat holds
+    cache_file.write_text(json.dumps(doc))
+    monkeypatch.setattr(keys, "_CODE_CACHE", keys._CodeCache())
+    assert keys.module_closure("kvpkg.stage")["kvpkg.helper"] == "0" * 64
+    assert keys.code_version("1", "kvpkg.stage") != v1
+
+    _write(package / "helper.py", '''
+        def h():
+            return 1
+    ''')  # the same text, a new modification time: parsed again
+    monkeypatch.setattr(keys, "_CODE_CACHE", keys._CodeCache())
+    assert keys.code_version("1", "kvpkg.stage") == v1
+
+
+def test_an_unwritable_cache_directory_is_skipped(package, tmp_path, monkeypatch):
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")
+    monkeypatch.setenv("CTFLOW_CACHE_DIR", str(blocker / "cache"))
+    monkeypatch.setattr(keys, "_CODE_CACHE", keys._CodeCache())
+    assert keys.code_version("1", "kvpkg.stage").startswith("1+")
