@@ -107,7 +107,9 @@ class Task:
         return code_version(self.version, self.module)
 
 
+@cache
 def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
+    # scanning every installed distribution costs tens of milliseconds: once per process
     found: dict[str, importlib.metadata.EntryPoint] = {}
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         found.setdefault(ep.name, ep)
@@ -144,3 +146,4 @@ def get_task(name: str) -> Task:
 
 def clear_cache() -> None:
     get_task.cache_clear()
+    _entry_points.cache_clear()

@@ -32,8 +32,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import psutil
-
 from .errors import LockTimeout, StoreError
 from .paths import is_remote, rmtree
 
@@ -99,6 +97,8 @@ def parse_size(text: str) -> int:
 
 
 def _process_start(pid: int) -> float | None:
+    import psutil
+
     try:
         p = psutil.Process(pid)
         if p.status() == psutil.STATUS_ZOMBIE:

@@ -42,7 +42,6 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task, paths
 from ctflow.errors import StageError
 
-from .kernels import calculix, skfem_solver
 from .kernels import materials as mat
 from .kernels.femodel import (
     DensityMapping,
@@ -194,6 +193,8 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
     >>> round(r.reaction_force, 6), round(r.stiffness, 6)
     (-10.0, 1000.0)
     """
+    from .kernels import calculix, skfem_solver
+
     if solver not in ("skfem", "calculix", "both"):
         raise FEModelError(f"solver = {solver!r}: pick one of 'skfem', 'calculix', 'both'")
     if analysis not in ("static", "modal"):
@@ -231,6 +232,8 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
 
 
 def _solve_skfem(model, geometry, *, analysis, modes, rtol) -> FEResult:
+    from .kernels import skfem_solver
+
     t0 = time.perf_counter()
     if analysis == "modal":
         sol = skfem_solver.solve_modal(model, modes=modes, geometry=geometry, rtol=rtol)
@@ -246,6 +249,8 @@ def _solve_skfem(model, geometry, *, analysis, modes, rtol) -> FEResult:
 
 
 def _solve_ccx(model, geometry, *, analysis, modes, timeout, threads, workdir) -> FEResult:
+    from .kernels import calculix, skfem_solver
+
     t0 = time.perf_counter()
     tmp = None
     if workdir is None:
@@ -370,6 +375,8 @@ def _result_mesh(mesh, result: FEResult):
 
 
 def fem_stage(ctx: StageContext):
+    from .kernels import calculix
+
     p: FemParams = ctx.params
     mesh = ctx.input().open()
     if isinstance(mesh, dict):

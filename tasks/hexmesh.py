@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import Field
@@ -37,7 +37,8 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task
 from ctflow.errors import StageError
 
-from .kernels import abaqus, hexfit, hexquality, ogrid, spine, voxelhex
+if TYPE_CHECKING:  # annotations only: imported where the work is done
+    from .kernels import hexfit
 
 __all__ = ["voxel_mesh", "template_mesh", "HexmeshError", "task"]
 
@@ -51,6 +52,8 @@ class HexmeshError(StageError):
 
 def boundary_faces(hexes: np.ndarray) -> np.ndarray:
     """Faces used by exactly one hexahedron, ``(B, 4)`` node ids (outward)."""
+    from .kernels import hexquality
+
     f = np.asarray(hexes)[:, hexquality.FACES].reshape(-1, 4)
     key = np.sort(f, axis=1)
     _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
@@ -68,6 +71,8 @@ def euler_characteristic(quads: np.ndarray) -> int:
 def _finish(points_mm: np.ndarray, hexes: np.ndarray, cell_label: np.ndarray, point_sets: dict) -> meshio.Mesh:  # noqa: F821
     import meshio
 
+    from .kernels import hexquality
+
     q = hexquality.quality(points_mm[hexes])
     cell_sets = {f"label-{int(v)}": [np.nonzero(cell_label == v)[0].astype(np.int64)] for v in np.unique(cell_label)}
     mesh = meshio.Mesh(points_mm, [("hexahedron", hexes.astype(np.int64))],
@@ -81,6 +86,8 @@ def _finish(points_mm: np.ndarray, hexes: np.ndarray, cell_label: np.ndarray, po
 
 def mesh_report(mesh, *, floor: float) -> dict:
     """The sidecar figures of a hex mesh: quality, counts, volume per label (mm^3), Euler characteristics."""
+    from .kernels import hexquality
+
     hexes = mesh.cells_dict["hexahedron"]
     lab = mesh.cell_data["label"][0]
     vol = hexquality.hex_volume(mesh.points[hexes])
@@ -146,6 +153,8 @@ def voxel_mesh(
     >>> m.cells_dict["hexahedron"].shape, len(m.points)
     ((8, 8), 27)
     """
+    from .kernels import voxelhex
+
     lab = np.asarray(labels)
     if lab.ndim != 3:
         raise ValueError(f"labels must be (Z, Y, X); got shape {lab.shape}")
@@ -221,6 +230,8 @@ def template_mesh(
     HexmeshError
         one line: why the object cannot be swept, suggesting ``method = "voxel"``.
     """
+    from .kernels import spine
+
     try:
         return _template_mesh(np.asarray(labels), surface, spacing=spacing, label=int(label),
                               element_size=element_size, origin=origin, core=core,
@@ -231,6 +242,8 @@ def template_mesh(
 
 
 def _template_mesh(labels, surface, *, spacing, label, element_size, origin, core, relax_iterations, floor):
+    from .kernels import hexfit, hexquality, ogrid, spine
+
     sp = np.asarray(spacing, float)[::-1]
     org = np.asarray(origin, float)[::-1]
     mask = labels == label
@@ -493,6 +506,8 @@ _FLAT_END_FRACTION = 0.85  # an end section holding this fraction of the area a 
 
 def _ray_distance(origin: np.ndarray, dirs: np.ndarray, surf: hexfit.TriangleSurface) -> np.ndarray:
     """Distance along each unit direction ``(D, 3)`` from ``origin`` to the first surface crossing (Moller-Trumbore)."""
+    from .kernels import spine
+
     tri = surf._tri
     a, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     s = origin - a  # (F, 3)
@@ -541,6 +556,8 @@ def _butterfly_cap(tpl, base_ids, offset, centre, n1, n2, tout, surf, *, layers:
     surface node on each new node's line, w (N,) its blend, on_surface (N,) bool, top (P,) the
     ids of the end patch (the lid's outer layer).
     """
+    from .kernels import ogrid
+
     uv, rho_t, ring_t = tpl["uv"], tpl["rho"], tpl["ring"]
     T, m, n4 = len(uv), int(tpl["m"]), int(tpl["n_around"])
     n = n4 // 4
@@ -618,6 +635,8 @@ _HEX_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0
 def _relax(x, hexes, on_surface, side, surf, *, iterations: int):
     """Laplacian relaxation of interior nodes, and of side nodes along the surface; kept only while it helps."""
     from scipy.sparse import coo_matrix
+
+    from .kernels import hexquality
 
     n = len(x)
     e = np.concatenate([hexes[:, [a, b]] for a, b in _HEX_EDGES])
@@ -747,6 +766,8 @@ def _open_hex(entry_dir):
 
 def export_inp(entry_dir, out) -> list[Path]:
     """The hex mesh as an Abaqus/CalculiX deck (C3D8, ``.12e``, ``*NSET``/``*ELSET``)."""
+    from .kernels import abaqus
+
     mesh = _open_hex(entry_dir)
     cell_sets = {k: v[0] for k, v in mesh.cell_sets.items() if len(v)}
     return [abaqus.write_inp(out, mesh.points, mesh.cells_dict["hexahedron"], point_sets=mesh.point_sets,

@@ -47,14 +47,15 @@ import math
 import os
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import dask.array as da
 import numpy as np
-from dask import delayed
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ctflow import Params, StageContext, Task
+
+if TYPE_CHECKING:  # annotations only: imported where the work is done
+    import dask.array as da
 
 VERSION = "1"
 PROJECTION_FORMATS = ("tiff", "dxchange", "npy", "zarr")
@@ -200,6 +201,9 @@ class Source:
                              f"accepted: {', '.join(ACCEPTED_DTYPES)}")
 
     def dask(self, block: int) -> da.Array:
+        import dask.array as da
+        from dask import delayed
+
         n = self.shape[0]
         parts = []
         for a0 in range(0, n, block):

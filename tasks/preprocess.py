@@ -28,17 +28,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-import dask.array as da
 import numpy as np
-import zarr
-from dask import delayed
 from pydantic import BaseModel, ConfigDict, Field
 
 from ctflow import Params, StageContext, Task
 from ctflow.artifacts import ZARR_DIR
 from ctflow.errors import StageError
-
-from .kernels import correct, rings
 
 VERSION = "1"
 
@@ -107,6 +102,8 @@ class PreprocessParams(Params):
 # ---------------------------------------------------------------- the block kernel
 
 def _rings(sino: np.ndarray, r: Rings) -> np.ndarray:
+    from .kernels import rings
+
     if r.method == "none":
         return sino
     if r.method == "vo-all":
@@ -137,6 +134,8 @@ def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, hal
     counts : dict of (n_rows,) int64 ndarrays
         ``clipped``, ``zingers`` and ``bad_pixels`` per row.
     """
+    from .kernels import correct
+
     p = params
     n_total = projections.shape[1]
     keep = slice(halo[0], n_total - halo[1])
@@ -172,6 +171,8 @@ def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, hal
 
 
 def _block_task(proj, flat, dark, bad, params, halo, coefficients, qc_path, r0):
+    import zarr
+
     out, counts = prepare_block(np.asarray(proj), flat, dark, bad, params=params, halo=halo,
                                 coefficients=coefficients)
     if qc_path is not None:
@@ -184,6 +185,8 @@ def _block_task(proj, flat, dark, bad, params, halo, coefficients, qc_path, r0):
 
 def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
     """(coefficients, record) for the polynomial; ``sample`` makes pre-BH rows on demand."""
+    from .kernels import correct
+
     source = bh.source
     scanner = attrs.get("scanner", {}) or {}
     if source is None:
@@ -233,6 +236,7 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
     """
     from skimage.filters import threshold_otsu
 
+    from .kernels import correct
     from .kernels.backproject import project_parallel
     from .kernels.fbp import fbp_parallel
 
@@ -260,6 +264,11 @@ def _fail(ctx: StageContext, message: str) -> StageError:
 
 
 def run(ctx: StageContext) -> dict:
+    import dask.array as da
+    from dask import delayed
+
+    from .kernels import correct
+
     p: PreprocessParams = ctx.params
     src = ctx.input()
     group = src.group()

@@ -19,24 +19,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-import dask.array as da
 import numpy as np
-from dask import delayed
 from pydantic import Field
 
 from ctflow import Params, StageContext, Task
 from ctflow.errors import StageError
 
-from .kernels.fbp import (
-    cone_rows_needed,
-    fbp_fan,
-    fbp_parallel,
-    fdk_backproject,
-    fdk_filter,
-    find_center,
-)
 from .kernels.filters import FILTERS
-from .kernels.gridrec import gridrec
 
 VERSION = "1"
 Algorithm = Literal["fbp", "gridrec", "fdk"]
@@ -105,6 +94,9 @@ def reconstruct_slice(
     >>> round(float(image[24:40, 24:40].mean()), 2)
     0.5
     """
+    from .kernels.fbp import fbp_parallel
+    from .kernels.gridrec import gridrec
+
     sino = np.asarray(sinogram, dtype=np.float32)
     if sino.ndim != 2 or sino.shape[0] != np.size(theta):
         raise ValueError(f"sinogram shape {sino.shape} does not match {np.size(theta)} angles "
@@ -138,6 +130,9 @@ def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarra
 
 
 def _recon_block(sub, theta, rows, row0, geo, p):
+    from .kernels.fbp import fbp_fan, fbp_parallel
+    from .kernels.gridrec import gridrec
+
     sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
     kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], cutoff=p["cutoff"],
               center=geo["center"])
@@ -151,11 +146,15 @@ def _recon_block(sub, theta, rows, row0, geo, p):
 
 
 def _fdk_filter_block(block, theta, rows, geo, p):
+    from .kernels.fbp import fdk_filter
+
     return fdk_filter(block, theta, rows=rows, r_src=geo["r_src"], r_det=geo["r_det"], center=geo["center"],
                       center_row=geo["center_row"], filter=p["filter"], cutoff=p["cutoff"])
 
 
 def _fdk_block(sub, theta, row0, z_rows, geo):
+    from .kernels.fbp import fdk_backproject
+
     out = fdk_backproject(np.asarray(sub), theta, row0=row0, z=z_rows, r_src=geo["r_src"], r_det=geo["r_det"],
                           center=geo["center"], center_row=geo["center_row"], shape=geo["shape_yx"],
                           pixel=geo["pixel"])
@@ -169,6 +168,11 @@ def _fail(ctx: StageContext, message: str) -> StageError:
 
 
 def run(ctx: StageContext) -> dict:
+    import dask.array as da
+    from dask import delayed
+
+    from .kernels.fbp import cone_rows_needed, find_center
+
     p: ReconstructParams = ctx.params
     src = ctx.input()
     group = src.group()

@@ -39,18 +39,15 @@ adds new numbers after the largest).
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import Field
 
 from ctflow import Params, StageContext, Task
 
-from . import chunked
-from .chunked import tables
-from .kernels import labels as labelling
-from .kernels import morphology
-from .kernels import watershed as ws
+if TYPE_CHECKING:  # annotations only: imported where the work is done
+    from .kernels import watershed as ws
 
 VERSION = "2"
 
@@ -122,6 +119,8 @@ class SegmentParams(Params):
     corrections: Corrections = Field(default_factory=Corrections, description="drop, merge, split, keep_largest")
 
     def options(self) -> ws.SegmentOptions:
+        from .kernels import watershed as ws
+
         env = None if self.envelope_threshold == "none" else self.envelope_threshold
         return ws.SegmentOptions(mode=self.mode, method=self.method, texture_radius=self.texture_radius,
                                  threshold=self.threshold, envelope_threshold=env, min_size=self.min_size,
@@ -181,6 +180,10 @@ def segment_volume(volume: np.ndarray, *, spacing: tuple[float, float, float] | 
     >>> sorted(np.unique(labels).tolist())
     [0, 2]
     """
+    from .kernels import labels as labelling
+    from .kernels import morphology
+    from .kernels import watershed as ws
+
     p = SegmentParams(**params, corrections=corrections or {})
     v = np.asarray(volume, dtype=np.float32)
     labels, info = ws.segment_array(v, dataclasses.replace(p.options(), spacing=spacing))
@@ -206,6 +209,8 @@ def segment_volume(volume: np.ndarray, *, spacing: tuple[float, float, float] | 
 
 
 def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
+    from .chunked import tables
+
     scan = ctx.input().find_upstream("zarr/scan")
     if scan is None:
         return {"scored": False, "why": "no upstream scan"}
@@ -221,6 +226,10 @@ def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
 
 def run(ctx: StageContext):
     import dask.array as da
+
+    from . import chunked
+    from .chunked import tables
+    from .kernels import labels as labelling
 
     p: SegmentParams = ctx.params
     art = ctx.input()

@@ -35,17 +35,18 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import dask.array as da
 import numpy as np
-from dask import delayed
 from pydantic import Field, model_validator
 
 from ctflow import Params, StageContext, Task
 from ctflow.artifacts import ngff_multiscale
 
-from .kernels import detector, phantoms, project, spectrum
+from .kernels import spectrum
+
+if TYPE_CHECKING:  # annotations only: imported where the work is done
+    from .kernels import phantoms
 
 VERSION = "1"
 ANALYTIC = ("sphere", "cylinder", "tube", "torus", "shepp-logan")
@@ -107,15 +108,17 @@ class SimulateParams(Params):
 
     @model_validator(mode="after")
     def _check(self):
+        from .kernels.counts import FULL_SCALE
+
         if min(self.shape) < 2:
             raise ValueError(f"shape = {list(self.shape)}: every side must be at least 2 voxels")
         if self.material not in spectrum.material_names():
             raise ValueError(f"material = {self.material!r}: must be one of {', '.join(spectrum.material_names())}")
         top = self.dark_level + self.photons_per_pixel * self.counts_per_photon * (1 + 4 * self.gain_sigma)
-        if top > detector.FULL_SCALE:
+        if top > FULL_SCALE:
             raise ValueError(
                 f"photons_per_pixel = {self.photons_per_pixel:g}: the open beam would reach {top:.0f} counts, "
-                f"above the 14-bit full scale {detector.FULL_SCALE}; lower photons_per_pixel or counts_per_photon"
+                f"above the 14-bit full scale {FULL_SCALE}; lower photons_per_pixel or counts_per_photon"
             )
         if self.dead_fraction + self.hot_fraction > 1:
             raise ValueError("dead_fraction + hot_fraction must not exceed 1")
@@ -184,6 +187,8 @@ def make_spectrum(p: SimulateParams) -> spectrum.Spectrum:
 
 
 def make_phantom(p: SimulateParams) -> phantoms.Phantom:
+    from .kernels import phantoms
+
     if p.phantom == "hand":
         return phantoms.hand(p.shape, p.voxel_size, seed=p.seed, n_bones=p.n_bones, gap_voxels=p.gap_voxels)
     if p.phantom == "industrial":
@@ -194,6 +199,8 @@ def make_phantom(p: SimulateParams) -> phantoms.Phantom:
 
 
 def _kind(g: dict) -> int:
+    from .kernels import project
+
     return {"parallel": project.PARALLEL, "fan": project.FAN, "cone": project.CONE}[g["type"]]
 
 
@@ -202,6 +209,8 @@ def _kind(g: dict) -> int:
 
 def path_lengths(ph: phantoms.Phantom, g: dict, theta: np.ndarray, r0: int, r1: int) -> np.ndarray:
     """(n_angles, r1 - r0, n_cols, n_channels) float32 path lengths (mm) of detector rows ``[r0, r1)``."""
+    from .kernels import project
+
     kind = _kind(g)
     cos_t, sin_t = np.cos(theta), np.sin(theta)
     pr, pc = g["pixel_pitch_mm"]
@@ -237,6 +246,8 @@ def path_lengths(ph: phantoms.Phantom, g: dict, theta: np.ndarray, r0: int, r1: 
 
 
 def _projection_block(ph, g, mu_table, weight, table, a0, a1, r0, r1, det, gain, state):
+    from .kernels import detector
+
     theta = angles_rad(g)[a0:a1]
     paths = path_lengths(ph, g, theta, r0, r1)
     trans = spectrum.transmission_from_paths(paths, mu_table, weight, table)
@@ -261,6 +272,8 @@ def _truth_block(ph, mu_eff, z0, z1, paths):
 
 def scanner_attrs(p: SimulateParams, spec: spectrum.Spectrum, ph: phantoms.Phantom, e_eff: float) -> dict:
     """The scan's ``scanner`` attribute."""
+    from .kernels import detector
+
     mats = {m: float(spectrum.mu(m, np.array([e_eff]))[0]) for m in ph.materials}
     return {
         "spectrum_model": "kramers" if spec.polychromatic else "mono",
@@ -292,6 +305,11 @@ def _ref_thickness(p: SimulateParams) -> float:
 
 
 def run(ctx: StageContext) -> dict:
+    import dask.array as da
+    from dask import delayed
+
+    from .kernels import detector
+
     p: SimulateParams = ctx.params
     t_start = time.perf_counter()
     g = scan_geometry(p)

@@ -53,7 +53,7 @@ surface and the volume and area errors.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import ConfigDict, Field, field_validator
@@ -61,9 +61,8 @@ from pydantic import ConfigDict, Field, field_validator
 from ctflow import Params, StageContext, Task, artifacts
 from ctflow.errors import StageError
 
-from .kernels import marching, topology
-from .kernels import mesh as shapes
-from .kernels import smoothing as meshlab
+if TYPE_CHECKING:  # annotations only: imported where the work is done
+    from .kernels import topology
 
 METHODS = ("taubin", "laplacian", "feature-preserving", "none")
 
@@ -108,6 +107,8 @@ class SurfaceParams(Params):
     @field_validator("truth")
     @classmethod
     def _shapes(cls, v):
+        from .kernels import mesh as shapes
+
         for lab, shape in v.items():
             if shape.get("shape") not in shapes.SHAPES:
                 raise ValueError(f"truth.{lab}.shape = {shape.get('shape')!r}: pick one of "
@@ -128,6 +129,8 @@ def _to_world(verts: np.ndarray, faces: np.ndarray, normals: np.ndarray,
 
 def _check(label: int, step: str, verts, faces, *, raw: topology.Topology | None = None,
            normals=None, voxel_euler: int | None = None, expect_genus: int | None = None):
+    from .kernels import topology
+
     t = topology.check_topology(verts, faces)
     where = f"label {label}, after {step}"
     if not t.ok:
@@ -194,6 +197,10 @@ def finish_surface(
     report : dict
         The sidecar entry of this label.
     """
+    from .kernels import mesh as shapes
+    from .kernels import smoothing as meshlab
+    from .kernels import topology
+
     v, f, n = _to_world(verts, faces, normals, spacing, origin)
     raw_t = _check(label, "marching cubes", v, f, normals=n, voxel_euler=voxel_euler,
                    expect_genus=expect_genus)
@@ -310,6 +317,9 @@ def extract_surfaces(
     """
     import meshio
 
+    from .kernels import marching
+    from .kernels import smoothing as meshlab
+
     meshlab.require_pymeshlab()
     labels = np.asarray(labels)
     if labels.ndim != 3:
@@ -381,6 +391,9 @@ def _upstream_truth(inp) -> dict[int, dict[str, Any]]:
 
 def surface_stage(ctx: StageContext) -> dict[str, Any]:
     from dask import delayed
+
+    from .kernels import marching
+    from .kernels import smoothing as meshlab
 
     p: SurfaceParams = ctx.params
     try:

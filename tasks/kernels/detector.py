@@ -29,7 +29,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-FULL_SCALE = 16383  # 14 bits
+from .counts import FULL_SCALE
 
 # random streams
 STREAM_GAIN, STREAM_DEFECT, STREAM_RING = 1, 2, 3

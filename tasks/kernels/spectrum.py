@@ -13,10 +13,9 @@ import csv
 import hashlib
 import os
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
-import numba
 import numpy as np
 
 #: where the attenuation tables live; ``CTFLOW_DATA`` overrides the repository's ``data/``
@@ -190,7 +189,6 @@ def transmission_table(mu_table: np.ndarray, weight: np.ndarray, max_path_mm: fl
     return np.log(np.exp(-a) @ np.asarray(weight, np.float64)), step
 
 
-@numba.njit(cache=True, nogil=True)
 def _lookup1(paths, table, step, out):
     n = table.shape[0]
     for i in range(paths.shape[0]):
@@ -200,7 +198,6 @@ def _lookup1(paths, table, step, out):
         out[i] = np.exp((1.0 - f) * table[j] + f * table[j + 1])
 
 
-@numba.njit(cache=True, nogil=True)
 def _lookup2(paths, table, step, out):
     n0, n1 = table.shape
     for i in range(paths.shape[0]):
@@ -211,6 +208,16 @@ def _lookup2(paths, table, step, out):
         v = ((1.0 - f) * ((1.0 - g) * table[j, k] + g * table[j, k + 1])
              + f * ((1.0 - g) * table[j + 1, k] + g * table[j + 1, k + 1]))
         out[i] = np.exp(v)
+
+
+@cache
+def _compiled():
+    # compiled on first use, so that reading the tables (a key's fingerprint)
+    # does not import numba
+    import numba
+
+    jit = numba.njit(cache=True, nogil=True)
+    return jit(_lookup1), jit(_lookup2)
 
 
 def transmission_from_paths(paths: np.ndarray, mu_table: np.ndarray, weight: np.ndarray,
@@ -243,7 +250,7 @@ def transmission_from_paths(paths: np.ndarray, mu_table: np.ndarray, weight: np.
     if table is not None:
         out = np.empty(flat.shape[0], dtype=np.float64)
         lut, step = table
-        (_lookup1 if lut.ndim == 1 else _lookup2)(np.ascontiguousarray(flat, dtype=np.float64), lut, step, out)
+        _compiled()[0 if lut.ndim == 1 else 1](np.ascontiguousarray(flat, dtype=np.float64), lut, step, out)
         return out.reshape(shape)
     mu32 = np.asarray(mu_table, np.float32)
     w32 = np.asarray(weight, np.float32)
