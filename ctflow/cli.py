@@ -123,11 +123,11 @@ def run(
         from .dashboard.server import DashboardServer
 
         board = DashboardServer(workflow, port=0).start()
-        _err(f"ctflow dashboard: {board.url}")
+        _err(f"ctflow dashboard: {board.login_url}")
 
     def keep_open(client) -> None:
         _err(f"run finished; dask dashboard at {client.dashboard_link}"
-             + (f", ctflow dashboard at {board.url}" if board else "") + "; press Ctrl-C to stop")
+             + (f", ctflow dashboard at {board.login_url}" if board else "") + "; press Ctrl-C to stop")
         try:
             while True:
                 time.sleep(1)
@@ -347,14 +347,20 @@ def gc(
 @app.command()
 def dashboard(
     workflow: WorkflowArg,
-    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="the port on 127.0.0.1")] = 8765,
+    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="the port to serve on")] = 8765,
+    host: Annotated[str, typer.Option("--host", help="the address to serve on; beyond the loopback every "
+                                      "request needs the printed token")] = "127.0.0.1",
     sweep_results: Annotated[list[Path] | None, typer.Option("--sweep", help="a sweep's results.json to show; may repeat")] = None,
 ) -> None:
-    """Serve the web dashboard on 127.0.0.1: the graph, live states, previews, corrections, sweeps."""
-    from .dashboard.server import DashboardServer
+    """Serve the web dashboard on 127.0.0.1: the graph, live states, previews, corrections, sweeps.
 
-    server = DashboardServer(workflow, port=port, sweeps=sweep_results or ())
-    _err(f"dashboard of {server.state.config.workflow.name} at {server.url}; press Ctrl-C to stop")
+    Open the printed URL: its token lets the page write corrections."""
+    from .dashboard.server import DashboardServer
+    from .keys import cache_dir
+
+    server = DashboardServer(workflow, port=port, host=host, sweeps=sweep_results or (),
+                             log=cache_dir() / "dashboard.log")
+    _err(f"dashboard of {server.state.config.workflow.name} at {server.login_url}; press Ctrl-C to stop")
     try:
         server.serve_forever()
     except KeyboardInterrupt:

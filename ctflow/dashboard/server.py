@@ -14,6 +14,14 @@ Endpoints (all GET unless noted; every error is ``{"error": "one line"}``)::
     /api/sweeps, /api/sweep.png?id=N
     POST /api/corrections     {"stage", "drop", "merge", "version"}: writes the workflow file
 
+Who may ask, as Jupyter does it: on the loopback (127.0.0.1, localhost, [::1])
+a request whose ``Host`` is not that address with the server's port is refused
+with 403, so a page that rebinds its own domain to 127.0.0.1 reads nothing; a
+write needs the token made at start-up (printed in the URL ``/?token=...``, then
+kept in a same-site cookie and sent by the page as ``X-Ctflow-Token``). Served
+beyond the loopback (``--host``), every request needs the token. An internal
+error replies with one line; its traceback goes to the log file.
+
 The store is only read. The workflow file is re-read when it changes on disk;
 the page is told through the ``version`` it polls.
 """
@@ -23,9 +31,14 @@ from __future__ import annotations
 import contextlib
 import errno
 import hashlib
+import hmac
+import ipaddress
 import json
+import logging
 import mimetypes
 import os
+import secrets
+import socket
 import threading
 import time
 import traceback
@@ -45,7 +58,9 @@ from . import previews
 
 STATIC = Path(__file__).parent / "static"
 POLL_S = 1.0
-
+TOKEN_HEADER = "X-Ctflow-Token"
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
+LOG = logging.getLogger("ctflow.dashboard")
 
 
 def _sha(data: bytes) -> str:
@@ -496,9 +511,49 @@ def _q(query: Mapping[str, list[str]], name: str, default: Any = None, kind=str)
         raise ArtifactError(f"?{name}={values[0]}: must be a {kind.__name__}") from e
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address or name to bind) is this machine's loopback only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Access:
+    """Which requests the server answers: see the module docstring."""
+
+    def __init__(self, host: str, port: int, token: str):
+        self.loopback = is_loopback(host)
+        self.port = port
+        self.token = token
+        self.cookie = f"ctflow-token-{port}"
+        names = LOOPBACK_NAMES if self.loopback else ()
+        self.hosts = {f"{n}:{port}" for n in names} | ({*names} if port == 80 else set())
+
+    def host_ok(self, host: str | None) -> bool:
+        return not self.loopback or (host or "").lower() in self.hosts
+
+    def _same(self, given: str | None) -> bool:
+        return bool(given) and hmac.compare_digest(given.encode(), self.token.encode())
+
+    def token_of(self, headers, query: Mapping[str, list[str]]) -> str | None:
+        """The valid token this request carries (header, ``?token=`` or cookie), else None."""
+        candidates = [headers.get(TOKEN_HEADER), *(query.get("token") or [])]
+        for part in (headers.get("Cookie") or "").split(";"):
+            name, _, value = part.strip().partition("=")
+            if name == self.cookie:
+                candidates.append(value)
+        return next((c for c in candidates if self._same(c)), None)
+
+
 class Handler(BaseHTTPRequestHandler):
     server_version = "ctflow-dashboard"
     state: DashboardState  # set on the subclass made per server
+    access: Access
+    log_path: Path | None = None
+    _set_cookie: str | None = None
 
     def log_message(self, format: str, *args: Any) -> None:  # quiet: the CLI is the only printer
         return
@@ -508,6 +563,8 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+        if self._set_cookie:
+            self.send_header("Set-Cookie", self._set_cookie)
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
@@ -527,6 +584,17 @@ class Handler(BaseHTTPRequestHandler):
     def _dispatch(self, method: str) -> None:
         url = urlparse(self.path)
         query = parse_qs(url.query)
+        access = self.access
+        if not access.host_ok(self.headers.get("Host")):
+            return self._json({"error": f"Host {self.headers.get('Host')!r} is not this dashboard's address; "
+                                        f"open http://127.0.0.1:{access.port}/"}, 403)
+        self._set_cookie = None
+        self.token = access.token_of(self.headers, query)
+        if self.token is None and (method == "POST" or not access.loopback):
+            return self._json({"error": "this request needs the dashboard's token: open the URL that "
+                                        "`ctflow dashboard` printed, with its ?token="}, 403)
+        if self.token is not None and query.get("token"):
+            self._set_cookie = f"{access.cookie}={self.token}; Path=/; HttpOnly; SameSite=Strict"
         try:
             if method == "POST":
                 if url.path != "/api/corrections":
@@ -544,9 +612,11 @@ class Handler(BaseHTTPRequestHandler):
             return self._json({"error": str(e)}, 400)
         except (BrokenPipeError, ConnectionResetError):
             return None
-        except Exception as e:  # a bug: one line to the page, the traceback in the reply too
-            return self._json({"error": f"internal error: {type(e).__name__}: {e}",
-                               "traceback": traceback.format_exc()}, 500)
+        except Exception as e:  # a bug: one line to the page, the traceback to the log
+            LOG.error("%s %s: internal error\n%s", method, url.path, traceback.format_exc())
+            where = f" (traceback in {self.log_path})" if self.log_path else ""
+            line = f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__
+            return self._json({"error": f"internal error: {line}{where}"}, 500)
 
     def _static(self, rel: str) -> None:
         path = (STATIC / rel).resolve()
@@ -555,7 +625,10 @@ class Handler(BaseHTTPRequestHandler):
         ctype = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
         if path.suffix == ".js":
             ctype = "text/javascript"
-        self._send(200, path.read_bytes(), ctype + ("; charset=utf-8" if ctype.startswith("text/") else ""),
+        body = path.read_bytes()
+        if rel == "index.html" and self.token is not None:  # the page sends it back with its writes
+            body = body.replace(b"<head>", f'<head>\n<meta name="ctflow-token" content="{self.token}">'.encode(), 1)
+        self._send(200, body, ctype + ("; charset=utf-8" if ctype.startswith("text/") else ""),
                    cache=rel.startswith("three"))
 
     # ------------------------------------------------------------ routes
@@ -669,26 +742,52 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+class _Server6(ThreadingHTTPServer):
+    address_family = socket.AF_INET6
+
+
 class DashboardServer:
-    """The dashboard bound to 127.0.0.1:``port`` (0 picks a free port)."""
+    """The dashboard bound to ``host``:``port`` (0 picks a free port), 127.0.0.1 by default.
+
+    ``token`` (made here unless given) is what writes, and beyond the loopback
+    every request, must carry; ``url`` is the bare address, ``login_url`` the one
+    to open. ``log`` is the file internal errors' tracebacks go to.
+    """
 
     def __init__(self, workflow: str | Path, *, port: int = 8765, host: str = "127.0.0.1",
-                 sweeps: Sequence[str | Path] = ()):
+                 sweeps: Sequence[str | Path] = (), token: str | None = None, log: str | Path | None = None):
         self.state = DashboardState(workflow, sweeps)
-        handler = type("BoundHandler", (Handler,), {"state": self.state})
+        self.token = token or secrets.token_urlsafe(24)
+        self.log_path = Path(log) if log else None
+        self._log_handler = None
+        if self.log_path is not None:
+            with contextlib.suppress(OSError):
+                self.log_path.parent.mkdir(parents=True, exist_ok=True)
+                self._log_handler = logging.FileHandler(self.log_path, encoding="utf-8", delay=True)
+                self._log_handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
+                LOG.addHandler(self._log_handler)
+        handler = type("BoundHandler", (Handler,), {"state": self.state, "log_path": self.log_path})
+        server_class = _Server6 if ":" in host else ThreadingHTTPServer
         try:
-            self.httpd = ThreadingHTTPServer((host, port), handler)
+            self.httpd = server_class((host.strip("[]"), port), handler)
         except OSError as e:
             if e.errno == errno.EADDRINUSE:
                 raise CtflowError(f"port {port} is in use; choose another with --port") from e
             raise CtflowError(f"cannot serve on {host}:{port}: {e.strerror or e}") from e
         self.httpd.daemon_threads = True
         self.host, self.port = self.httpd.server_address[:2]
+        handler.access = Access(host, self.port, self.token)
         self._thread: threading.Thread | None = None
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    @property
+    def login_url(self) -> str:
+        """The address to open: with the token, so that the page may write."""
+        return f"{self.url}?token={self.token}"
 
     def serve_forever(self) -> None:
         try:
@@ -708,6 +807,9 @@ class DashboardServer:
         self.httpd.server_close()
         if self._thread is not None:
             self._thread.join(timeout=5)
+        if self._log_handler is not None:
+            LOG.removeHandler(self._log_handler)
+            self._log_handler.close()
 
     def __enter__(self) -> DashboardServer:
         return self.start()

@@ -158,6 +158,103 @@ def test_hex_boundary_is_the_outer_quads():
     assert len(blob) == 4 + n + 12 * 3 * 4 + 20 * 3 * 4 + len(header["fields"]) * 20 * 4
 
 
+# ---------------------------------------------------------------- who may ask
+
+
+def request(url: str, *, method: str = "GET", headers: dict | None = None, body: bytes | None = None):
+    """(status, headers, body) of a real HTTP request, errors included."""
+    req = urllib.request.Request(url, data=body, method=method, headers=headers or {})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.headers, r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, e.headers, e.read()
+
+
+def post_corrections(srv, stage: str, drop: list[int], headers: dict | None = None):
+    body = json.dumps({"stage": stage, "drop": drop, "merge": []}).encode()
+    return request(srv.url + "api/corrections", method="POST", body=body,
+                   headers={"Content-Type": "application/json", **(headers or {})})
+
+
+@pytest.fixture
+def own_toy(toy, tmp_path):
+    """A copy of the computed toy workflow (same store), for tests that write its file."""
+    path = tmp_path / "workflow.toml"
+    path.write_text(toy.read_text().replace('store = "store"', f'store = "{toy.parent / "store"}"'))
+    return path
+
+
+def test_a_foreign_host_header_gets_403(server):
+    # a page on attacker.example that rebinds its name to 127.0.0.1 sends its own name as Host
+    for path in ("", "api/workflow", "api/slice.png?stage=scan", "static/app.js"):
+        status, _, body = request(server.url + path, headers={"Host": "attacker.example"})
+        assert status == 403, path
+        assert b"attacker.example" in body and b"Traceback" not in body
+    status, _, _ = request(server.url + "api/workflow", headers={"Host": f"attacker.example:{server.port}"})
+    assert status == 403
+    for host in (f"127.0.0.1:{server.port}", f"localhost:{server.port}", f"LOCALHOST:{server.port}"):
+        assert request(server.url + "api/workflow", headers={"Host": host})[0] == 200, host
+    assert request(server.url + "api/workflow", headers={"Host": "127.0.0.1:1"})[0] == 403
+
+
+def test_a_write_without_the_token_gets_403_and_leaves_the_file(own_toy):
+    before = own_toy.read_bytes()
+    with DashboardServer(own_toy, port=0) as srv:
+        for headers in ({}, {"X-Ctflow-Token": "wrong"}, {"Cookie": f"ctflow-token-{srv.port}=wrong"}):
+            status, _, body = post_corrections(srv, "seg", [2], headers)
+            assert status == 403, headers
+            assert "token" in json.loads(body)["error"]
+        assert own_toy.read_bytes() == before
+        # reading needs no token on the loopback
+        assert request(srv.url + "api/workflow")[0] == 200
+        status, _, body = post_corrections(srv, "seg", [2], {"X-Ctflow-Token": srv.token})
+        assert status == 200 and json.loads(body)["ok"] is True
+    assert Workflow.load(own_toy).config.stages["seg"].params.corrections.drop == [2]
+
+
+def test_the_login_url_sets_a_cookie_and_gives_the_page_its_token(own_toy):
+    with DashboardServer(own_toy, port=0) as srv:
+        assert srv.login_url == f"{srv.url}?token={srv.token}" and len(srv.token) >= 32
+        status, headers, body = request(srv.login_url)
+        assert status == 200
+        cookie = headers["Set-Cookie"]
+        assert cookie.startswith(f"ctflow-token-{srv.port}={srv.token};") and "HttpOnly" in cookie
+        assert f'<meta name="ctflow-token" content="{srv.token}">'.encode() in body
+        # without the token the page carries none, so it cannot write
+        assert b"ctflow-token" not in request(srv.url)[2]
+        # the cookie alone is a valid token for the page's later requests
+        status, _, _ = post_corrections(srv, "seg", [1], {"Cookie": cookie.split(";")[0]})
+        assert status == 200
+
+
+def test_beyond_the_loopback_every_request_needs_the_token(toy):
+    with DashboardServer(toy, port=0, host="0.0.0.0") as srv:
+        base = f"http://127.0.0.1:{srv.port}/"
+        for path in ("", "api/workflow", "static/app.js"):
+            status, _, body = request(base + path)
+            assert status == 403 and b"token" in body, path
+        assert request(base + "api/workflow?token=" + srv.token)[0] == 200
+        assert request(base + "api/status", headers={"X-Ctflow-Token": srv.token})[0] == 200
+        assert request(base + "api/status", headers={"X-Ctflow-Token": srv.token[:-1]})[0] == 403
+
+
+def test_an_internal_error_replies_one_line_and_logs_the_traceback(toy, tmp_path):
+    log = tmp_path / "dashboard.log"
+    with DashboardServer(toy, port=0, log=log) as srv:
+        def broken():  # a bug inside the server: a division by zero in the status document
+            return {"stages": 1 / 0}
+
+        srv.state.status_doc = broken
+        status, _, body = request(srv.url + "api/status")
+    assert status == 500
+    doc = json.loads(body)
+    assert set(doc) == {"error"}
+    assert doc["error"] == f"internal error: ZeroDivisionError: division by zero (traceback in {log})"
+    text = log.read_text()
+    assert "Traceback (most recent call last)" in text and "GET /api/status" in text and "1 / 0" in text
+
+
 # ---------------------------------------------------------------- corrections
 
 
@@ -344,7 +441,7 @@ def test_page_in_chromium(browser_page, tmp_path):
     wf = Workflow.load(path)
     assert wf.run("sync").ok
     with DashboardServer(path, port=0) as srv:
-        page.goto(srv.url)
+        page.goto(srv.login_url)  # the token in the URL lets the page write its corrections
         page.wait_for_selector("body[data-ready='1']")
         shown = page.eval_on_selector_all("#graph .node", "ns => ns.map(n => [n.dataset.stage, n.dataset.status])")
         assert shown == [[s, "cached"] for s in ("scan", "seg", "mesh", "sum")]

@@ -22,7 +22,11 @@ const svg = (tag, attrs = {}) => {
 };
 const q = (params) => new URLSearchParams(Object.entries(params).filter(([, v]) => v !== undefined && v !== null)).toString();
 
+// the token the server put in the page (it came in the URL that `ctflow dashboard` printed): writes send it
+const TOKEN = document.querySelector('meta[name="ctflow-token"]')?.content;
+
 async function api(path, opts) {
+  if (opts && opts.method === 'POST' && TOKEN) opts = { ...opts, headers: { ...(opts.headers || {}), 'X-Ctflow-Token': TOKEN } };
   const r = await fetch(path, opts);
   let body;
   try { body = await r.json(); } catch (e) { throw new Error(`${path}: ${r.status} ${r.statusText}`); }
