@@ -15,6 +15,7 @@ _EXPORTS = {
     "CtflowError": ".errors",
     "InputArtifact": ".context",
     "Params": ".registry",
+    "PlannedArray": ".registry",
     "RunResult": ".runner",
     "StageContext": ".context",
     "Task": ".registry",

@@ -88,6 +88,9 @@ class _Progress:
         if event == "dashboard":
             self.console.print(f"dask dashboard: {info['url']}")
             return
+        if event == "log":  # --verbose: a line of the workers' output
+            self.console.print(info["line"], markup=False, highlight=False, soft_wrap=True)
+            return
         stage = info.get("stage", "?")
         if event == "progress":
             bar = self._bar(stage)
@@ -96,7 +99,7 @@ class _Progress:
                                      state=f"running ({info.get('label', 'chunks')})")
             return
         text = event + (f" in {info.get('seconds', 0):.2f} s" if event == "computed" else "")
-        if info.get("error"):
+        if info.get("error") and event != "failed":  # a failure's cause is its one line at the end
             text += f": {info['error']}"
         if self.progress is not None:
             bar = self._bar(stage)
@@ -114,9 +117,13 @@ def run(
     force: Annotated[list[str] | None, typer.Option("--force", help="recompute this stage and its downstream")] = None,
     scheduler: Annotated[str | None, typer.Option(help="local | threads | sync | tcp://HOST:PORT")] = None,
     dashboard: Annotated[bool, typer.Option("--dashboard", help="print the dask dashboard URL; keep the cluster up until Ctrl-C")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="show the workers' output live (it goes to the run's log file)")] = False,
     json_: JsonOpt = False,
 ) -> None:
-    """Compute every stage that is not cached."""
+    """Compute every stage that is not cached.
+
+    The workers' output goes to ``<store>/runs/<run>.log``; a failed stage is one
+    line with its cause and that file's path."""
     wf = _load(workflow, set_)
     board = None
     if dashboard:
@@ -137,7 +144,7 @@ def run(
     try:
         with _Progress(wf.stages) as progress:
             result = wf.run(scheduler, only=only or (), force=force or (), dashboard=dashboard,
-                            on_event=progress, keep_open=keep_open if dashboard else None)
+                            on_event=progress, keep_open=keep_open if dashboard else None, verbose=verbose)
     finally:
         if board is not None:
             board.stop()
@@ -151,15 +158,17 @@ def run(
         for col in ("stage", "task", "status", "seconds", "key"):
             table.add_column(col)
         for name, s in result.stages.items():
-            table.add_row(name, s.task, s.status + (f" ({s.error or s.note})" if s.error or s.note else ""),
-                          f"{s.seconds:.2f}", s.key[:12])
+            why = s.note if s.status == "failed" else (s.error or s.note)  # a failure's cause: below
+            table.add_row(name, s.task, s.status + (f" ({why})" if why else ""), f"{s.seconds:.2f}", s.key[:12])
         Console().print(table)
     if result.record_error:
         _err(result.record_error)
     if not result.ok:
+        log = result.worker_log
         for name in result.failed:
             s = result.stages[name]
-            _err(f"stage {name} ({s.task}) {s.status}: {s.error}")
+            where = f"; log: {log}" if log and s.status == "failed" else ""
+            _err(f"stage {name} ({s.task}) {s.status}: {s.error}{where}")
         raise typer.Exit(1)
 
 

@@ -202,10 +202,9 @@ class StageContext:
 
     def default_chunks(self, shape: Sequence[int]) -> tuple[int, ...]:
         """The workflow's chunk shape fitted to ``shape`` (trailing axes match)."""
-        base = list(self.chunks)[-len(shape):] if len(shape) <= len(self.chunks) else (
-            list(shape[: len(shape) - len(self.chunks)]) + list(self.chunks)
-        )
-        return tuple(max(1, min(int(c), int(s))) for c, s in zip(base, shape, strict=True))
+        from .registry import fit_chunks
+
+        return fit_chunks(tuple(self.chunks), tuple(shape))
 
     def write_array(
         self,

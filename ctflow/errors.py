@@ -35,6 +35,10 @@ class StageError(CtflowError):
     exit_code = 1
 
 
+class PreflightError(CtflowError):
+    """Work that cannot fit (the store's free space, a worker's memory), refused before it starts."""
+
+
 class LockTimeout(CtflowError):
     """A lock on a store entry could not be taken in time."""
 

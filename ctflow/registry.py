@@ -39,6 +39,8 @@ if TYPE_CHECKING:
     from .context import StageContext
 
 ENTRY_POINT_GROUP = "ctflow.tasks"
+#: what ``Task.edits`` may declare: the kinds of values the dashboard knows how to edit
+EDIT_KINDS = ("labels", "label-groups")
 
 
 class Params(BaseModel):
@@ -66,6 +68,52 @@ def kind_fits(produced: str, accepted: str | tuple[str, ...]) -> bool:
 
 
 @dataclass(frozen=True)
+class PlannedArray:
+    """An array that a stage will write, known before it runs: for the pre-flight check.
+
+    ``chunks`` is the stage's own chunk shape, when it does not use the
+    workflow's default chunks fitted to ``shape``.
+    """
+
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...] | None = None
+
+    @property
+    def nbytes(self) -> int:
+        import math
+
+        return math.prod(self.shape) * _itemsize(self.dtype)
+
+    def chunk_nbytes(self, default_chunks: tuple[int, ...]) -> int:
+        import math
+
+        return math.prod(self.chunks or fit_chunks(default_chunks, self.shape)) * _itemsize(self.dtype)
+
+
+def _itemsize(dtype: str) -> int:
+    import numpy as np
+
+    return np.dtype(dtype).itemsize
+
+
+def fit_chunks(chunks: tuple[int, ...], shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The workflow's chunk shape fitted to an array of ``shape`` (trailing axes match).
+
+    >>> fit_chunks((32, 256, 256), (10, 100))
+    (10, 100)
+    """
+    base = list(chunks)[-len(shape):] if len(shape) <= len(chunks) else (
+        list(shape[: len(shape) - len(chunks)]) + list(chunks))
+    return tuple(max(1, min(int(c), int(s))) for c, s in zip(base, shape, strict=True))
+
+
+#: ``arrays(params, inputs, chunks) -> {name: PlannedArray} | None``: see ``Task.arrays``
+ArraysPlan = Callable[[Any, Mapping[str, "Mapping[str, PlannedArray] | None"], tuple[int, ...]],
+                      "Mapping[str, PlannedArray] | None"]
+
+
+@dataclass(frozen=True)
 class Task:
     """One registered task: see the module docstring."""
 
@@ -90,6 +138,26 @@ class Task:
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
     description: str = ""
+    #: ``arrays(params, inputs, chunks) -> {name: PlannedArray}``: the arrays the
+    #: stage will write, from its parameters and its inputs' planned arrays
+    #: (``inputs[slot]`` is None where they are unknown) and the workflow's
+    #: chunks, without reading data; None where it cannot tell. The pre-flight
+    #: check refuses work whose artifacts or chunks would not fit.
+    arrays: ArraysPlan | None = None
+    #: the libraries (distribution names) whose versions the task's results
+    #: depend on: recorded with each artifact beside the engine's own
+    libraries: tuple[str, ...] = ()
+    #: parameters that the dashboard may edit from what it shows, by dotted key:
+    #: ``{"corrections.drop": "labels", "corrections.merge": "label-groups"}``;
+    #: ``labels`` is a list of label numbers (picked in a slice, to drop),
+    #: ``label-groups`` a list of groups of two or more (to merge)
+    edits: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for key, kind in self.edits.items():
+            if kind not in EDIT_KINDS:
+                raise RegistryError(f"task {self.name!r}: edits[{key!r}] = {kind!r}: must be one of "
+                                    f"{', '.join(EDIT_KINDS)}")
 
     @property
     def module(self) -> str:

@@ -26,24 +26,28 @@ import traceback
 from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
+from . import preflight
+from ._worker import LOG_ENV
 from .config import WorkflowConfig
 from .errors import WorkflowError
 from .graph import StagePlan, plan
+from .paths import is_remote
 from .store import Store, now_iso
 
-LIBRARIES = ("ctflow", "numpy", "scipy", "dask", "distributed", "zarr", "numcodecs", "scikit-image",
-             "pydantic", "meshio", "pymeshlab", "numba", "scikit-fem")
+#: the engine's own libraries; a task adds its own (``Task.libraries``)
+ENGINE_LIBRARIES = ("ctflow", "dask", "distributed", "zarr", "numcodecs", "pydantic")
 SCHEDULER_ENV = "CTFLOW_SCHEDULER"
 
 
-@lru_cache(maxsize=1)
-def library_versions() -> dict[str, str]:
+@cache
+def library_versions(task_libraries: tuple[str, ...] = ()) -> dict[str, str]:
+    """Python's version and those of the engine's and the task's libraries that are installed."""
     out = {"python": sys.version.split()[0]}
-    for lib in LIBRARIES:
+    for lib in (*ENGINE_LIBRARIES, *sorted(set(task_libraries) - set(ENGINE_LIBRARIES))):
         with contextlib.suppress(importlib.metadata.PackageNotFoundError):
             out[lib] = importlib.metadata.version(lib)
     return out
@@ -105,7 +109,7 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
                 "code_version": job["parts"]["code_version"],
                 "key_parts": job["parts"],
                 "metrics": metrics,
-                "versions": library_versions(),
+                "versions": library_versions(tuple(task.libraries)),
                 "host": socket.gethostname(),
                 "pid": os.getpid(),
                 "started": started,
@@ -119,9 +123,13 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
             if tmp is not None:
                 store.abort(tmp)
             message = f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__
+            trace = traceback.format_exc()
+            if os.environ.get(LOG_ENV):  # a worker whose output goes to the run's log: the traceback too
+                sys.stderr.write(f"ctflow: stage {stage!r} ({task_name}) failed, key {key[:12]}:\n{trace}\n")
+                sys.stderr.flush()
             with contextlib.suppress(OSError):  # a full disk must not hide the stage's own error
                 store.record_failure(task_name, key, {
-                    "stage": stage, "error": message, "traceback": traceback.format_exc(), "time": now_iso(),
+                    "stage": stage, "error": message, "traceback": trace, "time": now_iso(),
                     "run": job["run_id"], "host": socket.gethostname(),
                 })
             return {**base, "status": "failed", "seconds": round(time.perf_counter() - t0, 4), "error": message}
@@ -166,6 +174,8 @@ class RunResult:
     seconds: float = 0.0
     dashboard: str | None = None
     record_error: str | None = None
+    #: the file the workers' output went to (a local cluster ctflow started), else None
+    worker_log: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -193,11 +203,13 @@ def scheduler_mode(scheduler: str | None) -> str:
 
 
 @contextlib.contextmanager
-def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | None = None, cluster=None):
+def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | None = None, cluster=None,
+                worker_log: Path | None = None):
     """A distributed Client: one attached to an address, or on a cluster ctflow starts.
 
     ``cluster``: the ``[workflow.cluster]`` table (see :mod:`ctflow.clusters`);
-    an address in ``scheduler`` takes precedence over it.
+    an address in ``scheduler`` takes precedence over it. ``worker_log``: the
+    file that the workers of a local cluster write their output to.
     """
     from distributed import Client, LocalCluster
 
@@ -237,6 +249,7 @@ def open_client(scheduler: str, *, dashboard: bool = False, n_workers: int | Non
         # a free port either way: the scheduler serves HTTP even without a dashboard
         dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR,
         worker_dashboard_address=None, preload=["ctflow._worker"],
+        env={LOG_ENV: str(worker_log)} if worker_log is not None else None,
     )
     client = Client(local)
     try:
@@ -299,6 +312,10 @@ def _prepare(config: WorkflowConfig, only: list[str], force: list[str], schedule
         forced.update(config.downstream(s))
     forced &= set(selected)
     store = Store(config.store_url)
+    to_compute = [s for s in selected if s in forced or not store.has(plans[s].task, plans[s].key)]
+    if to_compute:
+        preflight.check(config, to_compute, store_root=store.root,
+                        memory_limit=preflight.memory_limit(config, scheduler_mode(scheduler)))
     store.root.mkdir(parents=True, exist_ok=True)
     run_id = store.new_run_id()
     record = {"id": run_id, "workflow": config.workflow.name, "file": str(config.path), "started": now_iso(),
@@ -364,6 +381,7 @@ def run_many(
     dashboard: bool = False,
     on_event: ProgressCallback | None = None,
     keep_open: Callable[[Any], None] | None = None,
+    verbose: bool = False,
 ) -> list[RunResult]:
     """Run several variants of a workflow as one dask graph.
 
@@ -371,6 +389,11 @@ def run_many(
     are one task, computed once; the variants' other stages run concurrently.
     Each variant gets its own run record and result; a failed variant does not
     stop the others.
+
+    The workers of a local cluster write their output (logs, warnings,
+    distributed's reports of failed chunks) to :func:`worker_log_path`, not to
+    the terminal; with ``verbose``, ``on_event("log", {"line": ...})`` passes
+    each of its lines on while the run lasts.
     """
     t0 = time.perf_counter()
     only, force = list(only), list(force)
@@ -400,7 +423,7 @@ def run_many(
     try:
         if nodes:
             results = _execute(nodes, mode, scheduler, variants, dashboard=dashboard, on_event=on_event,
-                               keep_open=keep_open)
+                               keep_open=keep_open, verbose=verbose)
             for v in variants:
                 for s, dk in v.node_of.items():
                     v.done[s] = dict(results[dk])
@@ -429,9 +452,41 @@ def run_many(
     return [v.result for v in variants]
 
 
+def worker_log_path(store: Store, run_id: str) -> Path:
+    """Where the workers' output of run ``run_id`` goes: beside its record, ``<store>/runs/<run>.log``.
+
+    A store in an object store keeps it in the user's cache directory instead.
+    """
+    if is_remote(store.root):
+        from .keys import cache_dir
+
+        return cache_dir() / "logs" / f"{run_id}.log"
+    return Path(store.root) / "runs" / f"{run_id}.log"
+
+
+class _LogTail:
+    """The lines added to a file since the last look."""
+
+    def __init__(self, path: Path | None):
+        self.path, self.offset, self.rest = path, 0, b""
+
+    def lines(self) -> list[str]:
+        if self.path is None:
+            return []
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except OSError:
+            return []
+        self.offset += len(data)
+        *whole, self.rest = (self.rest + data).split(b"\n")
+        return [line.decode("utf-8", "replace") for line in whole]
+
+
 def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None, variants: list[_Variant], *,
              dashboard: bool, on_event: ProgressCallback | None,
-             keep_open: Callable[[Any], None] | None) -> dict[str, dict[str, Any]]:
+             keep_open: Callable[[Any], None] | None, verbose: bool = False) -> dict[str, dict[str, Any]]:
     from dask import delayed
 
     def build() -> dict[str, Any]:
@@ -442,10 +497,16 @@ def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None,
         return built
 
     seen: set[str] = set()
+    cluster = variants[0].config.workflow.cluster
+    local = mode == "local" and cluster.kind == "local"
+    log = worker_log_path(variants[0].store, variants[0].run_id) if local else None
+    tail = _LogTail(log if verbose else None)
 
     def poll(finished: Callable[[], dict[str, dict[str, Any]]]) -> None:
         if on_event is None:
             return
+        for line in tail.lines():
+            on_event("log", {"line": line})
         for v in variants:
             for info in v.store.read_progress(v.run_id).values():
                 on_event("progress", info)
@@ -479,11 +540,18 @@ def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None,
 
     from distributed import wait
 
-    with open_client(scheduler or "local", dashboard=dashboard, cluster=variants[0].config.workflow.cluster) as client:
+    if log is not None:
+        with contextlib.suppress(OSError):
+            log.parent.mkdir(parents=True, exist_ok=True)
+            log.touch()
+    with open_client(scheduler or "local", dashboard=dashboard, cluster=cluster, worker_log=log) as client:
         workers = client.scheduler_info().get("workers", {})
         for v in variants:
             v.record["cluster"] = {"scheduler": client.scheduler.address, "workers": len(workers),
                                    "threads": sum(w.get("nthreads", 0) for w in workers.values())}
+            if log is not None:
+                v.record["worker_log"] = str(log)
+                v.result.worker_log = str(log)
             v.store.write_run(v.record)
         if dashboard:
             for v in variants:
@@ -508,4 +576,7 @@ def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None,
         report(results)
         if keep_open is not None:
             keep_open(client)
-        return results
+    if on_event is not None:
+        for line in tail.lines():  # what the workers wrote while they shut down
+            on_event("log", {"line": line})
+    return results

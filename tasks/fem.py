@@ -432,6 +432,7 @@ task = Task(
     inputs={"input": "mesh/hex"},
     output="mesh/fe",
     run=fem_stage,
+    libraries=("numpy", "scipy", "scikit-fem", "pyamg", "meshio"),
     exporters={".inp": export_deck},
     uses_chunks=False,
     description="solve the hexahedral mesh (scikit-fem and/or CalculiX): displacement, stress, stiffness, modes",

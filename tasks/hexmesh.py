@@ -792,6 +792,7 @@ task = Task(
     optional_inputs=("surface",),
     output="mesh/hex",
     run=run,
+    libraries=("numpy", "scipy", "scikit-image", "numba", "meshio"),
     exporters={".inp": export_inp, ".xdmf": export_xdmf},
     uses_chunks=False,
     description="all-hex meshes: a swept O-grid template along a spine, or smoothed voxels",

@@ -564,6 +564,7 @@ task = Task(
     params=LoadParams,
     output=output_kind,
     run=run,
+    libraries=("numpy", "tifffile", "h5py", "pydicom"),
     fingerprint=fingerprint,
     description="projections or a reconstructed volume from TIFF, DXchange HDF5, .npy, zarr or DICOM",
 )

@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ctflow import Params, StageContext, Task
+from ctflow import Params, PlannedArray, StageContext, Task
 from ctflow.artifacts import ZARR_DIR
 from ctflow.errors import StageError
 
@@ -340,6 +340,18 @@ def run(ctx: StageContext) -> dict:
     return record
 
 
+def planned_arrays(p: PreprocessParams, inputs, chunks) -> dict[str, PlannedArray] | None:
+    """The sinograms :func:`run` writes, from the scan's planned projections (for the pre-flight check)."""
+    scan = inputs.get("input") or {}
+    if "projections" not in scan:
+        return None
+    n_angles, n_rows, n_cols = scan["projections"].shape
+    proj_rows = (scan["projections"].chunks or (n_angles, n_rows, n_cols))[1]
+    rows = int(p.rows_per_chunk or max(1, min(proj_rows, BLOCK_BYTES // (n_angles * n_cols * 4))))
+    return {"sinograms": PlannedArray((n_angles, n_rows, n_cols), "float32", (n_angles, rows, n_cols)),
+            "angles": PlannedArray((n_angles,), "float64", (n_angles,))}
+
+
 task = Task(
     name="preprocess",
     version=VERSION,
@@ -347,5 +359,7 @@ task = Task(
     inputs={"input": "zarr/scan"},
     output="zarr/sinograms",
     run=run,
+    libraries=("numpy", "scipy", "scikit-image", "numba"),
+    arrays=planned_arrays,
     description="flat/dark, bad pixels, zingers, deconvolution, -log, rings and beam hardening",
 )

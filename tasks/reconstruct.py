@@ -265,5 +265,6 @@ task = Task(
     inputs={"input": "zarr/sinograms"},
     output="zarr/volume",
     run=run,
+    libraries=("numpy", "numba", "finufft"),
     description="FBP (parallel, fan), gridrec (Fourier) and FDK (cone) reconstruction in 1/mm",
 )

@@ -304,6 +304,8 @@ task = Task(
     inputs={"input": "zarr/volume"},
     output="zarr/labels",
     run=run,
+    libraries=("numpy", "scipy", "scikit-image", "numba"),
+    edits={"corrections.drop": "labels", "corrections.merge": "label-groups"},
     headline=("score.min_object_dice", "score.merged", "score.split", "objects"),
     description="morphological watershed (2D or 3D) with corrections as data, scored against the truth",
 )

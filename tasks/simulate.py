@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ctflow import Params, StageContext, Task
+from ctflow import Params, PlannedArray, StageContext, Task
 from ctflow.artifacts import ngff_multiscale
 
 from .kernels import spectrum
@@ -408,12 +408,28 @@ def fingerprint(params: SimulateParams, workflow_dir) -> dict:
     return {"attenuation_tables": spectrum.tables_digest()}
 
 
+def planned_arrays(p: SimulateParams, inputs, chunks) -> dict[str, PlannedArray]:
+    """The arrays :func:`run` writes, from the parameters alone (for the pre-flight check)."""
+    g = scan_geometry(p)
+    n_rows, n_cols, n_angles = g["n_rows"], g["n_cols"], g["n_angles"]
+    row_chunk = max(1, min(chunks[0], n_rows))
+    out = {f"truth/{name}": PlannedArray(tuple(p.shape), dtype)
+           for name, dtype in (("labels", "uint8"), ("mu", "float32"), ("materials", "uint8"))}
+    out["flats"] = PlannedArray((p.n_flats, n_rows, n_cols), "uint16", (p.n_flats, row_chunk, n_cols))
+    out["darks"] = PlannedArray((p.n_darks, n_rows, n_cols), "uint16", (p.n_darks, row_chunk, n_cols))
+    out["angles"] = PlannedArray((n_angles,), "float64", (n_angles,))
+    out["projections"] = PlannedArray((n_angles, n_rows, n_cols), "uint16", (n_angles, row_chunk, n_cols))
+    return out
+
+
 task = Task(
     name="simulate",
     version=VERSION,
     params=SimulateParams,
     output="zarr/scan",
     run=run,
+    libraries=("numpy", "numba"),
     fingerprint=fingerprint,
+    arrays=planned_arrays,
     description="a simulated CT scan with ground truth",
 )

@@ -456,6 +456,7 @@ task = Task(
     inputs={"input": "zarr/labels"},
     output="mesh/surface",
     run=surface_stage,
+    libraries=("numpy", "scipy", "scikit-image", "numba", "meshio", "pymeshlab"),
     uses_chunks=False,
     description="one closed, checked triangle surface per label: chunked marching cubes, "
                 "smoothing, decimation",

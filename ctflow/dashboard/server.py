@@ -50,7 +50,7 @@ from typing import Any
 from urllib.parse import parse_qs, urlparse
 
 from .. import artifacts, graph
-from ..config import RESERVED_STAGE_KEYS, _strip_optional, explain_validation, load_workflow
+from ..config import RESERVED_STAGE_KEYS, explain_validation, load_workflow
 from ..errors import ArtifactError, CorrectionError, CtflowError, WorkflowError
 from ..render import COLOURS, layers
 from ..store import Lock, Store
@@ -89,17 +89,21 @@ class _LRU(OrderedDict):
 # ---------------------------------------------------------------- corrections
 
 
-def corrections_model(spec) -> type | None:
-    """The pydantic model of a stage's ``corrections`` parameter, when it has drop or merge."""
-    from pydantic import BaseModel
+#: what the page does with each kind of ``Task.edits``: its buttons' roles
+ROLES = {"labels": "drop", "label-groups": "merge"}
 
-    field = spec.task.params.model_fields.get("corrections")
-    if field is None:
-        return None
-    model = _strip_optional(field.annotation)
-    if isinstance(model, type) and issubclass(model, BaseModel) and {"drop", "merge"} & set(model.model_fields):
-        return model
-    return None
+
+def editable(spec) -> dict[str, str]:
+    """``{role: dotted parameter key}`` that the stage's task lets the dashboard edit (``Task.edits``)."""
+    return {ROLES[kind]: key for key, kind in spec.task.edits.items() if kind in ROLES}
+
+
+def _dotted(data: Mapping[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        if not isinstance(data, Mapping) or part not in data:
+            return None
+        data = data[part]
+    return data
 
 
 def _labels_list(value: Any, where: str) -> list[int]:
@@ -111,7 +115,7 @@ def _labels_list(value: Any, where: str) -> list[int]:
 
 
 def write_corrections(path: Path, stage: str, drop: Any, merge: Any, *, version: str | None = None) -> str:
-    """Write ``drop`` and ``merge`` into ``[stages.<stage>.corrections]``, keeping the file's formatting.
+    """Write ``drop`` and ``merge`` into the stage's keys that its task lets the dashboard edit (``Task.edits``), keeping the file's formatting.
 
     Other keys of the table are kept. ``version`` is the file's version that the
     page saw: a file changed since is not overwritten. Returns the new version.
@@ -126,36 +130,40 @@ def write_corrections(path: Path, stage: str, drop: Any, merge: Any, *, version:
     if stage not in config.stages:
         raise CorrectionError(f"{path.name}: no stage {stage!r}; stages are: {', '.join(config.order)}")
     spec = config.stages[stage]
-    model = corrections_model(spec)
-    if model is None:
+    keys = editable(spec)
+    if not keys:
         raise CorrectionError(f"{path.name}: stage {stage!r} (task {spec.task.name!r}) takes no corrections")
-    where = f"stages.{stage}.corrections"
-    drop = _labels_list(drop, f"{where}.drop")
+    where = f"stages.{stage}"
+    drop = _labels_list(drop, f"{where}.{keys.get('drop', 'drop')}")
+    merge_at = f"{where}.{keys.get('merge', 'merge')}"
     if not isinstance(merge, list):
-        raise CorrectionError(f"{where}.merge = {json.dumps(merge)}: must be a list of label groups, such as [[3, 4]]")
+        raise CorrectionError(f"{merge_at} = {json.dumps(merge)}: must be a list of label groups, such as [[3, 4]]")
     groups = []
     for i, g in enumerate(merge):
-        g = _labels_list(g, f"{where}.merge[{i}]")
+        g = _labels_list(g, f"{merge_at}[{i}]")
         if len(set(g)) < 2:
-            raise CorrectionError(f"{where}.merge[{i}] = {json.dumps(g)}: a merge names two or more different labels")
+            raise CorrectionError(f"{merge_at}[{i}] = {json.dumps(g)}: a merge names two or more different labels")
         groups.append(g)
     for lab in drop:
         if any(lab in g for g in groups):
             raise CorrectionError(f"{where}: label {lab} is both dropped and merged; choose one")
     doc = tomlkit.parse(text.decode("utf-8"))
-    table = doc["stages"][stage]
-    corr = table.get("corrections")
-    if corr is None:
-        corr = tomlkit.table()
-        table["corrections"] = corr
-        corr = table["corrections"]
-    for name, value in (("drop", drop), ("merge", groups)):
-        if name not in model.model_fields:
+    for role, value in (("drop", drop), ("merge", groups)):
+        if role not in keys:
             if value:
-                raise CorrectionError(f"{where}.{name}: task {spec.task.name!r} does not accept {name!r}")
+                raise CorrectionError(f"{where}: task {spec.task.name!r} takes no labels to {role}")
             continue
-        if value or name in corr:
-            corr[name] = value
+        *parents, leaf = keys[role].split(".")
+        table = doc["stages"][stage]
+        for part in parents:
+            if part not in table:
+                if not value:
+                    break
+                table[part] = tomlkit.table()
+            table = table[part]
+        else:
+            if value or leaf in table:
+                table[leaf] = value
     params_raw = {k: v for k, v in doc.unwrap()["stages"][stage].items() if k not in RESERVED_STAGE_KEYS}
     from pydantic import ValidationError
 
@@ -316,11 +324,12 @@ class DashboardState:
             row = rows.get(depth[name], 0)
             rows[depth[name]] = row + 1
             corr = None
-            if corrections_model(spec) is not None:
-                value = getattr(spec.params, "corrections", None)
-                dumped = value.model_dump(mode="json") if value is not None else {}
-                corr = {"drop": dumped.get("drop") or [], "merge": dumped.get("merge") or [],
-                        "accepts": sorted({"drop", "merge"} & set(corrections_model(spec).model_fields))}
+            keys = editable(spec)
+            if keys:
+                dumped = spec.param_dict
+                corr = {role: (_dotted(dumped, keys[role]) or []) if role in keys else [] for role in ROLES.values()}
+                corr["accepts"] = sorted(keys)
+                corr["keys"] = keys
             stages.append({"name": name, "task": spec.task.name, "kind": spec.kind, "storage": spec.storage,
                            "inputs": dict(spec.inputs), "depth": depth[name], "row": row,
                            "params": spec.param_dict, "corrections": corr,

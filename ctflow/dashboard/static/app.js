@@ -421,7 +421,7 @@ function correctionsPanel(stage, st, onChange) {
       msg.className = 'msg error'; msg.textContent = e.message;
     }
   } }, 'Write to workflow file');
-  const panel = el('div', { class: 'corrections' }, el('h3', { text: `Corrections of ${stage} ([stages.${stage}.corrections])` }),
+  const panel = el('div', { class: 'corrections' }, el('h3', { text: `Corrections of ${stage} (${Object.values(S.wf.stages.find((s) => s.name === stage).corrections.keys).map((k) => `stages.${stage}.${k}`).join(', ')})` }),
     el('div', {}, 'picked: ', el('b', { class: 'picked', text: '—' }), ' ', accepts.includes('drop') ? dropBtn : null, ' ', accepts.includes('merge') ? mergeBtn : null),
     el('div', {}, 'drop: ', dropBox), el('div', {}, 'merge: ', mergeBox), el('div', {}, save, msg));
   render();

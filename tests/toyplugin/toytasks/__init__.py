@@ -209,6 +209,7 @@ def voxel_hex(ctx: StageContext):
 
 
 threshold_task = Task(name="threshold", version="1", params=ThresholdParams, inputs={"input": "zarr/volume"},
-                      output="zarr/labels", run=threshold)
+                      output="zarr/labels", run=threshold,
+                      edits={"corrections.drop": "labels", "corrections.merge": "label-groups"})
 voxelhex_task = Task(name="voxelhex", version="1", params=VoxelHexParams, inputs={"input": "zarr/labels"},
                      output="mesh/hex", run=voxel_hex, uses_chunks=False)
