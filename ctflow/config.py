@@ -154,34 +154,57 @@ def show_value(value: Any) -> str:
         return repr(value)
 
 
-def _strip_optional(annotation: Any) -> Any:
+def _members(annotation: Any) -> tuple[Any, ...]:
+    """The types a (possibly optional, annotated or union) annotation stands for."""
     origin = typing.get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(annotation) if a is not type(None)]
-        models = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
-        if models:
-            return models[0]
-        if len(args) == 1:
-            return args[0]
     if origin is typing.Annotated:
-        return _strip_optional(typing.get_args(annotation)[0])
-    return annotation
+        return _members(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        return tuple(m for a in typing.get_args(annotation) if a is not type(None) for m in _members(a))
+    return (annotation,)
 
 
-def _field_at(model: type[BaseModel], loc: tuple[Any, ...]):
-    """The pydantic FieldInfo at ``loc`` within ``model``, and its parent model."""
-    current: Any = model
-    info = None
-    parent = model
+def _is_model(t: Any) -> bool:
+    return isinstance(t, type) and issubclass(t, BaseModel)
+
+
+def resolve_loc(model: type[BaseModel], loc: tuple[Any, ...]):
+    """A pydantic error's location as the user wrote it, with the field found there.
+
+    Pydantic puts the name of the union member it tried into the location
+    (``materials.default.Material.E``); the user wrote ``materials.default.E``.
+    Returns ``(loc, field info or None, the model that holds the field)``.
+    """
+    out: list[Any] = []
+    current: tuple[Any, ...] = (model,)
+    info, parent = None, model
     for part in loc:
-        if not (isinstance(current, type) and issubclass(current, BaseModel)):
-            break
-        if not isinstance(part, str) or part not in current.model_fields:
-            return None, current
-        parent = current
-        info = current.model_fields[part]
-        current = _strip_optional(info.annotation)
-    return info, parent
+        models = [t for t in current if _is_model(t)]
+        if isinstance(part, str) and len(current) > 1 and not any(part in m.model_fields for m in models):
+            named = [t for t in current if getattr(t, "__name__", None) == part]
+            if named or not any(typing.get_origin(t) in (dict, Mapping) for t in current):
+                current = tuple(named) or current  # a union member's tag: not part of what the user wrote
+                continue
+        out.append(part)
+        owner = next((m for m in models if isinstance(part, str) and part in m.model_fields), None)
+        if owner is not None:
+            parent, info = owner, owner.model_fields[part]
+            current = _members(info.annotation)
+            continue
+        if len(models) == 1:  # an unknown key inside this model
+            parent = models[0]
+        nxt: list[Any] = []
+        for t in current:
+            origin, args = typing.get_origin(t), typing.get_args(t)
+            if origin in (dict, Mapping) and len(args) == 2:
+                nxt += _members(args[1])
+            elif origin in (list, tuple, set, frozenset) and args and isinstance(part, int):
+                nxt += _members(args[0] if origin is not tuple or len(args) == 2 and args[1] is Ellipsis
+                                else args[min(part, len(args) - 1)])
+        if not nxt:
+            info = None
+        current = tuple(nxt)
+    return tuple(out), info, parent
 
 
 def _interval(info) -> str | None:
@@ -207,8 +230,7 @@ def _interval(info) -> str | None:
 
 def explain_validation(err: Mapping[str, Any], model: type[BaseModel]) -> str:
     """One pydantic error as 'what would be accepted'."""
-    loc = tuple(p for p in err["loc"] if not isinstance(p, int) or True)
-    info, parent = _field_at(model, tuple(p for p in loc if isinstance(p, str)))
+    _, info, parent = resolve_loc(model, tuple(err["loc"]))
     kind = err["type"]
     if kind == "extra_forbidden":
         accepted = ", ".join(sorted(parent.model_fields)) if parent is not None else ""
@@ -305,143 +327,153 @@ def _apply_overrides(doc: dict[str, Any], overrides: Mapping[str, Any],
 
 def load_workflow(path: str | Path, overrides: Mapping[str, Any] | None = None, *,
                   source: str = OVERRIDE_SOURCE) -> WorkflowConfig:
-    """Read, override and validate a workflow file.
+    """Read, override, validate, resolve and order a workflow file.
 
     ``source`` names the overrides in error messages (``--set``, ``--param``).
     """
     path = Path(path)
-    src = str(path)
+    doc = read_workflow(path)
+    sweep = doc.pop("sweep", None)
+    overrides = dict(overrides or {})
+    where = _Sources(str(path), source, _apply_overrides(doc, overrides, source))
+    section = _validate_section(doc, where)
+    specs = {name: _validate_stage(name, table, where) for name, table in _stage_tables(doc, where).items()}
+    _resolve_inputs(specs, doc["stages"], where)
+    order = _toposort(str(path), specs)
+    if sweep is not None and not isinstance(sweep, dict):
+        raise WorkflowError(f"{path}: sweep: must be a table of \"STAGE.KEY\" = [values] or \"start:stop:step\"")
+    return WorkflowConfig(path=path.resolve(), workflow=section, stages=specs, order=order, overrides=overrides,
+                          sweep=dict(sweep or {}))
+
+
+def read_workflow(path: Path) -> dict[str, Any]:
+    """The workflow file's TOML document."""
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError as e:
-        raise WorkflowError(f"{src}: no such workflow file") from e
+        raise WorkflowError(f"{path}: no such workflow file") from e
     except (OSError, UnicodeDecodeError) as e:
-        raise WorkflowError(f"{src}: cannot read the workflow file: {e}") from e
+        raise WorkflowError(f"{path}: cannot read the workflow file: {e}") from e
     try:
-        doc = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise WorkflowError(f"{src}: invalid TOML: {e}") from e
-    overrides = dict(overrides or {})
-    sweep = doc.pop("sweep", None)
-    touched = _apply_overrides(doc, overrides, source)
+        raise WorkflowError(f"{path}: invalid TOML: {e}") from e
 
-    def source_of(loc: tuple[str, ...]) -> str:
-        for n in range(len(loc), 0, -1):
-            if loc[:n] in touched:
-                return source
-        return src
 
+@dataclass(frozen=True)
+class _Sources:
+    """Where each key came from: the file, or the overrides that touched it."""
+
+    file: str
+    overrides: str
+    touched: set[tuple[str, ...]]
+
+    def of(self, loc: tuple[Any, ...]) -> str:
+        loc = tuple(str(p) for p in loc)
+        if any(loc[:n] in self.touched for n in range(len(loc), 0, -1)):
+            return self.overrides
+        return self.file
+
+
+def _validation_error(e: ValidationError, model: type[BaseModel], raw: Mapping[str, Any], prefix: tuple[str, ...],
+                      where: _Sources) -> WorkflowError:
+    """The first error of ``e`` as one line: the key and the value as the user wrote them, what is accepted."""
+    err = e.errors()[0]
+    loc, _, _ = resolve_loc(model, tuple(err["loc"]))
+    shown = "" if err["type"] == "missing" else f" = {show_value(_get(raw, loc))}"
+    return WorkflowError(f"{where.of(prefix + loc)}: {_format_loc('.'.join(prefix), loc)}{shown}: "
+                         f"{explain_validation(err, model)}")
+
+
+def _validate_section(doc: dict[str, Any], where: _Sources) -> WorkflowSection:
     for top in doc:
         if top not in ("workflow", "stages"):
-            raise WorkflowError(f"{src}: {top}: unknown table; accepted: workflow, stages, sweep")
+            raise WorkflowError(f"{where.file}: {top}: unknown table; accepted: workflow, stages, sweep")
     if "workflow" not in doc or not isinstance(doc["workflow"], dict):
-        raise WorkflowError(f"{src}: workflow: a [workflow] table with a name is required")
+        raise WorkflowError(f"{where.file}: workflow: a [workflow] table with a name is required")
     try:
-        section = WorkflowSection.model_validate(doc["workflow"])
+        return WorkflowSection.model_validate(doc["workflow"])
     except ValidationError as e:
-        err = e.errors()[0]
-        loc = ("workflow",) + tuple(err["loc"])
-        value = _get(doc["workflow"], tuple(err["loc"]))
-        shown = "" if err["type"] == "missing" else f" = {show_value(value)}"
-        raise WorkflowError(
-            f"{source_of(loc)}: {_format_loc('workflow', tuple(err['loc']))}{shown}: "
-            f"{explain_validation(err, WorkflowSection)}"
-        ) from e
+        raise _validation_error(e, WorkflowSection, doc["workflow"], ("workflow",), where) from e
 
+
+def _stage_tables(doc: dict[str, Any], where: _Sources) -> dict[str, Any]:
     raw_stages = doc.get("stages", {})
     if not isinstance(raw_stages, dict) or not raw_stages:
-        raise WorkflowError(f"{src}: stages: at least one [stages.NAME] table is required")
+        raise WorkflowError(f"{where.file}: stages: at least one [stages.NAME] table is required")
+    return raw_stages
 
-    specs: dict[str, StageSpec] = {}
-    for name, table in raw_stages.items():
-        where = f"stages.{name}"
-        if not isinstance(table, dict):
-            raise WorkflowError(f"{src}: {where}: must be a table, such as [stages.{name}]")
-        if "task" not in table:
-            raise WorkflowError(f"{src}: {where}.task: this key is required: the registered task to run")
-        task_name = table["task"]
-        try:
-            task = get_task(str(task_name))
-        except RegistryError as e:
-            raise WorkflowError(
-                f"{source_of(('stages', name, 'task'))}: {where}.task = {show_value(task_name)}: {e}"
-            ) from e
-        if "input" in table and "inputs" in table:
-            raise WorkflowError(f"{src}: {where}: give either input or inputs, not both")
-        inputs: dict[str, str] = {}
-        if "input" in table:
-            value = table["input"]
-            if not isinstance(value, str):
-                raise WorkflowError(
-                    f"{source_of(('stages', name, 'input'))}: {where}.input = {show_value(value)}: "
-                    "must be the name of one upstream stage"
-                )
-            slots = list(task.inputs)
-            if len(slots) != 1:
-                accepted = "no inputs" if not slots else "inputs = { " + ", ".join(f'{s} = "STAGE"' for s in slots) + " }"
-                raise WorkflowError(
-                    f"{src}: {where}.input: task {task.name!r} takes {len(slots)} inputs; write {accepted}"
-                )
-            inputs[slots[0]] = value
-        elif "inputs" in table:
-            value = table["inputs"]
-            if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
-                raise WorkflowError(
-                    f"{src}: {where}.inputs = {show_value(value)}: must be a table of slot = \"stage\""
-                )
-            for slot, up in value.items():
-                if slot not in task.inputs:
-                    accepted = ", ".join(task.inputs) or "none"
-                    raise WorkflowError(
-                        f"{source_of(('stages', name, 'inputs', slot))}: {where}.inputs.{slot}: "
-                        f"task {task.name!r} has no slot {slot!r}; its slots: {accepted}"
-                    )
-                inputs[slot] = up
-        for slot in task.inputs:
-            if slot not in inputs and slot not in task.optional_inputs:
-                key = "input" if len(task.inputs) == 1 else f"inputs.{slot}"
-                raise WorkflowError(
-                    f"{src}: {where}.{key}: this key is required: task {task.name!r} takes "
-                    f"{task.inputs[slot]} in slot {slot!r}"
-                )
-        params_raw = {k: v for k, v in table.items() if k not in RESERVED_STAGE_KEYS}
-        try:
-            params = task.params.model_validate(params_raw)
-        except ValidationError as e:
-            err = e.errors()[0]
-            loc = tuple(err["loc"])
-            value = _get(params_raw, loc)
-            shown = "" if err["type"] == "missing" else f" = {show_value(value)}"
-            raise WorkflowError(
-                f"{source_of(('stages', name) + tuple(str(p) for p in loc))}: "
-                f"{_format_loc(where, loc)}{shown}: {explain_validation(err, task.params)}"
-            ) from e
-        specs[name] = StageSpec(name=name, task=task, params=params, inputs=inputs, raw=params_raw)
 
-    # references and kinds
+def _validate_stage(name: str, table: Any, where: _Sources) -> StageSpec:
+    """One ``[stages.NAME]`` table: its task, its input slots and its parameters."""
+    at = f"stages.{name}"
+    if not isinstance(table, dict):
+        raise WorkflowError(f"{where.file}: {at}: must be a table, such as [stages.{name}]")
+    if "task" not in table:
+        raise WorkflowError(f"{where.file}: {at}.task: this key is required: the registered task to run")
+    try:
+        task = get_task(str(table["task"]))
+    except RegistryError as e:
+        raise WorkflowError(f"{where.of(('stages', name, 'task'))}: {at}.task = {show_value(table['task'])}: {e}") from e
+    inputs = _stage_inputs(name, table, task, where)
+    params_raw = {k: v for k, v in table.items() if k not in RESERVED_STAGE_KEYS}
+    try:
+        params = task.params.model_validate(params_raw)
+    except ValidationError as e:
+        raise _validation_error(e, task.params, params_raw, ("stages", name), where) from e
+    return StageSpec(name=name, task=task, params=params, inputs=inputs, raw=params_raw)
+
+
+def _stage_inputs(name: str, table: dict[str, Any], task: Task, where: _Sources) -> dict[str, str]:
+    """``input = "stage"`` or ``inputs = {slot = "stage"}``, checked against the task's slots."""
+    at, src = f"stages.{name}", where.file
+    if "input" in table and "inputs" in table:
+        raise WorkflowError(f"{src}: {at}: give either input or inputs, not both")
+    inputs: dict[str, str] = {}
+    if "input" in table:
+        value = table["input"]
+        if not isinstance(value, str):
+            raise WorkflowError(f"{where.of(('stages', name, 'input'))}: {at}.input = {show_value(value)}: "
+                                "must be the name of one upstream stage")
+        slots = list(task.inputs)
+        if len(slots) != 1:
+            accepted = "no inputs" if not slots else "inputs = { " + ", ".join(f'{s} = "STAGE"' for s in slots) + " }"
+            raise WorkflowError(f"{src}: {at}.input: task {task.name!r} takes {len(slots)} inputs; write {accepted}")
+        inputs[slots[0]] = value
+    elif "inputs" in table:
+        value = table["inputs"]
+        if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+            raise WorkflowError(f"{src}: {at}.inputs = {show_value(value)}: must be a table of slot = \"stage\"")
+        for slot, up in value.items():
+            if slot not in task.inputs:
+                accepted = ", ".join(task.inputs) or "none"
+                raise WorkflowError(f"{where.of(('stages', name, 'inputs', slot))}: {at}.inputs.{slot}: "
+                                    f"task {task.name!r} has no slot {slot!r}; its slots: {accepted}")
+            inputs[slot] = up
+    for slot in task.inputs:
+        if slot not in inputs and slot not in task.optional_inputs:
+            key = "input" if len(task.inputs) == 1 else f"inputs.{slot}"
+            raise WorkflowError(f"{src}: {at}.{key}: this key is required: task {task.name!r} takes "
+                                f"{task.inputs[slot]} in slot {slot!r}")
+    return inputs
+
+
+def _resolve_inputs(specs: Mapping[str, StageSpec], raw_stages: Mapping[str, Any], where: _Sources) -> None:
+    """Every input names a stage, and that stage makes a kind its slot takes."""
     for name, spec in specs.items():
         for slot, up in spec.inputs.items():
             key = "input" if "input" in raw_stages[name] else f"inputs.{slot}"
             loc = ("stages", name) + tuple(key.split("."))
             if up not in specs:
                 known = ", ".join(s for s in specs if s != name) or "none"
-                raise WorkflowError(
-                    f"{source_of(loc)}: stages.{name}.{key} = {show_value(up)}: no such stage; "
-                    f"stages are: {known}"
-                )
+                raise WorkflowError(f"{where.of(loc)}: stages.{name}.{key} = {show_value(up)}: no such stage; "
+                                    f"stages are: {known}")
             produced = specs[up].kind
             accepted = spec.task.inputs[slot]
             if not kind_fits(produced, accepted):
                 acc = accepted if isinstance(accepted, str) else " or ".join(accepted)
-                raise WorkflowError(
-                    f"{source_of(loc)}: stages.{name}.{key} = {show_value(up)}: stage {up!r} makes "
-                    f"{produced}, but slot {slot!r} of task {spec.task.name!r} takes {acc}"
-                )
-    order = _toposort(src, specs)
-    if sweep is not None and not isinstance(sweep, dict):
-        raise WorkflowError(f"{src}: sweep: must be a table of \"STAGE.KEY\" = [values] or \"start:stop:step\"")
-    return WorkflowConfig(path=path.resolve(), workflow=section, stages=specs, order=order, overrides=overrides,
-                          sweep=dict(sweep or {}))
+                raise WorkflowError(f"{where.of(loc)}: stages.{name}.{key} = {show_value(up)}: stage {up!r} makes "
+                                    f"{produced}, but slot {slot!r} of task {spec.task.name!r} takes {acc}")
 
 
 def _toposort(src: str, specs: Mapping[str, StageSpec]) -> list[str]:

@@ -134,9 +134,53 @@ def test_cli_subprocess_prints_no_traceback(write_workflow, cli):
 @pytest.mark.parametrize("argv, message", [
     (["run"], "Missing argument 'workflow'."),
     (["export", "wf.toml"], "Missing argument 'stage'."),
-    (["run", "--bogus"], "No such option: --bogus"),
+    (["run", "--bogus"], "No such option: --bogus (Possible options: --verbose)"),  # click suggests the nearest
 ])
 def test_cli_usage_errors_are_one_line_and_exit_2(argv, message, cli):
     proc = cli(*argv)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"ctflow: {message}"]
+
+
+def test_errors_inside_unions_and_nested_tables_name_the_key_as_written():
+    from typing import Literal
+
+    from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+    from ctflow.config import explain_validation, resolve_loc
+
+    class Material(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        E: float = Field(gt=0, description="Young's modulus, MPa")
+
+    class Density(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        mode: Literal["density"]
+
+    class Model(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        materials: dict[str, Material | Density] = {}
+        groups: list[Material] = []
+
+    for raw, loc, text in [
+        ({"materials": {"bone": {"E": -5}}}, ("materials", "bone", "E"), "must be > 0, Young's modulus, MPa"),
+        ({"materials": {"bone": {"E": 1, "G": 2}}}, ("materials", "bone", "G"), "unknown key; accepted keys: E"),
+        ({"groups": [{"E": 1}, {"E": 0}]}, ("groups", 1, "E"), "must be > 0, Young's modulus, MPa"),
+    ]:
+        with pytest.raises(ValidationError) as e:
+            Model.model_validate(raw)
+        err = e.value.errors()[0]
+        assert resolve_loc(Model, tuple(err["loc"]))[0] == loc
+        assert explain_validation(err, Model) == text
+
+
+def test_a_bad_value_in_a_union_of_tables_reads_as_written(capsys, monkeypatch):
+    from pathlib import Path
+
+    hand = Path(__file__).parents[2] / "workflows" / "hand.toml"
+    code, _, err = invoke(capsys, monkeypatch, "status", hand, "--set", "fe.materials.default.E=-5")
+    assert code == 2
+    assert err == "ctflow: --set: stages.fe.materials.default.E = -5: must be > 0, Young's modulus, MPa\n"
+    code, _, err = invoke(capsys, monkeypatch, "status", hand, "--set", 'fe.load.displace.value="x"')
+    assert code == 2
+    assert err.startswith('ctflow: --set: stages.fe.load.displace.value = "x": must be a valid number')
