@@ -6,6 +6,7 @@ Layout::
     <store>/<task>/.tmp-<key>-<id>/ an entry being written (never read)
     <store>/locks/<task>-<key>.lock a lock: pid, host, token; mtime is its heartbeat
     <store>/runs/<run>.json         which keys each run used
+    <store>/runs/<run>.log          the output of the workers of a cluster that run started
     <store>/progress/<run>/<stage>.json  live progress of running stages
     <store>/failures/<task>-<key>.json   the error of the last failed attempt
 
@@ -548,8 +549,9 @@ class Store:
         leftovers = self._remove_leftovers(dry_run)
         if not dry_run:
             for r in dropped:
-                with contextlib.suppress(FileNotFoundError):
-                    (self.root / "runs" / f"{r['id']}.json").unlink()
+                for suffix in (".json", ".log"):  # the record and its workers' log
+                    with contextlib.suppress(FileNotFoundError):
+                        (self.root / "runs" / f"{r['id']}{suffix}").unlink()
         return {
             "removed": removed,
             "freed_bytes": freed,

@@ -115,8 +115,9 @@ def _labels_list(value: Any, where: str) -> list[int]:
 
 
 def write_corrections(path: Path, stage: str, drop: Any, merge: Any, *, version: str | None = None) -> str:
-    """Write ``drop`` and ``merge`` into the stage's keys that its task lets the dashboard edit (``Task.edits``), keeping the file's formatting.
+    """Write ``drop`` and ``merge`` into the keys that the stage's task lets the dashboard edit.
 
+    The keys are the task's ``Task.edits``; the file's formatting is kept.
     Other keys of the table are kept. ``version`` is the file's version that the
     page saw: a file changed since is not overwritten. Returns the new version.
     """
