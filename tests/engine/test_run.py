@@ -273,7 +273,9 @@ def test_meta_records_what_made_the_entry(write_workflow):
     assert meta["params"] == {"factor": 2.0, "mode": "plain"}
     assert meta["inputs"] == {"input": f"make/{wf.key('a')}"}
     assert meta["code_version"].startswith("1+")
-    assert {"ctflow", "numpy", "dask", "zarr", "scikit-image"} <= set(meta["versions"])
+    # the engine's libraries and those the task declares (Task.libraries), no others
+    assert {"python", "ctflow", "dask", "distributed", "zarr", "numpy"} <= set(meta["versions"])
+    assert "scikit-image" not in meta["versions"]
     assert meta["seconds"] >= 0 and meta["size_bytes"] > 0 and meta["host"]
     assert wf.store.verify("scale", wf.key("b")) == []
     assert all(v.startswith("sha256:") for v in meta["checksums"].values())

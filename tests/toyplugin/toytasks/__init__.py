@@ -103,7 +103,7 @@ def join(ctx: StageContext):
 
 make_task = Task(name="make", version="1", params=MakeParams, output="zarr/volume", run=make)
 scale_task = Task(name="scale", version="1", params=ScaleParams, inputs={"input": "zarr/volume"},
-                  output="zarr/volume", run=scale)
+                  output="zarr/volume", run=scale, libraries=("numpy",))
 total_task = Task(name="total", version="1", params=TotalParams, inputs={"input": "zarr"},
                   output="table", run=total)
 sleepy_task = Task(name="sleepy", version="1", params=SleepyParams, inputs={"input": "zarr/volume"},
