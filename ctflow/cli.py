@@ -128,8 +128,9 @@ def run(
     board = None
     if dashboard:
         from .dashboard.server import DashboardServer
+        from .keys import cache_dir
 
-        board = DashboardServer(workflow, port=0).start()
+        board = DashboardServer(workflow, port=0, log=cache_dir() / "dashboard.log").start()
         _err(f"ctflow dashboard: {board.login_url}")
 
     def keep_open(client) -> None:

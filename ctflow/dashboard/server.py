@@ -61,6 +61,7 @@ POLL_S = 1.0
 TOKEN_HEADER = "X-Ctflow-Token"
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
 LOG = logging.getLogger("ctflow.dashboard")
+LOG.addHandler(logging.NullHandler())  # never Python's last-resort handler on stderr
 
 
 def _sha(data: bytes) -> str:

@@ -239,7 +239,7 @@ def test_beyond_the_loopback_every_request_needs_the_token(toy):
         assert request(base + "api/status", headers={"X-Ctflow-Token": srv.token[:-1]})[0] == 403
 
 
-def test_an_internal_error_replies_one_line_and_logs_the_traceback(toy, tmp_path):
+def test_an_internal_error_replies_one_line_and_logs_the_traceback(toy, tmp_path, capfd):
     log = tmp_path / "dashboard.log"
     with DashboardServer(toy, port=0, log=log) as srv:
         def broken():  # a bug inside the server: a division by zero in the status document
@@ -253,6 +253,12 @@ def test_an_internal_error_replies_one_line_and_logs_the_traceback(toy, tmp_path
     assert doc["error"] == f"internal error: ZeroDivisionError: division by zero (traceback in {log})"
     text = log.read_text()
     assert "Traceback (most recent call last)" in text and "GET /api/status" in text and "1 / 0" in text
+    # without a log file the traceback goes nowhere, not to the terminal
+    with DashboardServer(toy, port=0) as srv:
+        srv.state.status_doc = lambda: 1 / 0
+        status, _, body = request(srv.url + "api/status")
+    assert status == 500 and json.loads(body)["error"] == "internal error: ZeroDivisionError: division by zero"
+    assert "Traceback" not in capfd.readouterr().err
 
 
 # ---------------------------------------------------------------- corrections
