@@ -69,7 +69,8 @@ def wall(cmd: list[str], cwd: Path, expect: str | None = None) -> float:
     t0 = time.perf_counter()
     out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
     seconds = time.perf_counter() - t0
-    if out.returncode != 0 or (expect is not None and expect not in out.stdout + out.stderr):
+    refused = expect == "free in the store" and out.returncode == 2
+    if (out.returncode != 0 and not refused) or (expect is not None and expect not in out.stdout + out.stderr):
         raise SystemExit(f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stdout[-2000:]}{out.stderr[-2000:]}")
     return seconds
 
@@ -106,6 +107,11 @@ def fresh_processes(workflow: Path, in_place: bool, repeat: int) -> None:
             f"ctflow explain {stages[-1]}": ([ctflow, "explain", str(workflow), stages[-1]], workflow.parent,
                                              "is cached"),
         }
+        absurd = tmp / "absurd" / "workflow.toml"
+        absurd.parent.mkdir()
+        absurd.write_text('[workflow]\nname = "absurd"\nstore = "store"\n\n[stages.scan]\ntask = "simulate"\n'
+                          'phantom = "sphere"\nshape = [100000, 100000, 100000]\n')
+        commands["ctflow run (refused: 100000^3)"] = ([ctflow, "run", str(absurd)], absurd.parent, "free in the store")
         times: dict[str, list[float]] = {name: [] for name in commands}
         for _ in range(repeat):  # interleaved, so that the machine's load falls on all alike
             for name, (cmd, cwd, expect) in commands.items():
