@@ -579,4 +579,10 @@ def _execute(nodes: dict[str, dict[str, Any]], mode: str, scheduler: str | None,
     if on_event is not None:
         for line in tail.lines():  # what the workers wrote while they shut down
             on_event("log", {"line": line})
+    with contextlib.suppress(OSError):
+        if log is not None and log.stat().st_size == 0:  # the workers said nothing: no file to keep
+            log.unlink()
+            for v in variants:
+                v.record.pop("worker_log", None)
+                v.result.worker_log = None
     return results
