@@ -36,6 +36,17 @@ TABLE_CSV = "table.csv"
 STORAGE_FORMATS = ("zarr", "mesh", "table")
 
 
+def fit_chunks(chunks: tuple[int, ...], shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The workflow's chunk shape fitted to an array of ``shape`` (trailing axes match).
+
+    >>> fit_chunks((32, 256, 256), (10, 100))
+    (10, 100)
+    """
+    base = list(chunks)[-len(shape):] if len(shape) <= len(chunks) else (
+        list(shape[: len(shape) - len(chunks)]) + list(chunks))
+    return tuple(max(1, min(int(c), int(s))) for c, s in zip(base, shape, strict=True))
+
+
 def kind_fits(produced: str, accepted: str | tuple[str, ...]) -> bool:
     """Whether an artifact of kind ``produced`` fits a slot that takes ``accepted``.
 

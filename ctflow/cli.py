@@ -88,6 +88,9 @@ class _Progress:
         if event == "dashboard":
             self.console.print(f"dask dashboard: {info['url']}")
             return
+        if event == "log":  # --verbose: a line of the workers' output
+            self.console.print(info["line"], markup=False, highlight=False, soft_wrap=True)
+            return
         stage = info.get("stage", "?")
         if event == "progress":
             bar = self._bar(stage)
@@ -96,7 +99,7 @@ class _Progress:
                                      state=f"running ({info.get('label', 'chunks')})")
             return
         text = event + (f" in {info.get('seconds', 0):.2f} s" if event == "computed" else "")
-        if info.get("error"):
+        if info.get("error") and event != "failed":  # a failure's cause is its one line at the end
             text += f": {info['error']}"
         if self.progress is not None:
             bar = self._bar(stage)
@@ -132,20 +135,25 @@ def run(
     force: Annotated[list[str] | None, typer.Option("--force", help="recompute this stage and its downstream")] = None,
     scheduler: Annotated[str | None, typer.Option(help="local | threads | sync | tcp://HOST:PORT")] = None,
     dashboard: Annotated[bool, typer.Option("--dashboard", help="print the dask dashboard URL; keep the cluster up until Ctrl-C")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="show the workers' output live (it goes to the run's log file)")] = False,
     json_: JsonOpt = False,
 ) -> None:
-    """Compute every stage that is not cached."""
+    """Compute every stage that is not cached.
+
+    The workers' output goes to ``<store>/runs/<run>.log``; a failed stage is one
+    line with its cause and that file's path."""
     wf = _load(workflow, set_)
     board = None
     if dashboard:
         from .dashboard.server import DashboardServer
+        from .keys import cache_dir
 
-        board = DashboardServer(workflow, port=0).start()
-        _err(f"ctflow dashboard: {board.url}")
+        board = DashboardServer(workflow, port=0, log=cache_dir() / "dashboard.log").start()
+        _err(f"ctflow dashboard: {board.login_url}")
 
     def keep_open(client) -> None:
         _err(f"run finished; dask dashboard at {client.dashboard_link}"
-             + (f", ctflow dashboard at {board.url}" if board else "") + "; press Ctrl-C to stop")
+             + (f", ctflow dashboard at {board.login_url}" if board else "") + "; press Ctrl-C to stop")
         try:
             while True:
                 time.sleep(1)
@@ -155,7 +163,7 @@ def run(
     try:
         with _Progress(wf.stages) as progress:
             result = wf.run(scheduler, only=only or (), force=force or (), dashboard=dashboard,
-                            on_event=progress, keep_open=keep_open if dashboard else None)
+                            on_event=progress, keep_open=keep_open if dashboard else None, verbose=verbose)
     finally:
         if board is not None:
             board.stop()
@@ -169,8 +177,8 @@ def run(
         for col in ("stage", "task", "status", "seconds", "key"):
             table.add_column(col)
         for name, s in result.stages.items():
-            table.add_row(name, s.task, s.status + (f" ({s.error or s.note})" if s.error or s.note else ""),
-                          f"{s.seconds:.2f}", s.key[:12])
+            why = s.note if s.status == "failed" else (s.error or s.note)  # a failure's cause: below
+            table.add_row(name, s.task, s.status + (f" ({why})" if why else ""), f"{s.seconds:.2f}", s.key[:12])
         Console().print(table)
         if result.ok:
             from .summary import lines
@@ -179,9 +187,11 @@ def run(
     if result.record_error:
         _err(result.record_error)
     if not result.ok:
+        log = result.worker_log
         for name in result.failed:
             s = result.stages[name]
-            _err(f"stage {name} ({s.task}) {s.status}: {s.error}")
+            where = f"; log: {log}" if log and s.status == "failed" else ""
+            _err(f"stage {name} ({s.task}) {s.status}: {s.error}{where}")
         raise typer.Exit(1)
 
 
@@ -370,14 +380,20 @@ def gc(
 @app.command()
 def dashboard(
     workflow: WorkflowArg,
-    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="the port on 127.0.0.1")] = 8765,
+    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="the port to serve on")] = 8765,
+    host: Annotated[str, typer.Option("--host", help="the address to serve on; beyond the loopback every "
+                                      "request needs the printed token")] = "127.0.0.1",
     sweep_results: Annotated[list[Path] | None, typer.Option("--sweep", help="a sweep's results.json to show; may repeat")] = None,
 ) -> None:
-    """Serve the web dashboard on 127.0.0.1: the graph, live states, previews, corrections, sweeps."""
-    from .dashboard.server import DashboardServer
+    """Serve the web dashboard on 127.0.0.1: the graph, live states, previews, corrections, sweeps.
 
-    server = DashboardServer(workflow, port=port, sweeps=sweep_results or ())
-    _err(f"dashboard of {server.state.config.workflow.name} at {server.url}; press Ctrl-C to stop")
+    Open the printed URL: its token lets the page write corrections."""
+    from .dashboard.server import DashboardServer
+    from .keys import cache_dir
+
+    server = DashboardServer(workflow, port=port, host=host, sweeps=sweep_results or (),
+                             log=cache_dir() / "dashboard.log")
+    _err(f"dashboard of {server.state.config.workflow.name} at {server.login_url}; press Ctrl-C to stop")
     try:
         server.serve_forever()
     except KeyboardInterrupt:

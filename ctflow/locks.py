@@ -26,8 +26,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import psutil
-
 from .errors import LockTimeout
 
 HEARTBEAT_S = 2.0
@@ -42,6 +40,8 @@ def now_iso() -> str:
 
 def process_start(pid: int) -> float | None:
     """The start time of process ``pid`` on this host, or None when it is gone (or a zombie)."""
+    import psutil
+
     try:
         p = psutil.Process(pid)
         if p.status() == psutil.STATUS_ZOMBIE:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict
 
+from .artifacts import fit_chunks
 from .errors import RegistryError
 from .keys import code_version
 
@@ -39,12 +40,49 @@ if TYPE_CHECKING:
     from .context import StageContext
 
 ENTRY_POINT_GROUP = "ctflow.tasks"
+#: what ``Task.edits`` may declare: the kinds of values the dashboard knows how to edit
+EDIT_KINDS = ("labels", "label-groups")
 
 
 class Params(BaseModel):
     """Base class for a task's parameters: unknown keys are errors."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+@dataclass(frozen=True)
+class PlannedArray:
+    """An array that a stage will write, known before it runs: for the pre-flight check.
+
+    ``chunks`` is the stage's own chunk shape, when it does not use the
+    workflow's default chunks fitted to ``shape``.
+    """
+
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...] | None = None
+
+    @property
+    def nbytes(self) -> int:
+        import math
+
+        return math.prod(self.shape) * _itemsize(self.dtype)
+
+    def chunk_nbytes(self, default_chunks: tuple[int, ...]) -> int:
+        import math
+
+        return math.prod(self.chunks or fit_chunks(default_chunks, self.shape)) * _itemsize(self.dtype)
+
+
+def _itemsize(dtype: str) -> int:
+    import numpy as np
+
+    return np.dtype(dtype).itemsize
+
+
+#: ``arrays(params, inputs, chunks) -> {name: PlannedArray} | None``: see ``Task.arrays``
+ArraysPlan = Callable[[Any, Mapping[str, "Mapping[str, PlannedArray] | None"], tuple[int, ...]],
+                      "Mapping[str, PlannedArray] | None"]
 
 
 @dataclass(frozen=True)
@@ -85,6 +123,26 @@ class Task:
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
     description: str = ""
+    #: ``arrays(params, inputs, chunks) -> {name: PlannedArray}``: the arrays the
+    #: stage will write, from its parameters and its inputs' planned arrays
+    #: (``inputs[slot]`` is None where they are unknown) and the workflow's
+    #: chunks, without reading data; None where it cannot tell. The pre-flight
+    #: check refuses work whose artifacts or chunks would not fit.
+    arrays: ArraysPlan | None = None
+    #: the libraries (distribution names) whose versions the task's results
+    #: depend on: recorded with each artifact beside the engine's own
+    libraries: tuple[str, ...] = ()
+    #: parameters that the dashboard may edit from what it shows, by dotted key:
+    #: ``{"corrections.drop": "labels", "corrections.merge": "label-groups"}``;
+    #: ``labels`` is a list of label numbers (picked in a slice, to drop),
+    #: ``label-groups`` a list of groups of two or more (to merge)
+    edits: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for key, kind in self.edits.items():
+            if kind not in EDIT_KINDS:
+                raise RegistryError(f"task {self.name!r}: edits[{key!r}] = {kind!r}: must be one of "
+                                    f"{', '.join(EDIT_KINDS)}")
 
     @property
     def module(self) -> str:
@@ -102,7 +160,9 @@ class Task:
         return code_version(self.version, self.module)
 
 
+@cache
 def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
+    # scanning every installed distribution costs tens of milliseconds: once per process
     found: dict[str, importlib.metadata.EntryPoint] = {}
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         found.setdefault(ep.name, ep)
@@ -139,3 +199,4 @@ def get_task(name: str) -> Task:
 
 def clear_cache() -> None:
     get_task.cache_clear()
+    _entry_points.cache_clear()

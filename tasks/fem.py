@@ -36,9 +36,19 @@ from pydantic import Field
 
 from ctflow import Params, StageContext, Task, paths
 
+from ._lazy import lazy_module
 from .kernels import calculix
 from .kernels.femodel import DensityMapping, FEModelError, Load, Material, parse_materials
-from .kernels.fesolve import CTVolume, FEResult, hexahedra, solve
+
+fesolve = lazy_module("ctflow.tasks.kernels.fesolve")
+#: the solver's API, re-exported (``fem.solve``), imported on first use
+SOLVER_API = ("CTVolume", "FEResult", "hexahedra", "solve")
+
+
+def __getattr__(name: str):
+    if name in SOLVER_API:
+        return getattr(fesolve, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 DECK = "calculix/fem.inp"
 
@@ -59,7 +69,7 @@ class FemParams(Params):
     threads: int = Field(1, ge=1, description="ccx's OpenMP threads")
 
 
-def _volume_for(ctx: StageContext, density: DensityMapping) -> CTVolume:
+def _volume_for(ctx: StageContext, density: DensityMapping) -> fesolve.CTVolume:
     art = ctx.input()
     found = None
     for up in art.ancestors():
@@ -85,13 +95,13 @@ def _volume_for(ctx: StageContext, density: DensityMapping) -> CTVolume:
                     spacing = tuple(t["scale"][-3:])
                 elif t["type"] == "translation":
                     origin = tuple(t["translation"][-3:])
-    return CTVolume(data=group[name], spacing=spacing, origin=origin)
+    return fesolve.CTVolume(data=group[name], spacing=spacing, origin=origin)
 
 
-def _result_mesh(mesh, result: FEResult):
+def _result_mesh(mesh, result: fesolve.FEResult):
     import meshio
 
-    points, cells, _ = hexahedra(mesh)
+    points, cells, _ = fesolve.hexahedra(mesh)
     point_data: dict[str, np.ndarray] = {}
     cell_data: dict[str, list[np.ndarray]] = {}
     model = result.model
@@ -133,7 +143,7 @@ def fem_stage(ctx: StageContext):
     # ccx runs in a local directory (the entry's own, or one uploaded to it)
     with paths.local_dir(ctx.path / Path(DECK).parent) as workdir:
         try:
-            result = solve(mesh, materials=p.materials, load=p.load, solver=p.solver, analysis=p.analysis,
+            result = fesolve.solve(mesh, materials=p.materials, load=p.load, solver=p.solver, analysis=p.analysis,
                            modes=p.modes, volume=volume, rtol=p.rtol, timeout=p.timeout, threads=p.threads,
                            workdir=workdir)
         except FEModelError as e:
@@ -177,6 +187,7 @@ task = Task(
     inputs={"input": "mesh/hex"},
     output="mesh/fe",
     run=fem_stage,
+    libraries=("numpy", "scipy", "scikit-fem", "pyamg", "meshio"),
     exporters={".inp": export_deck},
     headline=("stiffness_N_per_mm", "reaction_force_N", "max_von_mises_MPa", "max_displacement_mm"),
     opens={"ParaView (displacement, stress, von Mises)": "meshes/result.vtu", "CalculiX deck": DECK},

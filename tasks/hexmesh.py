@@ -37,7 +37,10 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task
 from ctflow.errors import StageError
 
-from .kernels import abaqus, hexquality, hextemplate, spine, voxelhex
+from ._lazy import lazy_module
+from .kernels import abaqus, hexquality, hextemplate, spine
+
+voxelhex = lazy_module("ctflow.tasks.kernels.voxelhex")
 
 __all__ = ["voxel_mesh", "template_mesh", "HexmeshError", "task"]
 
@@ -366,6 +369,7 @@ task = Task(
     optional_inputs=("surface",),
     output="mesh/hex",
     run=run,
+    libraries=("numpy", "scipy", "scikit-image", "numba", "meshio"),
     exporters={".inp": export_inp, ".xdmf": export_xdmf},
     headline=("elements", "min_scaled_jacobian"),
     opens={"ParaView (scaled Jacobian)": "meshes/hex.vtu"},

@@ -52,7 +52,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from ctflow import Params, StageContext, Task
 
-from .kernels import readers
+from ._lazy import lazy_module
+
+readers = lazy_module("ctflow.tasks.kernels.readers")
 
 VERSION = "1"
 PROJECTION_FORMATS = ("tiff", "dxchange", "npy", "zarr")
@@ -370,6 +372,7 @@ task = Task(
     params=LoadParams,
     output=output_kind,
     run=run,
+    libraries=("numpy", "tifffile", "h5py", "pydicom"),
     fingerprint=fingerprint,
     description="projections or a reconstructed volume from TIFF, DXchange HDF5, .npy, zarr or DICOM",
 )

@@ -28,16 +28,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-import dask.array as da
 import numpy as np
-import zarr
-from dask import delayed
 from pydantic import BaseModel, ConfigDict, Field
 
-from ctflow import Params, StageContext, Task
+from ctflow import Params, PlannedArray, StageContext, Task
 from ctflow.artifacts import ZARR_DIR
-
-from .kernels import correct, rings
 
 VERSION = "1"
 
@@ -106,6 +101,8 @@ class PreprocessParams(Params):
 # ---------------------------------------------------------------- the block kernel
 
 def _rings(sino: np.ndarray, r: Rings) -> np.ndarray:
+    from .kernels import rings
+
     if r.method == "none":
         return sino
     if r.method == "vo-all":
@@ -136,6 +133,8 @@ def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, hal
     counts : dict of (n_rows,) int64 ndarrays
         ``clipped``, ``zingers`` and ``bad_pixels`` per row.
     """
+    from .kernels import correct
+
     p = params
     n_total = projections.shape[1]
     keep = slice(halo[0], n_total - halo[1])
@@ -171,6 +170,8 @@ def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, hal
 
 
 def _block_task(proj, flat, dark, bad, params, halo, coefficients, qc_path, r0):
+    import zarr
+
     out, counts = prepare_block(np.asarray(proj), flat, dark, bad, params=params, halo=halo,
                                 coefficients=coefficients)
     if qc_path is not None:
@@ -183,6 +184,8 @@ def _block_task(proj, flat, dark, bad, params, halo, coefficients, qc_path, r0):
 
 def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
     """(coefficients, record) for the polynomial; ``sample`` makes pre-BH rows on demand."""
+    from .kernels import correct
+
     source = bh.source
     scanner = attrs.get("scanner", {}) or {}
     if source is None:
@@ -232,6 +235,7 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
     """
     from skimage.filters import threshold_otsu
 
+    from .kernels import correct
     from .kernels.backproject import project_parallel
     from .kernels.fbp import fbp_parallel
 
@@ -255,6 +259,11 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
 # ---------------------------------------------------------------- the stage
 
 def run(ctx: StageContext) -> dict:
+    import dask.array as da
+    from dask import delayed
+
+    from .kernels import correct
+
     p: PreprocessParams = ctx.params
     src = ctx.input()
     group = src.group()
@@ -326,6 +335,18 @@ def run(ctx: StageContext) -> dict:
     return record
 
 
+def planned_arrays(p: PreprocessParams, inputs, chunks) -> dict[str, PlannedArray] | None:
+    """The sinograms :func:`run` writes, from the scan's planned projections (for the pre-flight check)."""
+    scan = inputs.get("input") or {}
+    if "projections" not in scan:
+        return None
+    n_angles, n_rows, n_cols = scan["projections"].shape
+    proj_rows = (scan["projections"].chunks or (n_angles, n_rows, n_cols))[1]
+    rows = int(p.rows_per_chunk or max(1, min(proj_rows, BLOCK_BYTES // (n_angles * n_cols * 4))))
+    return {"sinograms": PlannedArray((n_angles, n_rows, n_cols), "float32", (n_angles, rows, n_cols)),
+            "angles": PlannedArray((n_angles,), "float64", (n_angles,))}
+
+
 task = Task(
     name="preprocess",
     version=VERSION,
@@ -333,5 +354,7 @@ task = Task(
     inputs={"input": "zarr/scan"},
     output="zarr/sinograms",
     run=run,
+    libraries=("numpy", "scipy", "scikit-image", "numba"),
+    arrays=planned_arrays,
     description="flat/dark, bad pixels, zingers, deconvolution, -log, rings and beam hardening",
 )

@@ -37,15 +37,21 @@ import math
 import time
 from typing import Literal
 
-import dask.array as da
 import numpy as np
 from dask import delayed
 from pydantic import Field, model_validator
 
-from ctflow import Params, StageContext, Task
+from ctflow import Params, PlannedArray, StageContext, Task
 from ctflow.artifacts import ngff_multiscale
 
-from .kernels import detector, phantoms, raypaths, spectrum
+from ._lazy import lazy_module
+from .kernels import spectrum
+from .kernels.counts import FULL_SCALE
+
+da = lazy_module("dask.array")
+detector = lazy_module("ctflow.tasks.kernels.detector")
+phantoms = lazy_module("ctflow.tasks.kernels.phantoms")
+raypaths = lazy_module("ctflow.tasks.kernels.raypaths")
 
 VERSION = "1"
 ANALYTIC = ("sphere", "cylinder", "tube", "torus", "shepp-logan")
@@ -111,10 +117,10 @@ class SimulateParams(Params):
         if self.material not in spectrum.material_names():
             raise ValueError(f"material = {self.material!r}: must be one of {', '.join(spectrum.material_names())}")
         top = self.dark_level + self.photons_per_pixel * self.counts_per_photon * (1 + 4 * self.gain_sigma)
-        if top > detector.FULL_SCALE:
+        if top > FULL_SCALE:
             raise ValueError(
                 f"photons_per_pixel = {self.photons_per_pixel:g}: the open beam would reach {top:.0f} counts, "
-                f"above the 14-bit full scale {detector.FULL_SCALE}; lower photons_per_pixel or counts_per_photon"
+                f"above the 14-bit full scale {FULL_SCALE}; lower photons_per_pixel or counts_per_photon"
             )
         if self.dead_fraction + self.hot_fraction > 1:
             raise ValueError("dead_fraction + hot_fraction must not exceed 1")
@@ -236,7 +242,7 @@ def scanner_attrs(p: SimulateParams, spec: spectrum.Spectrum, ph: phantoms.Phant
         "labels": {str(k): v for k, v in ph.label_names.items()},
         "phantom": p.phantom, "seed": p.seed,
         "photons_per_pixel": p.photons_per_pixel, "counts_per_photon": p.counts_per_photon,
-        "detector": "photon counting, 14-bit", "full_scale": detector.FULL_SCALE, "noise": p.noise,
+        "detector": "photon counting, 14-bit", "full_scale": FULL_SCALE, "noise": p.noise,
         "dark_level": p.dark_level, "read_noise": p.read_noise, "gain_sigma": p.gain_sigma,
         "ring_fraction": p.ring_fraction, "ring_strength": p.ring_strength,
         "dead_fraction": p.dead_fraction, "hot_fraction": p.hot_fraction,
@@ -349,12 +355,28 @@ def fingerprint(params: SimulateParams, workflow_dir) -> dict:
     return {"attenuation_tables": spectrum.tables_digest()}
 
 
+def planned_arrays(p: SimulateParams, inputs, chunks) -> dict[str, PlannedArray]:
+    """The arrays :func:`run` writes, from the parameters alone (for the pre-flight check)."""
+    g = scan_geometry(p)
+    n_rows, n_cols, n_angles = g["n_rows"], g["n_cols"], g["n_angles"]
+    row_chunk = max(1, min(chunks[0], n_rows))
+    out = {f"truth/{name}": PlannedArray(tuple(p.shape), dtype)
+           for name, dtype in (("labels", "uint8"), ("mu", "float32"), ("materials", "uint8"))}
+    out["flats"] = PlannedArray((p.n_flats, n_rows, n_cols), "uint16", (p.n_flats, row_chunk, n_cols))
+    out["darks"] = PlannedArray((p.n_darks, n_rows, n_cols), "uint16", (p.n_darks, row_chunk, n_cols))
+    out["angles"] = PlannedArray((n_angles,), "float64", (n_angles,))
+    out["projections"] = PlannedArray((n_angles, n_rows, n_cols), "uint16", (n_angles, row_chunk, n_cols))
+    return out
+
+
 task = Task(
     name="simulate",
     version=VERSION,
     params=SimulateParams,
     output="zarr/scan",
     run=run,
+    libraries=("numpy", "numba"),
+    arrays=planned_arrays,
     fingerprint=fingerprint,
     description="a simulated CT scan with ground truth",
 )

@@ -61,10 +61,12 @@ from pydantic import ConfigDict, Field, field_validator
 from ctflow import Params, StageContext, Task, artifacts
 from ctflow.errors import StageError
 
-from .kernels import marching
+from ._lazy import lazy_module
 from .kernels import mesh as shapes
 from .kernels import smoothing as meshlab
 from .kernels.surfacing import SurfaceCheckError, finish_surface
+
+marching = lazy_module("ctflow.tasks.kernels.marching")
 
 METHODS = ("taubin", "laplacian", "feature-preserving", "none")
 
@@ -321,6 +323,7 @@ task = Task(
     inputs={"input": "zarr/labels"},
     output="mesh/surface",
     run=surface_stage,
+    libraries=("numpy", "scipy", "scikit-image", "numba", "meshio", "pymeshlab"),
     headline=("labels", "faces"),
     uses_chunks=False,
     description="one closed, checked triangle surface per label: chunked marching cubes, "

@@ -14,415 +14,49 @@ Endpoints (all GET unless noted; every error is ``{"error": "one line"}``)::
     /api/sweeps, /api/sweep.png?id=N
     POST /api/corrections     {"stage", "drop", "merge", "version"}: writes the workflow file
 
-The store is only read. The workflow file is re-read when it changes on disk;
-the page is told through the ``version`` it polls.
+Who may ask, as Jupyter does it: on the loopback (127.0.0.1, localhost, [::1])
+a request whose ``Host`` is not that address with the server's port is refused
+with 403, so a page that rebinds its own domain to 127.0.0.1 reads nothing; a
+write needs the token made at start-up (printed in the URL ``/?token=...``, then
+kept in a same-site cookie and sent by the page as ``X-Ctflow-Token``). Served
+beyond the loopback (``--host``), every request needs the token. An internal
+error replies with one line; its traceback goes to the log file.
+
+What the page shows is read by :class:`.state.DashboardState`; corrections are
+written by :mod:`.corrections`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
-import hashlib
+import hmac
+import ipaddress
 import json
+import logging
 import mimetypes
-import os
+import secrets
+import socket
 import threading
-import time
 import traceback
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlparse
 
-from .. import artifacts, graph
-from ..config import RESERVED_STAGE_KEYS, _strip_optional, explain_validation, load_workflow
-from ..errors import ArtifactError, CorrectionError, CtflowError, WorkflowError
-from ..locks import Lock
-from ..render import COLOURS, layers
-from ..store import Store
-from ..stores import open_store
+from ..errors import ArtifactError, CorrectionError, CtflowError
 from . import previews
-from .lookups import find_sweeps, nearest_volume
+from .corrections import write_corrections
+from .state import DashboardState
 
 STATIC = Path(__file__).parent / "static"
 POLL_S = 1.0
+TOKEN_HEADER = "X-Ctflow-Token"
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
+LOG = logging.getLogger("ctflow.dashboard")
+LOG.addHandler(logging.NullHandler())  # never Python's last-resort handler on stderr
 
-
-
-def _sha(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()[:16]
-
-
-class _LRU(OrderedDict):
-    def __init__(self, size: int):
-        super().__init__()
-        self.size = size
-        self.lock = threading.Lock()
-
-    def get_or(self, key, make):
-        with self.lock:
-            if key in self:
-                self.move_to_end(key)
-                return self[key]
-        value = make()
-        with self.lock:
-            self[key] = value
-            while len(self) > self.size:
-                self.popitem(last=False)
-        return value
-
-
-# ---------------------------------------------------------------- corrections
-
-
-def corrections_model(spec) -> type | None:
-    """The pydantic model of a stage's ``corrections`` parameter, when it has drop or merge."""
-    from pydantic import BaseModel
-
-    field = spec.task.params.model_fields.get("corrections")
-    if field is None:
-        return None
-    model = _strip_optional(field.annotation)
-    if isinstance(model, type) and issubclass(model, BaseModel) and {"drop", "merge"} & set(model.model_fields):
-        return model
-    return None
-
-
-def _labels_list(value: Any, where: str) -> list[int]:
-    if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-        raise CorrectionError(f"{where} = {json.dumps(value)}: must be a list of label numbers, such as [2, 5]")
-    if any(v < 0 for v in value):
-        raise CorrectionError(f"{where} = {json.dumps(value)}: label numbers are >= 0")
-    return [int(v) for v in value]
-
-
-def write_corrections(path: Path, stage: str, drop: Any, merge: Any, *, version: str | None = None) -> str:
-    """Write ``drop`` and ``merge`` into ``[stages.<stage>.corrections]``, keeping the file's formatting.
-
-    Other keys of the table are kept. ``version`` is the file's version that the
-    page saw: a file changed since is not overwritten. Returns the new version.
-    """
-    import tomlkit
-
-    text = path.read_bytes()
-    if version is not None and _sha(text) != version:
-        raise CorrectionError(f"{path.name}: the workflow file changed on disk since the page loaded it; "
-                              "the page has reloaded it: check the corrections and save again")
-    config = load_workflow(path)
-    if stage not in config.stages:
-        raise CorrectionError(f"{path.name}: no stage {stage!r}; stages are: {', '.join(config.order)}")
-    spec = config.stages[stage]
-    model = corrections_model(spec)
-    if model is None:
-        raise CorrectionError(f"{path.name}: stage {stage!r} (task {spec.task.name!r}) takes no corrections")
-    where = f"stages.{stage}.corrections"
-    drop = _labels_list(drop, f"{where}.drop")
-    if not isinstance(merge, list):
-        raise CorrectionError(f"{where}.merge = {json.dumps(merge)}: must be a list of label groups, such as [[3, 4]]")
-    groups = []
-    for i, g in enumerate(merge):
-        g = _labels_list(g, f"{where}.merge[{i}]")
-        if len(set(g)) < 2:
-            raise CorrectionError(f"{where}.merge[{i}] = {json.dumps(g)}: a merge names two or more different labels")
-        groups.append(g)
-    for lab in drop:
-        if any(lab in g for g in groups):
-            raise CorrectionError(f"{where}: label {lab} is both dropped and merged; choose one")
-    doc = tomlkit.parse(text.decode("utf-8"))
-    table = doc["stages"][stage]
-    corr = table.get("corrections")
-    if corr is None:
-        corr = tomlkit.table()
-        table["corrections"] = corr
-        corr = table["corrections"]
-    for name, value in (("drop", drop), ("merge", groups)):
-        if name not in model.model_fields:
-            if value:
-                raise CorrectionError(f"{where}.{name}: task {spec.task.name!r} does not accept {name!r}")
-            continue
-        if value or name in corr:
-            corr[name] = value
-    params_raw = {k: v for k, v in doc.unwrap()["stages"][stage].items() if k not in RESERVED_STAGE_KEYS}
-    from pydantic import ValidationError
-
-    try:
-        spec.task.params.model_validate(params_raw)
-    except ValidationError as e:
-        err = e.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"])
-        raise CorrectionError(f"{path.name}: stages.{stage}.{loc}: {explain_validation(err, spec.task.params)}") from e
-    new = tomlkit.dumps(doc).encode("utf-8")
-    tmp = path.with_name(f".{path.name}.dashboard.tmp")
-    tmp.write_bytes(new)
-    with contextlib.suppress(OSError):
-        os.chmod(tmp, path.stat().st_mode & 0o7777)
-    os.replace(tmp, path)
-    return _sha(new)
-
-
-# ---------------------------------------------------------------- state
-
-
-class DashboardState:
-    """The open workflow, re-read when its file changes, and the store it reads."""
-
-    def __init__(self, path: str | Path, sweeps: Sequence[str | Path] = ()):
-        self.path = Path(path).resolve()
-        self.sweep_paths = [Path(p).resolve() for p in sweeps]
-        self.lock = threading.RLock()
-        self.config = None
-        self.version = ""
-        self.error: str | None = None
-        self.message: str | None = None
-        self._stat: tuple[int, int] | None = None
-        self._plans: tuple[float, dict[str, graph.StagePlan]] | None = None
-        self._explain: dict[tuple, list[str]] = {}
-        self.groups = _LRU(16)
-        self.surfaces = _LRU(4)
-        self.windows = _LRU(64)
-        self.refresh()
-        if self.config is None:
-            raise WorkflowError(self.error or f"{self.path}: cannot load the workflow")
-
-    def refresh(self) -> None:
-        """Reload the workflow when its file changed on disk (cheap when it did not)."""
-        with self.lock:
-            try:
-                st = self.path.stat()
-            except FileNotFoundError:
-                self.error = (f"{self.path}: no such workflow file" if self.config is None else
-                              f"{self.path.name}: the workflow file is gone; showing the last version read")
-                return
-            stat = (st.st_mtime_ns, st.st_size)
-            if stat == self._stat:
-                return
-            self._stat = stat
-            data = self.path.read_bytes()
-            version = _sha(data)
-            if version == self.version:
-                return
-            try:
-                config = load_workflow(self.path)
-            except CtflowError as e:
-                self.error = f"{e} (showing the last valid version)" if self.config is not None else str(e)
-                self.version = version
-                return
-            if self.config is not None:
-                self.message = f"{self.path.name} changed on disk; reloaded at {time.strftime('%H:%M:%S')}"
-            self.config, self.version, self.error = config, version, None
-            self._plans = None
-
-    @property
-    def store(self) -> Store:
-        return open_store(self.config.store_url)
-
-    def plans(self) -> dict[str, graph.StagePlan]:
-        with self.lock:
-            now = time.monotonic()
-            if self._plans is None or now - self._plans[0] > POLL_S / 2:
-                self._plans = (now, graph.plan(self.config))
-            return self._plans[1]
-
-    def stage(self, name: str | None):
-        if not name or name not in self.config.stages:
-            raise WorkflowError(f"{self.path.name}: no stage {name!r}; stages are: {', '.join(self.config.order)}")
-        return self.config.stages[name], self.plans()[name]
-
-    # ------------------------------------------------------------ JSON documents
-
-    def workflow_doc(self) -> dict[str, Any]:
-        c = self.config
-        depth = layers(c)
-        rows: dict[int, int] = {}
-        stages = []
-        for name in c.order:
-            spec = c.stages[name]
-            row = rows.get(depth[name], 0)
-            rows[depth[name]] = row + 1
-            corr = None
-            if corrections_model(spec) is not None:
-                value = getattr(spec.params, "corrections", None)
-                dumped = value.model_dump(mode="json") if value is not None else {}
-                corr = {"drop": dumped.get("drop") or [], "merge": dumped.get("merge") or [],
-                        "accepts": sorted({"drop", "merge"} & set(corrections_model(spec).model_fields))}
-            stages.append({"name": name, "task": spec.task.name, "kind": spec.kind, "storage": spec.storage,
-                           "inputs": dict(spec.inputs), "depth": depth[name], "row": row,
-                           "params": spec.param_dict, "corrections": corr,
-                           "description": spec.task.description})
-        return {"name": c.workflow.name, "file": str(self.path), "store": c.store_url, "version": self.version,
-                "error": self.error, "colours": COLOURS, "stages": stages, "poll_s": POLL_S}
-
-    def _reason(self, name: str, plan: graph.StagePlan) -> list[str]:
-        store = self.store
-
-        def mtime(p: Path) -> int:
-            try:
-                return p.stat().st_mtime_ns
-            except OSError:
-                return 0
-
-        ident = (name, plan.key, mtime(store.root / "runs"), mtime(store.root / plan.task))
-        if ident not in self._explain:
-            self._explain[ident] = graph.explain(self.config, name, self.plans())
-        return self._explain[ident]
-
-    def status_doc(self) -> dict[str, Any]:
-        self.refresh()
-        with self.lock:
-            plans = self.plans()
-            config = self.config
-        store = self.store
-        states = graph.status(config, plans)
-        progress: dict[str, dict[str, Any]] = {}
-        pdir = store.root / "progress"
-        if pdir.is_dir():
-            for run_dir in pdir.iterdir():
-                for stage, info in store.read_progress(run_dir.name).items():
-                    if stage not in progress or info.get("time", 0) > progress[stage].get("time", 0):
-                        progress[stage] = info
-        out: dict[str, dict[str, Any]] = {}
-        for name, st in states.items():
-            p = plans[name]
-            doc = {"task": st["task"], "key": st["key"], "status": st["status"]}
-            if st["status"] != "cached":
-                lock = store.lock_path(p.task, p.key)
-                failure = store.failure(p.task, p.key)
-                if lock.exists() and not Lock.is_stale(lock)[0]:
-                    doc["status"] = "running"
-                    if name in progress:
-                        doc["progress"] = {k: progress[name].get(k) for k in ("done", "total", "label")}
-                elif failure is not None:
-                    doc["status"] = "failed"
-                    doc["error"] = failure.get("error")
-                if st["status"] == "stale":
-                    lines = self._reason(name, p)
-                    doc["reason"] = "\n".join(lines)
-            out[name] = doc
-        runs = store.runs()
-        latest = runs[-1] if runs else None
-        dask = next((r for r in reversed(runs) if r.get("dask_dashboard")), None)
-        running = any(s["status"] == "running" for s in out.values())
-        doc: dict[str, Any] = {
-            "version": self.version, "error": self.error, "message": self.message, "stages": out,
-            "running": running, "time": time.time(),
-            "last_run": None if latest is None else {k: latest.get(k) for k in ("id", "started", "finished", "status")},
-        }
-        if dask is not None:
-            doc["dask_dashboard"] = {"url": dask["dask_dashboard"], "run": dask.get("id"),
-                                     "finished": dask.get("finished")}
-        return doc
-
-    def stage_doc(self, name: str) -> dict[str, Any]:
-        spec, p = self.stage(name)
-        store = self.store
-        doc: dict[str, Any] = {"stage": name, "task": p.task, "key": p.key, "kind": spec.kind,
-                               "storage": spec.storage, "inputs": dict(spec.inputs), "params": spec.param_dict,
-                               "code_version": p.parts.get("code_version"),
-                               "explain": graph.explain(self.config, name, self.plans()), "previews": []}
-        failure = store.failure(p.task, p.key)
-        if failure is not None:
-            doc["failure"] = {"error": failure.get("error"), "traceback": failure.get("traceback"),
-                              "time": failure.get("time")}
-        meta = store.meta(p.task, p.key)
-        doc["cached"] = meta is not None
-        shown = p.key
-        if meta is None:
-            # a stale stage: show what its last artifact was, so corrections can be checked
-            near = graph._nearest(store, p, graph._history(store, self.config.workflow.name))
-            if near is None:
-                return doc
-            shown, meta, _ = near
-            doc["preview_of"] = f"the previous artifact {p.task}/{shown[:12]} (the stage is stale)"
-        doc["preview_key"] = shown
-        doc["meta"] = {k: meta.get(k) for k in ("seconds", "size_bytes", "metrics", "versions", "started",
-                                                 "committed", "host", "run", "inputs")}
-        try:
-            doc["previews"] = self.previews(name, spec, shown)
-        except CtflowError as e:
-            doc["preview_error"] = str(e)
-        return doc
-
-    # ------------------------------------------------------------ previews
-
-    def entry(self, name: str, key: str | None = None, storage: str | None = None) -> tuple[str, str, Path]:
-        """(task, key, path) of a stage's artifact: its current key, or an older ``key`` of it."""
-        spec, p = self.stage(name)
-        if storage is not None and spec.storage != storage:
-            raise ArtifactError(f"stage {name!r} makes {spec.kind}, not {storage}")
-        key = key or p.key
-        if not (len(key) == 64 and all(c in "0123456789abcdef" for c in key)):
-            raise ArtifactError(f"key {key[:80]!r}: not a key")
-        if not self.store.has(p.task, key):
-            which = "its current key" if key == p.key else "key"
-            raise ArtifactError(f"stage {name!r} has no artifact for {which} {key[:12]}")
-        return p.task, key, self.store.entry_path(p.task, key)
-
-    def group(self, name: str, key: str | None = None):
-        task, key, path = self.entry(name, key, "zarr")
-        return self.groups.get_or((task, key), lambda: artifacts.open_zarr(path))
-
-    def array(self, name: str, path: str | None, key: str | None = None):
-        group = self.group(name, key)
-        path = path or artifacts.main_array_name(group)
-        try:
-            arr = group[path]
-        except KeyError as e:
-            raise ArtifactError(f"stage {name!r}: no array {path!r}") from e
-        if not hasattr(arr, "shape"):
-            raise ArtifactError(f"stage {name!r}: {path!r} is a group, not an array")
-        return arr
-
-    def window(self, name: str, path: str, key: str | None = None) -> tuple[float, float]:
-        task, key, _ = self.entry(name, key)
-        return self.windows.get_or((task, key, path), lambda: previews.default_window(self.array(name, path, key)))
-
-    def underlay(self, name: str, shape: Sequence[int]) -> dict[str, Any] | None:
-        found = nearest_volume(self.config, self.plans(), self.store, name, shape, open_group=self.group)
-        if found is None:
-            return None
-        stage, array = found
-        lo, hi = self.window(stage, array)
-        return {"stage": stage, "array": array, "lo": lo, "hi": hi, "key": self.plans()[stage].key}
-
-    def previews(self, name: str, spec, key: str) -> list[dict[str, Any]]:
-        _, key, entry = self.entry(name, key)
-        if spec.storage == "zarr":
-            items = previews.zarr_previews(self.group(name, key), spec.kind)
-            for item in items:
-                if item["type"] == "volume":
-                    item["lo"], item["hi"] = self.window(name, item["array"], key)
-                elif item["type"] == "labels":
-                    item["underlay"] = self.underlay(name, item["shape"])
-            return items
-        if spec.storage == "mesh":
-            meshes = artifacts.open_meshes(entry)
-            items = previews.mesh_previews(meshes)
-            items[0]["fields"] = previews.mesh_fields_info(self.surface(name, key))
-            items[0]["preferred_fields"] = [*spec.task.stress_fields, *spec.task.quality_fields]
-            return items
-        if spec.storage == "table":
-            table = artifacts.open_table(entry)
-            if isinstance(table.get("rows"), list):
-                table = dict(table, rows=table["rows"][:500])
-            return [{"type": "table", "table": table}]
-        return []
-
-    def surface(self, name: str, key: str | None = None) -> dict[str, Any]:
-        task, key, path = self.entry(name, key, "mesh")
-        return self.surfaces.get_or((task, key), lambda: previews.mesh_surface(artifacts.open_meshes(path)))
-
-    def histogram(self, name: str, hist_name: str, key: str | None = None) -> dict[str, Any]:
-        for h in previews.histograms(self.group(name, key)):
-            if h["name"] == hist_name:
-                return h
-        raise ArtifactError(f"stage {name!r}: no histogram {hist_name!r}")
-
-    # ------------------------------------------------------------ sweeps
-
-    def sweeps(self) -> list[dict[str, Any]]:
-        return find_sweeps(self.config, self.sweep_paths)
 
 
 # ---------------------------------------------------------------- HTTP
@@ -438,9 +72,49 @@ def _q(query: Mapping[str, list[str]], name: str, default: Any = None, kind=str)
         raise ArtifactError(f"?{name}={values[0]}: must be a {kind.__name__}") from e
 
 
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address or name to bind) is this machine's loopback only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class Access:
+    """Which requests the server answers: see the module docstring."""
+
+    def __init__(self, host: str, port: int, token: str):
+        self.loopback = is_loopback(host)
+        self.port = port
+        self.token = token
+        self.cookie = f"ctflow-token-{port}"
+        names = LOOPBACK_NAMES if self.loopback else ()
+        self.hosts = {f"{n}:{port}" for n in names} | ({*names} if port == 80 else set())
+
+    def host_ok(self, host: str | None) -> bool:
+        return not self.loopback or (host or "").lower() in self.hosts
+
+    def _same(self, given: str | None) -> bool:
+        return bool(given) and hmac.compare_digest(given.encode(), self.token.encode())
+
+    def token_of(self, headers, query: Mapping[str, list[str]]) -> str | None:
+        """The valid token this request carries (header, ``?token=`` or cookie), else None."""
+        candidates = [headers.get(TOKEN_HEADER), *(query.get("token") or [])]
+        for part in (headers.get("Cookie") or "").split(";"):
+            name, _, value = part.strip().partition("=")
+            if name == self.cookie:
+                candidates.append(value)
+        return next((c for c in candidates if self._same(c)), None)
+
+
 class Handler(BaseHTTPRequestHandler):
     server_version = "ctflow-dashboard"
     state: DashboardState  # set on the subclass made per server
+    access: Access
+    log_path: Path | None = None
+    _set_cookie: str | None = None
 
     def log_message(self, format: str, *args: Any) -> None:  # quiet: the CLI is the only printer
         return
@@ -450,6 +124,8 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "max-age=3600" if cache else "no-store")
+        if self._set_cookie:
+            self.send_header("Set-Cookie", self._set_cookie)
         self.end_headers()
         if self.command != "HEAD":
             self.wfile.write(body)
@@ -469,6 +145,17 @@ class Handler(BaseHTTPRequestHandler):
     def _dispatch(self, method: str) -> None:
         url = urlparse(self.path)
         query = parse_qs(url.query)
+        access = self.access
+        if not access.host_ok(self.headers.get("Host")):
+            return self._json({"error": f"Host {self.headers.get('Host')!r} is not this dashboard's address; "
+                                        f"open http://127.0.0.1:{access.port}/"}, 403)
+        self._set_cookie = None
+        self.token = access.token_of(self.headers, query)
+        if self.token is None and (method == "POST" or not access.loopback):
+            return self._json({"error": "this request needs the dashboard's token: open the URL that "
+                                        "`ctflow dashboard` printed, with its ?token="}, 403)
+        if self.token is not None and query.get("token"):
+            self._set_cookie = f"{access.cookie}={self.token}; Path=/; HttpOnly; SameSite=Strict"
         try:
             if method == "POST":
                 if url.path != "/api/corrections":
@@ -486,9 +173,11 @@ class Handler(BaseHTTPRequestHandler):
             return self._json({"error": str(e)}, 400)
         except (BrokenPipeError, ConnectionResetError):
             return None
-        except Exception as e:  # a bug: one line to the page, the traceback in the reply too
-            return self._json({"error": f"internal error: {type(e).__name__}: {e}",
-                               "traceback": traceback.format_exc()}, 500)
+        except Exception as e:  # a bug: one line to the page, the traceback to the log
+            LOG.error("%s %s: internal error\n%s", method, url.path, traceback.format_exc())
+            where = f" (traceback in {self.log_path})" if self.log_path else ""
+            line = f"{type(e).__name__}: {e}".splitlines()[0] if str(e) else type(e).__name__
+            return self._json({"error": f"internal error: {line}{where}"}, 500)
 
     def _static(self, rel: str) -> None:
         path = (STATIC / rel).resolve()
@@ -497,7 +186,10 @@ class Handler(BaseHTTPRequestHandler):
         ctype = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
         if path.suffix == ".js":
             ctype = "text/javascript"
-        self._send(200, path.read_bytes(), ctype + ("; charset=utf-8" if ctype.startswith("text/") else ""),
+        body = path.read_bytes()
+        if rel == "index.html" and self.token is not None:  # the page sends it back with its writes
+            body = body.replace(b"<head>", f'<head>\n<meta name="ctflow-token" content="{self.token}">'.encode(), 1)
+        self._send(200, body, ctype + ("; charset=utf-8" if ctype.startswith("text/") else ""),
                    cache=rel.startswith("vendor/"))
 
     # ------------------------------------------------------------ routes
@@ -611,26 +303,52 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+class _Server6(ThreadingHTTPServer):
+    address_family = socket.AF_INET6
+
+
 class DashboardServer:
-    """The dashboard bound to 127.0.0.1:``port`` (0 picks a free port)."""
+    """The dashboard bound to ``host``:``port`` (0 picks a free port), 127.0.0.1 by default.
+
+    ``token`` (made here unless given) is what writes, and beyond the loopback
+    every request, must carry; ``url`` is the bare address, ``login_url`` the one
+    to open. ``log`` is the file internal errors' tracebacks go to.
+    """
 
     def __init__(self, workflow: str | Path, *, port: int = 8765, host: str = "127.0.0.1",
-                 sweeps: Sequence[str | Path] = ()):
+                 sweeps: Sequence[str | Path] = (), token: str | None = None, log: str | Path | None = None):
         self.state = DashboardState(workflow, sweeps)
-        handler = type("BoundHandler", (Handler,), {"state": self.state})
+        self.token = token or secrets.token_urlsafe(24)
+        self.log_path = Path(log) if log else None
+        self._log_handler = None
+        if self.log_path is not None:
+            with contextlib.suppress(OSError):
+                self.log_path.parent.mkdir(parents=True, exist_ok=True)
+                self._log_handler = logging.FileHandler(self.log_path, encoding="utf-8", delay=True)
+                self._log_handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
+                LOG.addHandler(self._log_handler)
+        handler = type("BoundHandler", (Handler,), {"state": self.state, "log_path": self.log_path})
+        server_class = _Server6 if ":" in host else ThreadingHTTPServer
         try:
-            self.httpd = ThreadingHTTPServer((host, port), handler)
+            self.httpd = server_class((host.strip("[]"), port), handler)
         except OSError as e:
             if e.errno == errno.EADDRINUSE:
                 raise CtflowError(f"port {port} is in use; choose another with --port") from e
             raise CtflowError(f"cannot serve on {host}:{port}: {e.strerror or e}") from e
         self.httpd.daemon_threads = True
         self.host, self.port = self.httpd.server_address[:2]
+        handler.access = Access(host, self.port, self.token)
         self._thread: threading.Thread | None = None
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}/"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/"
+
+    @property
+    def login_url(self) -> str:
+        """The address to open: with the token, so that the page may write."""
+        return f"{self.url}?token={self.token}"
 
     def serve_forever(self) -> None:
         try:
@@ -650,6 +368,9 @@ class DashboardServer:
         self.httpd.server_close()
         if self._thread is not None:
             self._thread.join(timeout=5)
+        if self._log_handler is not None:
+            LOG.removeHandler(self._log_handler)
+            self._log_handler.close()
 
     def __enter__(self) -> DashboardServer:
         return self.start()

@@ -15,7 +15,6 @@ import os
 import re
 from pathlib import Path
 
-import dask.array as da
 import numpy as np
 from dask import delayed
 
@@ -74,7 +73,10 @@ class Source:
             raise ValueError(f"{self.label}: {what} have dtype {self.dtype.name}, which is not supported; "
                              f"accepted: {', '.join(ACCEPTED_DTYPES)}")
 
-    def dask(self, block: int) -> da.Array:
+    def dask(self, block: int):
+        """The stack as a dask array of blocks of ``block`` images."""
+        import dask.array as da
+
         n = self.shape[0]
         parts = []
         for a0 in range(0, n, block):

@@ -22,7 +22,11 @@ const svg = (tag, attrs = {}) => {
 };
 const q = (params) => new URLSearchParams(Object.entries(params).filter(([, v]) => v !== undefined && v !== null)).toString();
 
+// the token the server put in the page (it came in the URL that `ctflow dashboard` printed): writes send it
+const TOKEN = document.querySelector('meta[name="ctflow-token"]')?.content;
+
 async function api(path, opts) {
+  if (opts && opts.method === 'POST' && TOKEN) opts = { ...opts, headers: { ...(opts.headers || {}), 'X-Ctflow-Token': TOKEN } };
   const r = await fetch(path, opts);
   let body;
   try { body = await r.json(); } catch (e) { throw new Error(`${path}: ${r.status} ${r.statusText}`); }
@@ -417,7 +421,7 @@ function correctionsPanel(stage, st, onChange) {
       msg.className = 'msg error'; msg.textContent = e.message;
     }
   } }, 'Write to workflow file');
-  const panel = el('div', { class: 'corrections' }, el('h3', { text: `Corrections of ${stage} ([stages.${stage}.corrections])` }),
+  const panel = el('div', { class: 'corrections' }, el('h3', { text: `Corrections of ${stage} (${Object.values(S.wf.stages.find((s) => s.name === stage).corrections.keys).map((k) => `stages.${stage}.${k}`).join(', ')})` }),
     el('div', {}, 'picked: ', el('b', { class: 'picked', text: '—' }), ' ', accepts.includes('drop') ? dropBtn : null, ' ', accepts.includes('merge') ? mergeBtn : null),
     el('div', {}, 'drop: ', dropBox), el('div', {}, 'merge: ', mergeBox), el('div', {}, save, msg));
   render();

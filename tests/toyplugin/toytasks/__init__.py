@@ -103,7 +103,7 @@ def join(ctx: StageContext):
 
 make_task = Task(name="make", version="1", params=MakeParams, output="zarr/volume", run=make)
 scale_task = Task(name="scale", version="1", params=ScaleParams, inputs={"input": "zarr/volume"},
-                  output="zarr/volume", run=scale)
+                  output="zarr/volume", run=scale, libraries=("numpy",))
 total_task = Task(name="total", version="1", params=TotalParams, inputs={"input": "zarr"},
                   output="table", run=total)
 sleepy_task = Task(name="sleepy", version="1", params=SleepyParams, inputs={"input": "zarr/volume"},
@@ -209,7 +209,8 @@ def voxel_hex(ctx: StageContext):
 
 
 threshold_task = Task(name="threshold", version="1", params=ThresholdParams, inputs={"input": "zarr/volume"},
-                      output="zarr/labels", run=threshold)
+                      output="zarr/labels", run=threshold,
+                      edits={"corrections.drop": "labels", "corrections.merge": "label-groups"})
 voxelhex_task = Task(name="voxelhex", version="1", params=VoxelHexParams, inputs={"input": "zarr/labels"},
                      output="mesh/hex", run=voxel_hex, uses_chunks=False,
                      quality_fields=("scaled_jacobian",), stress_fields=("von_mises",))
