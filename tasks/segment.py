@@ -229,6 +229,8 @@ def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
 
 
 def _segment_whole(volume: np.ndarray, opts: ws.SegmentOptions):
+    from .kernels import watershed as ws
+
     labels, info = ws.segment_array(volume, opts)
     info.extra["n_labels"] = max(int(labels.max()), 1)
     return labels, info
