@@ -1,15 +1,18 @@
 """``ctflow report WORKFLOW -o report.html``: one self-contained HTML file.
 
-The report holds the stage graph and every stage's parameters and metrics,
-then one section per kind of artifact the workflow has: slice pictures of its
-volumes and labels (labels over the nearest volume of their shape), the
-histograms of its zarr groups, pictures of its surfaces and meshes, the
-histograms of the mesh fields that a stage's task declares as quality fields
-(:attr:`ctflow.Task.quality_fields`), pictures coloured by those it declares as
-stresses (:attr:`ctflow.Task.stress_fields`), its tables (an FE summary, say)
-and its sweep results. Each section appears only when the workflow has such
-artifacts. Pictures are PNG inlined as base64, so a reviewer reads it offline.
-Like the dashboard, it reads one slice of a volume at a time. The page is
+It leads with results: a table of every stage's headline metrics (those its
+task declares, :attr:`ctflow.Task.headline`) beside the stage graph. Then one
+section per stage, in the workflow's order: its headline metrics, then its
+pictures (slices of its volumes and labels, the labels over the nearest
+volume of their shape; the histograms of its zarr groups; its surfaces and
+meshes; the histograms of the mesh fields its task declares as quality fields,
+:attr:`ctflow.Task.quality_fields`; the mesh coloured by those it declares as
+stresses, :attr:`ctflow.Task.stress_fields`, on a scale clipped to the 1st-99th
+percentile with the true range beside it; its tables), and last, folded away
+in a ``<details>``, its parameters, inputs, key and all its metrics. Sweep
+results and the provenance (keys, times, sizes, software) close the page.
+Pictures are PNG inlined as base64, so a reviewer reads it offline. Like the
+dashboard, it reads one slice of a volume at a time. The page is
 ``templates/report.html`` (a :class:`string.Template`); each section is made by
 one function here.
 """
@@ -29,6 +32,7 @@ from typing import Any
 from . import artifacts
 from .errors import ArtifactError, CtflowError
 from .render import COLOURS, draw
+from .summary import metric_at
 
 #: the page: ``templates/report.html``, a :class:`string.Template` whose fields are the sections
 PAGE = string.Template((Path(__file__).parent / "templates" / "report.html").read_text(encoding="utf-8"))
@@ -41,9 +45,19 @@ STAGE_TABLE = string.Template(
     "<table><tr><th>stage</th><th>task</th><th>kind</th><th>status</th><th>key</th><th>seconds</th>"
     "<th>size</th></tr>\n$rows\n</table>")
 PARAMETERS = string.Template(
-    "<h3>$stage <span class='muted'>($task; inputs: $inputs)</span></h3>\n<pre>$params</pre>$metrics")
+    "<details class='parameters'><summary>parameters, inputs, key and all metrics of $stage</summary>\n"
+    "<p class='muted'>task $task, inputs: $inputs, key <code>$key</code></p>\n<pre>$params</pre>$metrics</details>")
+STAGE = string.Template(
+    "<section class='stage' id='stage-$stage'>\n<h2>$stage <span class='muted'>($task → $kind)</span></h2>\n"
+    "$headline\n$figures\n$parameters\n</section>")
 FIGURE = string.Template("<h3>$title</h3>$body")
 SECTION = string.Template("<h2>$title</h2>$intro\n$body")
+CAPTIONS = {
+    "slices": "The three central orthogonal slices; y and x slices with z upwards; "
+              "grey values windowed to the 0.5–99.5 percentiles.",
+    "meshes": "Boundary faces, coloured by mesh (label) number; large meshes are drawn with a random subset of faces.",
+    "stress": "Colour scale clipped to the {lo:g}–{hi:g}th percentile; the true range is given beside it.",
+}
 
 
 def _e(text: Any) -> str:
@@ -96,6 +110,32 @@ def _section(title: str, parts: list[str], intro: str = "") -> str:
     return SECTION.substitute(title=title, intro=intro, body="\n".join(parts)) if parts else ""
 
 
+def _caption(which: str) -> str:
+    from .dashboard.previews import CLIP_PERCENTILES
+
+    lo, hi = CLIP_PERCENTILES
+    return f"<p class='muted'>{_e(CAPTIONS[which].format(lo=lo, hi=hi))}</p>"
+
+
+def _headline(task, meta: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The stage's headline metrics that it has (its task's :attr:`~ctflow.Task.headline`), scalars only."""
+    metrics = (meta or {}).get("metrics") or {}
+    found = {h: metric_at(metrics, h) for h in task.headline}
+    return {h: v for h, v in found.items() if v is not None and not isinstance(v, (dict, list))}
+
+
+def _results(config, metas) -> str:
+    """The lead: every computed stage's headline metrics, one row each."""
+    rows = []
+    for name in config.order:
+        found = _headline(config.stages[name].task, metas.get(name))
+        if found:
+            cells = ", ".join(f"{_e(k)} <b>{_e(_fmt(v))}</b>" for k, v in found.items())
+            rows.append(f"<tr><td><a href='#stage-{_e(name)}'><b>{_e(name)}</b></a></td><td>{cells}</td></tr>")
+    return ("<table class='headline'><tr><th>stage</th><th>headline metrics</th></tr>\n" + "\n".join(rows)
+            + "\n</table>") if rows else "<p class='muted'>No stage has headline metrics yet.</p>"
+
+
 def _stage_table(config, states, store) -> tuple[str, dict[str, dict[str, Any]]]:
     """The table of stages, and the metadata of those computed for their current keys."""
     rows, metas = [], {}
@@ -111,57 +151,47 @@ def _stage_table(config, states, store) -> tuple[str, dict[str, dict[str, Any]]]
     return STAGE_TABLE.substitute(rows="\n".join(rows)), metas
 
 
-def _parameters(config, metas) -> str:
-    parts = []
-    for name in config.order:
-        spec = config.stages[name]
-        inputs = ", ".join(f"{slot} ← {up}" for slot, up in spec.inputs.items()) or "none"
-        metrics = metas.get(name, {}).get("metrics")
-        parts.append(PARAMETERS.substitute(stage=_e(name), task=_e(spec.task.name), inputs=_e(inputs),
-                                           params=_e(json.dumps(spec.param_dict, indent=1)),
-                                           metrics="\n" + _kv_table(metrics) if metrics else ""))
-    return "\n".join(parts)
+def _parameters(config, name: str, key: str, meta: Mapping[str, Any] | None) -> str:
+    """The stage's parameters, inputs, key and all its metrics, folded away."""
+    spec = config.stages[name]
+    inputs = ", ".join(f"{slot} ← {up}" for slot, up in spec.inputs.items()) or "none"
+    metrics = (meta or {}).get("metrics")
+    return PARAMETERS.substitute(stage=_e(name), task=_e(spec.task.name), inputs=_e(inputs), key=_e(key),
+                                 params=_e(json.dumps(spec.param_dict, indent=1)),
+                                 metrics="\n" + _kv_table(metrics) if metrics else "")
 
 
-def _volume_sections(config, plans, store, cached) -> tuple[str, str]:
-    """Slices of every volume and label array (labels over the nearest volume), and histograms."""
+def _zarr_figures(config, plans, store, name: str) -> list[str]:
+    """Slices of a stage's volumes and label arrays (labels over the nearest volume), and its histograms."""
     from .dashboard import previews
     from .dashboard.lookups import nearest_volume
 
+    spec, p = config.stages[name], plans[name]
+    try:
+        group = artifacts.open_zarr(store.entry_path(p.task, p.key))
+        items = previews.zarr_previews(group, spec.kind)
+    except CtflowError as e:
+        return [f'<p class="muted">{_e(name)}: {_e(e)}</p>']
     slices, hists = [], []
-    for name in cached:
-        spec = config.stages[name]
-        if spec.storage != "zarr":
+    for item in items:
+        if item["type"] not in ("volume", "labels"):
             continue
-        p = plans[name]
-        try:
-            group = artifacts.open_zarr(store.entry_path(p.task, p.key))
-            items = previews.zarr_previews(group, spec.kind)
-        except CtflowError as e:
-            slices.append(f'<p class="muted">{_e(name)}: {_e(e)}</p>')
-            continue
-        for item in items:
-            if item["type"] not in ("volume", "labels"):
-                continue
-            arr = group[item["array"]]
-            title = f"{name}: {item['array']} {'×'.join(map(str, item['shape']))} {item['dtype']}"
-            under = nearest_volume(config, plans, store, name, item["shape"]) if item["type"] == "labels" else None
-            if under is not None:
-                up = plans[under[0]]
-                vol = artifacts.open_zarr(store.entry_path(up.task, up.key))[under[1]]
-                title += f", over {under[0]}"
-                png = previews.three_slices_png(vol, labels_arr=arr, spacing=item["spacing"], title=title)
-            else:
-                png = previews.three_slices_png(arr, labels_only=item["type"] == "labels", spacing=item["spacing"],
-                                                title=title)
-            slices.append(FIGURE.substitute(title=_e(title), body=_img(png, title)))
-        for h in previews.histograms(group):
-            hists.append(FIGURE.substitute(title=f"{_e(name)}: {_e(h['name'])}",
-                                           body=_img(previews.histogram_png(h, title=f"{name}: {h['name']}"),
-                                                     h["name"])))
-    intro = ("<p class='muted'>The three central orthogonal slices; y and x slices with z upwards; "
-             "grey values windowed to the 0.5–99.5 percentiles.</p>")
-    return _section("Slices", slices, intro), _section("Histograms", hists)
+        arr = group[item["array"]]
+        title = f"{name}: {item['array']} {'×'.join(map(str, item['shape']))} {item['dtype']}"
+        under = nearest_volume(config, plans, store, name, item["shape"]) if item["type"] == "labels" else None
+        if under is not None:
+            up = plans[under[0]]
+            vol = artifacts.open_zarr(store.entry_path(up.task, up.key))[under[1]]
+            title += f", over {under[0]}"
+            png = previews.three_slices_png(vol, labels_arr=arr, spacing=item["spacing"], title=title)
+        else:
+            png = previews.three_slices_png(arr, labels_only=item["type"] == "labels", spacing=item["spacing"],
+                                            title=title)
+        slices.append(FIGURE.substitute(title=_e(title), body=_img(png, title)))
+    for h in previews.histograms(group):
+        hists.append(FIGURE.substitute(title=f"{_e(name)}: histogram {_e(h['name'])}",
+                                       body=_img(previews.histogram_png(h, title=f"{name}: {h['name']}"), h["name"])))
+    return ([_caption("slices")] if slices else []) + slices + hists
 
 
 def _quality_figure(name: str, field: str, values) -> str:
@@ -173,55 +203,66 @@ def _quality_figure(name: str, field: str, values) -> str:
                              body=_kv_table(stats) + _img(previews.values_histogram_png(values, field), field))
 
 
-def _mesh_sections(config, plans, store, cached) -> tuple[str, str, list[str]]:
-    """Pictures of every mesh, the histograms of its quality fields, and its stress pictures.
+def _mesh_figures(config, plans, store, name: str) -> list[str]:
+    """A stage's mesh picture, the histograms of its quality fields and its pictures coloured by stress.
 
-    Which fields are quality and which stresses, each stage's task says
+    Which fields are quality and which stresses, the stage's task says
     (:attr:`ctflow.Task.quality_fields`, :attr:`ctflow.Task.stress_fields`).
+    Stress scales are clipped to the 1st-99th percentile, with the true range given.
     """
     from .dashboard import previews
 
-    surfaces, quality, stress = [], [], []
-    for name in cached:
-        spec = config.stages[name]
-        if spec.storage != "mesh":
-            continue
-        p = plans[name]
-        try:
-            meshes = artifacts.open_meshes(store.entry_path(p.task, p.key))
-        except (ArtifactError, OSError, ValueError) as e:
-            surfaces.append(f'<p class="muted">{_e(name)}: {_e(e)}</p>')
-            continue
-        surf = previews.mesh_surface(meshes)
-        counts = ", ".join(f"{n} {t}" for t, n in surf["cells"].items())
-        title = f"{name}: {len(meshes)} mesh{'es' if len(meshes) != 1 else ''} ({counts})"
-        surfaces.append(FIGURE.substitute(
-            title=_e(title), body=_img(previews.mesh_picture_png(surf, "label", title=f"{name}, by label"), title)))
-        for field in surf["fields"]:
-            low = field.lower()
-            if any(q in low for q in spec.task.quality_fields):
-                values = previews.cell_values(meshes, field)
-                if values is not None and values.size:
-                    quality.append(_quality_figure(name, field, values))
-            if any(q in low for q in spec.task.stress_fields):
-                stress.append(FIGURE.substitute(
-                    title=f"{_e(name)}: coloured by {_e(field)}",
-                    body=_img(previews.mesh_picture_png(surf, field, title=f"{name}: {field}"), field)))
-    intro = ("<p class='muted'>Boundary faces, coloured by mesh (label) number; "
-             "large meshes are drawn with a random subset of faces.</p>")
-    return _section("Surfaces and meshes", surfaces, intro), _section("Mesh quality", quality), stress
+    spec, p = config.stages[name], plans[name]
+    try:
+        meshes = artifacts.open_meshes(store.entry_path(p.task, p.key))
+    except (ArtifactError, OSError, ValueError) as e:
+        return [f'<p class="muted">{_e(name)}: {_e(e)}</p>']
+    surf = previews.mesh_surface(meshes)
+    counts = ", ".join(f"{n} {t}" for t, n in surf["cells"].items())
+    title = f"{name}: {len(meshes)} mesh{'es' if len(meshes) != 1 else ''} ({counts})"
+    stress, quality = [], []
+    for field in surf["fields"]:
+        low = field.lower()
+        if any(s in low for s in spec.task.stress_fields):
+            lo, hi = previews.clip_range(surf["fields"][field]["values"])
+            stress.append(FIGURE.substitute(
+                title=f"{_e(name)}: coloured by {_e(field)}",
+                body=_caption("stress") + f"<p>colour scale {_e(_fmt(lo))} – {_e(_fmt(hi))}</p>"
+                + _img(previews.mesh_picture_png(surf, field, title=f"{name}: {field}", clip=True), field)))
+        if any(q in low for q in spec.task.quality_fields):
+            values = previews.cell_values(meshes, field)
+            if values is not None and values.size:
+                quality.append(_quality_figure(name, field, values))
+    picture = FIGURE.substitute(
+        title=_e(title), body=_caption("meshes")
+        + _img(previews.mesh_picture_png(surf, "label", title=f"{name}, by label"), title))
+    return [*stress, picture, *quality]
 
 
-def _results(config, plans, store, cached, stress: list[str]) -> str:
-    """The tables (an FE summary, say) and the stress pictures."""
-    tables = []
-    for name in cached:
-        spec = config.stages[name]
-        if spec.storage == "table":
-            p = plans[name]
-            tables.append(FIGURE.substitute(title=f"{_e(name)} ({_e(spec.kind)})",
-                                            body=_table_html(artifacts.open_table(store.entry_path(p.task, p.key)))))
-    return _section("Results", tables + stress)
+def _table_figures(config, plans, store, name: str) -> list[str]:
+    """A stage's table (an FE summary, say)."""
+    spec, p = config.stages[name], plans[name]
+    return [FIGURE.substitute(title=f"{_e(name)} ({_e(spec.kind)})",
+                              body=_table_html(artifacts.open_table(store.entry_path(p.task, p.key))))]
+
+
+#: the pictures of a stage, by its storage format
+FIGURES = {"zarr": _zarr_figures, "mesh": _mesh_figures, "table": _table_figures}
+
+
+def _stage_section(config, plans, states, store, name: str, meta: Mapping[str, Any] | None) -> str:
+    """One stage: its headline metrics, its pictures, then its parameters folded away."""
+    spec = config.stages[name]
+    found = _headline(spec.task, meta)
+    headline = _kv_table(found) if found else ""
+    if meta is None:
+        figures = (f"<p class='muted'>{_e(states[name]['status'])}: not computed for its current key; "
+                   f"run <code>ctflow run {_e(config.path.name)}</code> to see its results.</p>")
+    else:
+        make = FIGURES.get(spec.storage)
+        figures = "\n".join(make(config, plans, store, name)) if make else ""
+    return STAGE.substitute(stage=_e(name), task=_e(spec.task.name), kind=_e(spec.kind), headline=headline,
+                            figures=figures, parameters=_parameters(config, name, states[name]["key"], meta))
 
 
 def _sweeps(config, sweeps) -> str:
@@ -247,29 +288,32 @@ def _sweeps(config, sweeps) -> str:
     return _section("Sweeps", parts)
 
 
+def _provenance(stage_table: str, metas) -> str:
+    """Keys, times and sizes of the stages, and the software that computed them."""
+    versions = next(iter(metas.values()), {}).get("versions", {})
+    parts = [stage_table] + (["<h3>Software</h3>", _kv_table(versions)] if versions else [])
+    return _section("Provenance", parts)
+
+
 def build_report(wf, *, sweeps: list[Path] | tuple = ()) -> str:
     """The report of a loaded :class:`ctflow.Workflow`, as HTML text."""
     config = wf.config
     plans = wf.plans()
     states = wf.status()
     store = wf.store
-    cached = [s for s in config.order if states[s]["status"] == "cached"]
     stage_table, metas = _stage_table(config, states, store)
     missing = [s for s in config.order if s not in metas]
     not_computed = (f'<p class="muted">Not computed for their current keys (no pictures): {_e(", ".join(missing))}. '
                     f"Run <code>ctflow run {_e(config.path.name)}</code> first.</p>") if missing else ""
-    slices, histograms = _volume_sections(config, plans, store, cached)
-    meshes, quality, stress = _mesh_sections(config, plans, store, cached)
-    versions = next(iter(metas.values()), {}).get("versions", {})
+    stages = "\n".join(_stage_section(config, plans, states, store, name, metas.get(name)) for name in config.order)
     description = config.workflow.description
     return PAGE.substitute(
         title=_e(config.workflow.name), workflow_file=_e(config.path), store=_e(config.store_url),
         written=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         description=f"<p>{_e(description)}</p>" if description else "",
-        graph=_img(_graph_png(config, states), "the stage graph"), stage_table=stage_table,
-        not_computed=not_computed, parameters=_parameters(config, metas), slices=slices, histograms=histograms,
-        meshes=meshes, quality=quality, results=_results(config, plans, store, cached, stress),
-        sweeps=_sweeps(config, sweeps), software=_section("Software", [_kv_table(versions)]) if versions else "")
+        results=_results(config, metas), graph=_img(_graph_png(config, states), "the stage graph"),
+        not_computed=not_computed, stages=stages, sweeps=_sweeps(config, sweeps),
+        provenance=_provenance(stage_table, metas))
 
 
 def _size(n: Any) -> str:

@@ -11,7 +11,8 @@ import math
 from typing import Any
 
 
-def _get(metrics: Any, dotted: str):
+def metric_at(metrics: Any, dotted: str):
+    """The value at ``dotted`` ("score.merged") inside nested ``metrics``, or None."""
     for part in dotted.split("."):
         if not isinstance(metrics, dict) or part not in metrics:
             return None
@@ -37,7 +38,7 @@ def lines(wf, result) -> list[str]:
         task = wf.config.stages[name].task
         if task.headline:
             metrics = wf.meta(name).get("metrics", {})
-            found = [(h, _get(metrics, h)) for h in task.headline]
+            found = [(h, metric_at(metrics, h)) for h in task.headline]
             shown = [f"{h} {_fmt(v)}" for h, v in found if v is not None and not isinstance(v, dict | list)]
             if shown:
                 out.append(f"  {name}: " + ", ".join(shown))

@@ -432,14 +432,36 @@ def _triangulate(faces: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.n
     return np.concatenate([a, b]), np.concatenate([cells, cells])
 
 
+#: the percentiles that a field's colour scale is clipped to by default: a stress
+#: concentration at a corner or a clamp would otherwise take the whole scale
+CLIP_PERCENTILES = (1.0, 99.0)
+
+
+def clip_range(values: np.ndarray, percentiles: tuple[float, float] = CLIP_PERCENTILES) -> tuple[float, float]:
+    """The (low, high) percentiles of the finite ``values``, for a colour scale.
+
+    >>> clip_range(np.r_[np.arange(100.0), 1e6])
+    (1.0, 99.0)
+    """
+    v = np.asarray(values, dtype=float)
+    finite = v[np.isfinite(v)]
+    if not finite.size:
+        return 0.0, 0.0
+    lo, hi = np.percentile(finite, percentiles)
+    return float(lo), float(hi)
+
+
 def mesh_fields_info(surface: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Each field's name, association, true range (min, max) and its 1st and 99th percentiles (p1, p99)."""
     out = []
     for name, f in surface["fields"].items():
         v = f["values"]
         finite = v[np.isfinite(v)]
+        p1, p99 = clip_range(finite)
         out.append({"name": name, "assoc": f["assoc"],
                     "min": float(finite.min()) if finite.size else 0.0,
-                    "max": float(finite.max()) if finite.size else 0.0})
+                    "max": float(finite.max()) if finite.size else 0.0,
+                    "p1": p1, "p99": p99})
     return out
 
 
@@ -466,8 +488,12 @@ def mesh_binary(surface: Mapping[str, Any]) -> bytes:
 
 
 def mesh_picture_png(surface: Mapping[str, Any], field: str | None = None, *, max_triangles: int = 20000,
-                     title: str = "", cmap: str = "viridis") -> bytes:
-    """A matplotlib 3D picture of a surface, coloured by a field (or by label)."""
+                     title: str = "", cmap: str = "viridis", clip: bool = False) -> bytes:
+    """A matplotlib 3D picture of a surface, coloured by a field (or by label).
+
+    With ``clip`` the colour scale runs over the field's 1st to 99th
+    percentile (:data:`CLIP_PERCENTILES`) and its label gives the true range.
+    """
     plt = _plt()
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -486,6 +512,7 @@ def mesh_picture_png(surface: Mapping[str, Any], field: str | None = None, *, ma
     fig = plt.figure(figsize=(6, 5))
     ax = fig.add_subplot(projection="3d")
     polys = pts[tris]
+    label = field
     if values is not None and field == "label":
         pal = label_palette() / 255.0
         colours = pal[np.mod(np.nan_to_num(values).astype(int), 20)]
@@ -495,6 +522,11 @@ def mesh_picture_png(surface: Mapping[str, Any], field: str | None = None, *, ma
 
         finite = values[np.isfinite(values)]
         lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+        if clip and finite.size:
+            true_lo, true_hi = lo, hi
+            lo, hi = clip_range(finite)
+            label = (f"{field}: {CLIP_PERCENTILES[0]:g}–{CLIP_PERCENTILES[1]:g}th percentile\n"
+                     f"(true range {true_lo:.4g} – {true_hi:.4g})")
         norm = matplotlib.colors.Normalize(lo, hi if hi > lo else lo + 1)
         cm = matplotlib.colormaps[cmap]
         colours = cm(norm(np.nan_to_num(values, nan=lo)))
@@ -522,7 +554,7 @@ def mesh_picture_png(surface: Mapping[str, Any], field: str | None = None, *, ma
     ax.set_ylabel("y")
     ax.set_zlabel("z")
     if mappable is not None:
-        fig.colorbar(mappable, ax=ax, shrink=0.6, label=field)
+        fig.colorbar(mappable, ax=ax, shrink=0.6, label=label, extend="both" if clip else "neither")
     ax.set_title(title or f"coloured by {field}", fontsize=9)
     return figure_png(fig)
 

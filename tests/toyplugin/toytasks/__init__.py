@@ -201,6 +201,8 @@ def voxel_hex(ctx: StageContext):
     cells = inv.reshape(-1, 8)
     sj = np.linspace(0.5, 1.0, len(cells))
     von_mises = xyz[:, 2].astype(float) + 0.1 * xyz[:, 0]
+    if len(von_mises):  # a stress concentration, as at a clamp: one cell far above the rest
+        von_mises[np.argmax(von_mises)] *= 50
     mesh = meshio.Mesh(uniq, [("hexahedron", cells)],
                        cell_data={"scaled_jacobian": [sj], "von_mises": [von_mises],
                                   "label": [labels[tuple(zyx.T)].astype(float)]})
@@ -209,7 +211,8 @@ def voxel_hex(ctx: StageContext):
 
 
 threshold_task = Task(name="threshold", version="1", params=ThresholdParams, inputs={"input": "zarr/volume"},
-                      output="zarr/labels", run=threshold)
+                      output="zarr/labels", run=threshold, headline=("objects",))
 voxelhex_task = Task(name="voxelhex", version="1", params=VoxelHexParams, inputs={"input": "zarr/labels"},
                      output="mesh/hex", run=voxel_hex, uses_chunks=False,
-                     quality_fields=("scaled_jacobian",), stress_fields=("von_mises",))
+                     quality_fields=("scaled_jacobian",), stress_fields=("von_mises",),
+                     headline=("cells", "min_scaled_jacobian"))
