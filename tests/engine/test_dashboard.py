@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctflow import Workflow
+from ctflow import Workflow, artifacts
 from ctflow.dashboard import previews
 from ctflow.dashboard.server import (
     CorrectionError,
@@ -431,3 +431,151 @@ def test_vendored_code_is_marked_and_the_page_uses_it():
     imports = json.loads(re.search(r'<script type="importmap">(.*?)</script>', page, re.S).group(1))["imports"]
     for url in imports.values():
         assert (static / url.removeprefix("/static/")).is_file(), url
+
+
+#: a chain as long as hand.toml's (seven stages, one input skipping a layer), with longer names
+CHAIN = """\
+[workflow]
+name = "chain"
+store = "store"
+chunks = [4, 8, 8]
+
+[stages.scan]
+task = "make"
+shape = [4, 8, 8]
+
+[stages.prep]
+task = "scale"
+input = "scan"
+
+[stages.recon]
+task = "scale"
+input = "prep"
+
+[stages.smooth]
+task = "scale"
+input = "recon"
+
+[stages.fused]
+task = "join"
+inputs = { a = "smooth", b = "prep" }
+
+[stages.segmentation]
+task = "threshold"
+input = "fused"
+
+[stages.mesh]
+task = "voxelhex"
+input = "segmentation"
+"""
+
+#: the smallest text of the stage graph that reads at arm's length
+MIN_FONT_PX = 11
+
+
+def _open_stage_shown(page) -> str:
+    page.wait_for_function("document.querySelector('#details h2') && document.querySelector('#stage-key')")
+    return page.evaluate("document.querySelector('#details h2').firstChild.textContent.trim()")
+
+
+def test_graph_reads_at_the_default_size_and_stages_link(browser_page, tmp_path):
+    page = browser_page
+    path = tmp_path / "workflow.toml"
+    path.write_text(CHAIN)
+    wf = Workflow.load(path)
+    page.set_viewport_size({"width": 1280, "height": 800})
+    with DashboardServer(path, port=0) as srv:
+        # a link to a stage opens it
+        page.goto(srv.url + "#stage=segmentation")
+        page.wait_for_selector("body[data-ready='1']")
+        assert _open_stage_shown(page) == "segmentation"
+        page.wait_for_function(f"document.querySelector('#stage-key').textContent == '{wf.key('segmentation')}'")
+        assert page.get_attribute("#graph .node[data-stage='segmentation']", "class") == "node selected"
+
+        # every line of the graph at >= 11 px on screen, inside its box, the graph inside its pane
+        sizes = page.evaluate("""() => {
+            const g = document.querySelector('#graph'), m = g.getScreenCTM();
+            return [...g.querySelectorAll('text')].map(t => parseFloat(getComputedStyle(t).fontSize) * Math.min(m.a, m.d));
+        }""")
+        assert len(sizes) == 3 * 7 and min(sizes) >= MIN_FONT_PX, sizes
+        overflow = page.evaluate("""() => [...document.querySelectorAll('#graph .node')].flatMap(n => {
+            const box = n.querySelector('rect.box').getBoundingClientRect();
+            return [...n.querySelectorAll('text')].filter(t => {
+                const r = t.getBoundingClientRect();
+                return r.left < box.left || r.right > box.right || r.top < box.top || r.bottom > box.bottom;
+            }).map(t => t.textContent);
+        })""")
+        assert overflow == []
+        assert page.get_attribute("#graph", "data-layout") == "down"  # seven stages do not fit across 38 %
+        assert page.evaluate("(() => { const p = document.querySelector('#graph-pane');"
+                             " return p.scrollWidth <= p.clientWidth; })()")
+        assert page.text_content("#graph .node[data-stage='segmentation'] text.name") == "segmentation"
+
+        # selecting a stage updates the link; following a link opens its stage
+        page.click("#graph .node[data-stage='mesh']")
+        page.wait_for_function("location.hash == '#stage=mesh'")
+        assert _open_stage_shown(page) == "mesh"
+        page.evaluate("location.hash = 'stage=prep'")
+        page.wait_for_function("document.querySelector('#details h2').firstChild.textContent.trim() == 'prep'")
+        assert page.get_attribute("#graph .node[data-stage='prep']", "class") == "node selected"
+        # a link to a stage that is not there says so, and names those that are
+        page.evaluate("location.hash = 'stage=nope'")
+        page.wait_for_function("document.querySelector('#banner-text').textContent.includes('nope')")
+        assert page.text_content("#banner-text") == ("#stage=nope: no such stage in this workflow; stages are: "
+                                                     "scan, prep, recon, smooth, fused, segmentation, mesh")
+        page.errors.clear()  # the banner's line, not a fault of the page
+    assert page.errors == []
+
+
+def test_stress_scale_is_clipped_with_the_true_range_beside(browser_page, server, toy):
+    page = browser_page
+    wf = Workflow.load(toy)
+    v = previews.mesh_surface(artifacts.open_meshes(wf.artifact_path("mesh")))["fields"]["von_mises"]["values"]
+    p1, p99 = np.percentile(v, [1, 99])
+    assert p99 < 0.2 * v.max()  # the toy's one hot cell, as at a clamp, would take the whole scale
+    page.set_viewport_size({"width": 1280, "height": 800})
+    page.goto(server.url + "#stage=mesh")
+    page.wait_for_selector(".mesh3d[data-triangles]")
+    page.wait_for_function("Number(document.querySelector('.mesh3d').dataset.rendered) > 0")
+    assert page.eval_on_selector(".colour-by", "s => s.value") == "von_mises"
+    assert page.is_checked(".controls input.clip")
+    bar = page.eval_on_selector(".colourbar > span", "b => ({...b.dataset})")
+    assert float(bar["lo"]) == pytest.approx(p1, rel=1e-5) and float(bar["hi"]) == pytest.approx(p99, rel=1e-5)
+    shown = page.evaluate("vs => vs.map(v => Number.isInteger(v) ? String(v) : v.toPrecision(5))",
+                          [float(v.min()), float(v.max())])
+    assert page.text_content(".colourbar .true-range") == \
+        f" (1–99th percentile; true range {shown[0]} – {shown[1]}, cell data)"
+    assert page.text_content(".colourbar .scale-hi").startswith("≥ ")
+
+    def spread() -> float:
+        """The share of the mesh's pixels coloured above viridis' purple end (green as strong as red or blue)."""
+        return page.evaluate("""() => {
+            const src = document.querySelector('.mesh3d canvas');
+            const c = document.createElement('canvas'); c.width = src.width; c.height = src.height;
+            const g = c.getContext('2d'); g.drawImage(src, 0, 0);
+            const px = g.getImageData(0, 0, c.width, c.height).data;
+            let mesh = 0, lit = 0;
+            for (let i = 0; i < px.length; i += 4) {
+                if (Math.abs(px[i] - 0xf4) + Math.abs(px[i + 1] - 0xf5) + Math.abs(px[i + 2] - 0xf7) <= 30) continue;
+                mesh++;
+                if (px[i + 1] > 0.6 * Math.max(px[i], px[i + 2])) lit++;
+            }
+            return lit / mesh;
+        }""")
+
+    clipped = spread()
+    rendered = int(page.get_attribute(".mesh3d", "data-rendered"))
+    page.uncheck(".controls input.clip")
+    page.wait_for_function(f"Number(document.querySelector('.mesh3d').dataset.rendered) > {rendered}")
+    full = spread()
+    assert page.text_content(".colourbar .true-range").startswith(" (true range ")
+    # over the true range the hot cell takes the scale and the rest is one colour
+    assert full < 0.05 < 0.3 < clipped, (full, clipped)
+    print(f"share of the mesh above viridis' purple end: true range {full:.3f}, clipped {clipped:.3f}")
+    # the quality field its task declares is clipped by default too; labels have no scale to clip
+    page.select_option(".colour-by", "scaled_jacobian")
+    assert page.is_checked(".controls input.clip")
+    page.select_option(".colour-by", "label")
+    assert not page.is_visible(".controls input.clip")
+    assert page.text_content(".colourbar") == "colour = label number"
+    assert page.errors == []

@@ -60,32 +60,71 @@ function banner(text, kind = 'info') {
 
 // ---------------------------------------------------------------- graph
 
-const NODE_W = 170, NODE_H = 58, COL_W = 210, ROW_H = 78;
+// Drawn at one SVG unit per CSS pixel, never scaled down, so that its text keeps its size: stages run
+// left to right when the graph fits the pane so, and top to bottom when not (a long chain of stages);
+// a graph too wide either way scrolls within its pane.
+const NODE_W = 190, NODE_H = 62, GAP_ALONG = 44, GAP_ACROSS = 18, GAP_DOWN = 30, SKIP_BEND = 64, PAD = 8;
+const FONT = { name: 15, task: 12, state: 12 };
+
+function graphLayout(stages, width) {
+  const maxD = Math.max(0, ...stages.map((s) => s.depth)), maxR = Math.max(0, ...stages.map((s) => s.row));
+  const depthOf = Object.fromEntries(stages.map((s) => [s.name, s.depth]));
+  const skips = stages.some((s) => Object.values(s.inputs).some((up) => s.depth - depthOf[up] > 1));
+  const across = { w: 2 * PAD + maxD * (NODE_W + GAP_ALONG) + NODE_W, h: 2 * PAD + maxR * (NODE_H + GAP_DOWN) + NODE_H + (skips ? SKIP_BEND : 0) };
+  const down = { w: 2 * PAD + maxR * (NODE_W + GAP_ACROSS) + NODE_W + (skips ? SKIP_BEND : 0), h: 2 * PAD + maxD * (NODE_H + GAP_DOWN) + NODE_H };
+  const vertical = across.w > width && down.w < across.w;
+  const pos = {};
+  for (const s of stages) {
+    pos[s.name] = vertical ? { x: PAD + s.row * (NODE_W + GAP_ACROSS), y: PAD + s.depth * (NODE_H + GAP_DOWN) }
+      : { x: PAD + s.depth * (NODE_W + GAP_ALONG), y: PAD + s.row * (NODE_H + GAP_DOWN) };
+  }
+  return { vertical, pos, ...(vertical ? down : across) };
+}
+
+function edgePath(a, b, span, vertical) {
+  // an edge that skips a layer bends around the stages between (below them, or to their right)
+  if (span > 1 && !vertical) {
+    const x0 = a.x + NODE_W / 2, y0 = a.y + NODE_H, x1 = b.x + NODE_W / 2, y1 = b.y + NODE_H, yb = Math.max(y0, y1) + SKIP_BEND;
+    return `M ${x0} ${y0} C ${x0} ${yb}, ${x1} ${yb}, ${x1} ${y1 + 2}`;
+  }
+  if (span > 1) {
+    const x0 = a.x + NODE_W, y0 = a.y + NODE_H / 2, x1 = b.x + NODE_W, y1 = b.y + NODE_H / 2, xb = Math.max(x0, x1) + SKIP_BEND;
+    return `M ${x0} ${y0} C ${xb} ${y0}, ${xb} ${y1}, ${x1 + 2} ${y1}`;
+  }
+  if (vertical) {
+    const x0 = a.x + NODE_W / 2, y0 = a.y + NODE_H, x1 = b.x + NODE_W / 2, y1 = b.y, my = (y0 + y1) / 2;
+    return `M ${x0} ${y0} C ${x0} ${my}, ${x1} ${my}, ${x1} ${y1 - 2}`;
+  }
+  const x0 = a.x + NODE_W, y0 = a.y + NODE_H / 2, x1 = b.x, y1 = b.y + NODE_H / 2, mx = (x0 + x1) / 2;
+  return `M ${x0} ${y0} C ${mx} ${y0}, ${mx} ${y1}, ${x1 - 2} ${y1}`;
+}
+
+function fitText(t, text, width = NODE_W - 12) {
+  // shortens a node's line with an ellipsis rather than shrinking its type
+  t.textContent = text;
+  for (let n = text.length - 1; n > 1 && t.getComputedTextLength() > width; n -= 1) t.textContent = `${text.slice(0, n)}…`;
+}
 
 function drawGraph() {
   const g = $('#graph');
   g.replaceChildren();
   const wf = S.wf;
-  const pos = {};
-  let maxD = 0, maxR = 0;
-  for (const s of wf.stages) {
-    pos[s.name] = { x: 8 + s.depth * COL_W, y: 8 + s.row * ROW_H };
-    maxD = Math.max(maxD, s.depth); maxR = Math.max(maxR, s.row);
-  }
-  const width = 16 + maxD * COL_W + NODE_W, height = 16 + maxR * ROW_H + NODE_H;
+  const pane = $('#graph-pane');
+  const room = pane.clientWidth - parseFloat(getComputedStyle(pane).paddingLeft) - parseFloat(getComputedStyle(pane).paddingRight);
+  const { vertical, pos, w: width, h: height } = graphLayout(wf.stages, room);
   g.setAttribute('viewBox', `0 0 ${width} ${height}`);
-  g.style.maxWidth = `${width * 1.2}px`;
+  g.setAttribute('width', width); g.setAttribute('height', height);
+  g.dataset.layout = vertical ? 'down' : 'across';
+  g.dataset.room = pane.clientWidth;
   const defs = svg('defs');
   const marker = svg('marker', { id: 'arrow', viewBox: '0 0 10 10', refX: 9, refY: 5, markerWidth: 7, markerHeight: 7, orient: 'auto-start-reverse' });
   marker.append(svg('path', { d: 'M 0 0 L 10 5 L 0 10 z', fill: '#777' }));
   defs.append(marker);
   g.append(defs);
+  const depthOf = Object.fromEntries(wf.stages.map((s) => [s.name, s.depth]));
   for (const s of wf.stages) {
     for (const [slot, up] of Object.entries(s.inputs)) {
-      const a = pos[up], b = pos[s.name];
-      const x0 = a.x + NODE_W, y0 = a.y + NODE_H / 2, x1 = b.x, y1 = b.y + NODE_H / 2;
-      const mx = (x0 + x1) / 2;
-      const path = svg('path', { class: 'edge', d: `M ${x0} ${y0} C ${mx} ${y0}, ${mx} ${y1}, ${x1 - 2} ${y1}`, 'marker-end': 'url(#arrow)' });
+      const path = svg('path', { class: 'edge', d: edgePath(pos[up], pos[s.name], s.depth - depthOf[up], vertical), 'marker-end': 'url(#arrow)' });
       const t = svg('title'); t.textContent = `${up} → ${s.name} (${slot})`; path.append(t);
       g.append(path);
     }
@@ -94,21 +133,54 @@ function drawGraph() {
     const p = pos[s.name];
     const node = svg('g', { class: 'node', 'data-stage': s.name, transform: `translate(${p.x},${p.y})`, tabindex: 0 });
     node.append(svg('rect', { class: 'box', width: NODE_W, height: NODE_H, rx: 7, fill: '#eee' }));
-    const name = svg('text', { x: NODE_W / 2, y: 18, 'text-anchor': 'middle', 'font-weight': 'bold', 'font-size': 14 });
-    name.textContent = s.name;
-    const task = svg('text', { x: NODE_W / 2, y: 33, 'text-anchor': 'middle', 'font-size': 11 });
-    task.textContent = `${s.task} · ${s.kind}`;
-    const st = svg('text', { class: 'state', x: NODE_W / 2, y: 48, 'text-anchor': 'middle', 'font-size': 11 });
-    node.append(name, task, st, svg('rect', { class: 'bar-bg', x: 8, y: NODE_H - 6, width: NODE_W - 16, height: 3, visibility: 'hidden' }),
-      svg('rect', { class: 'bar', x: 8, y: NODE_H - 6, width: 0, height: 3, visibility: 'hidden' }), svg('title'));
+    const name = svg('text', { class: 'name', x: NODE_W / 2, y: 19, 'text-anchor': 'middle', 'font-weight': 'bold', 'font-size': FONT.name });
+    const task = svg('text', { class: 'task', x: NODE_W / 2, y: 36, 'text-anchor': 'middle', 'font-size': FONT.task });
+    const st = svg('text', { class: 'state', x: NODE_W / 2, y: 52, 'text-anchor': 'middle', 'font-size': FONT.state });
+    node.append(name, task, st, svg('rect', { class: 'bar-bg', x: 8, y: NODE_H - 5, width: NODE_W - 16, height: 3, visibility: 'hidden' }),
+      svg('rect', { class: 'bar', x: 8, y: NODE_H - 5, width: 0, height: 3, visibility: 'hidden' }), svg('title'));
     node.addEventListener('click', () => select(s.name));
     node.addEventListener('keydown', (e) => { if (e.key === 'Enter') select(s.name); });
     g.append(node);
+    fitText(name, s.name);
+    fitText(task, `${s.task} · ${s.kind}`);
   }
   const legend = $('#legend');
   legend.replaceChildren(...['cached', 'stale', 'missing', 'running', 'failed'].map((k) =>
     el('span', {}, el('i', { style: `background:${wf.colours[k]}` }), k)));
   paintGraph();
+}
+
+function redrawGraphOnResize() {
+  // a pane that grows or shrinks may want the other direction
+  if (S.wf && $('#graph-pane').clientWidth !== Number($('#graph').dataset.room)) drawGraph();
+}
+
+// ---------------------------------------------------------------- links: #stage=NAME opens that stage
+
+function hashParams() {
+  return new URLSearchParams(location.hash.replace(/^#/, ''));
+}
+
+function stageFromHash() {
+  return hashParams().get('stage');
+}
+
+function writeStageHash(name) {
+  // keeps whatever else the hash holds; replaces the entry, so Back leaves the page rather than the stage
+  const h = hashParams();
+  if (h.get('stage') === name) return;
+  h.set('stage', name);
+  history.replaceState(null, '', `${location.pathname}${location.search}#${h.toString()}`);
+}
+
+function openStageFromHash() {
+  const name = stageFromHash();
+  if (!name || !S.wf || name === S.selected) return;
+  if (!S.wf.stages.some((s) => s.name === name)) {
+    banner(`#stage=${name}: no such stage in this workflow; stages are: ${S.wf.stages.map((s) => s.name).join(', ')}`, 'error');
+    return;
+  }
+  select(name);
 }
 
 function paintGraph() {
@@ -129,7 +201,7 @@ function paintGraph() {
     } else {
       bar.setAttribute('visibility', 'hidden'); bg.setAttribute('visibility', 'hidden');
     }
-    $('text.state', node).textContent = text;
+    fitText($('text.state', node), text);
     $('title', node).textContent = st.reason || st.error || `${name}: ${st.status}`;
   }
 }
@@ -197,6 +269,7 @@ function showRuns(st) {
 
 function select(name) {
   S.selected = name;
+  writeStageHash(name);
   paintGraph();
   showDetails(name);
 }
@@ -463,6 +536,27 @@ function parseMesh(buf) {
   return { header, points, tris, fields };
 }
 
+// FE colour scales: the fields a stage's task declares (stresses, element quality) are drawn by default
+// over their 1st to 99th percentile (p1, p99 from the server), with the true range beside the scale
+const CLIP_PERCENTILES = [1, 99];
+
+function clipsByDefault(name, p) {
+  const low = name.toLowerCase();
+  return (p.preferred_fields || []).some((d) => low.includes(d.toLowerCase()));
+}
+
+function colourRange(f, clipped) {
+  return clipped && Number.isFinite(f.p1) && Number.isFinite(f.p99) && f.p99 > f.p1 ? [f.p1, f.p99] : [f.min, f.max];
+}
+
+function colourBar(f, lo, hi, clipped) {
+  const range = clipped ? `${CLIP_PERCENTILES[0]}–${CLIP_PERCENTILES[1]}th percentile; true range ` : 'true range ';
+  return el('span', { 'data-lo': lo, 'data-hi': hi, 'data-min': f.min, 'data-max': f.max }, el('span', { class: 'scale-lo', text: `${clipped && lo > f.min ? '≤ ' : ''}${fmt(lo)}` }), ' ',
+    el('span', { class: 'bar', style: `background:linear-gradient(to right, ${VIRIDIS.join(',')})` }), ' ',
+    el('span', { class: 'scale-hi', text: `${clipped && hi < f.max ? '≥ ' : ''}${fmt(hi)}` }),
+    el('span', { class: 'true-range muted', text: ` (${range}${fmt(f.min)} – ${fmt(f.max)}, ${f.assoc} data)` }));
+}
+
 function meshView(sec, stage, p) {
   const names = p.meshes.map((m) => `${m.name} (${Object.entries(m.cells).map(([t, c]) => `${c} ${t}`).join(', ')})`).join('; ');
   sec.append(el('h3', { text: `Mesh: ${names}` }));
@@ -471,7 +565,10 @@ function meshView(sec, stage, p) {
   const preferred = [...(p.preferred_fields || []), 'label'].find((f) => fields.includes(f)) || fields[0];
   const select = el('select', { class: 'colour-by' }, ...fields.map((f) => el('option', { value: f, text: f, selected: f === preferred ? 'selected' : null })));
   const bar = el('div', { class: 'colourbar' });
-  sec.append(el('div', { class: 'controls' }, el('label', {}, 'colour by', select), bar, el('span', { class: 'muted', text: 'drag to rotate, wheel to zoom, right-drag to pan' })));
+  const clip = el('input', { type: 'checkbox', class: 'clip', checked: clipsByDefault(preferred, p) ? 'checked' : null });
+  const clipLabel = el('label', { title: 'a stress concentration (a clamp, a corner) would otherwise take the whole scale' }, clip,
+    `clip to ${CLIP_PERCENTILES[0]}–${CLIP_PERCENTILES[1]}th percentile`);
+  sec.append(el('div', { class: 'controls' }, el('label', {}, 'colour by', select), clipLabel, bar, el('span', { class: 'muted', text: 'drag to rotate, wheel to zoom, right-drag to pan' })));
   const box = el('div', { class: 'mesh3d' });
   sec.append(box);
   let renderer;
@@ -501,19 +598,19 @@ function meshView(sec, stage, p) {
     const f = data.fields[name];
     const m = data.header.n_triangles;
     const cols = new Float32Array(m * 9);
-    const span = f.max > f.min ? f.max - f.min : 1;
     const isLabel = name === 'label';
+    const [lo, hi] = colourRange(f, clip.checked);
+    const span = hi > lo ? hi - lo : 1;
     for (let t = 0; t < m; t++) {
       for (let c = 0; c < 3; c++) {
         const v = f.assoc === 'cell' ? f.values[t] : f.values[data.tris[t * 3 + c]];
-        const rgb = isLabel ? (Number.isFinite(v) ? TAB20_RGB[((Math.round(v) % 20) + 20) % 20] : [0.7, 0.7, 0.7]) : viridis((v - f.min) / span);
+        const rgb = isLabel ? (Number.isFinite(v) ? TAB20_RGB[((Math.round(v) % 20) + 20) % 20] : [0.7, 0.7, 0.7]) : viridis((v - lo) / span);
         cols.set(rgb, t * 9 + c * 3);
       }
     }
     mesh.geometry.setAttribute('color', new THREE.BufferAttribute(cols, 3));
-    bar.replaceChildren(isLabel
-      ? el('span', { text: 'colour = label number' })
-      : el('span', {}, el('span', { text: `${fmt(f.min)} ` }), el('span', { class: 'bar', style: `background:linear-gradient(to right, ${VIRIDIS.join(',')})` }), el('span', { text: ` ${fmt(f.max)} (${f.assoc} data)` })));
+    clipLabel.hidden = isLabel;
+    bar.replaceChildren(isLabel ? el('span', { text: 'colour = label number' }) : colourBar(f, lo, hi, clip.checked));
     render();
   }
 
@@ -545,7 +642,8 @@ function meshView(sec, stage, p) {
     colour(select.value);
     box.dataset.triangles = String(m);
   }).catch((e) => { box.append(el('p', { class: 'error', text: `cannot load the mesh: ${e.message}` })); });
-  select.addEventListener('change', () => data && colour(select.value));
+  select.addEventListener('change', () => { clip.checked = clipsByDefault(select.value, p); if (data) colour(select.value); });
+  clip.addEventListener('change', () => data && colour(select.value));
   return { dispose() { disposed = true; controls.dispose(); renderer.dispose(); } };
 }
 
@@ -578,6 +676,9 @@ window.addEventListener('unhandledrejection', (e) => { e.preventDefault(); banne
   } catch (e) {
     banner(`cannot load the workflow: ${e.message}`, 'error');
   }
+  openStageFromHash();
   loadSweeps();
   poll();
 })();
+window.addEventListener('hashchange', openStageFromHash);
+window.addEventListener('resize', redrawGraphOnResize);
