@@ -67,7 +67,7 @@ class Task:
     #: exporters, tried before the generic ones of its storage format
     exporters: Mapping[str, Callable[[Any, Any], Any]] = field(default_factory=dict)
     #: the metrics (dotted names inside the stage's metrics) that summarise it:
-    #: sweeps show these first
+    #: sweeps show these first, the report leads with them and a run ends with them
     headline: tuple[str, ...] = ()
     #: ``{what: path inside the entry}``: files a user opens in other programs (a ``.vtu`` for ParaView, a
     #: deck for a solver), named at the end of ``ctflow run``
@@ -80,7 +80,8 @@ class Task:
     #: quality: the report shows their histogram
     quality_fields: tuple[str, ...] = ()
     #: mesh fields that hold stresses: the report draws the mesh coloured by
-    #: them, and the dashboard colours by the first of them it finds
+    #: them, and the dashboard colours by the first of them it finds; both clip
+    #: the scale of these and of the quality fields to the 1st-99th percentile
     stress_fields: tuple[str, ...] = ()
     #: whether the workflow's default chunk shape is part of the key
     uses_chunks: bool = True
