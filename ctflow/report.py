@@ -29,6 +29,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import artifacts
 from .errors import ArtifactError, CtflowError
 from .render import COLOURS, draw
@@ -224,10 +226,12 @@ def _mesh_figures(config, plans, store, name: str) -> list[str]:
     for field in surf["fields"]:
         low = field.lower()
         if any(s in low for s in spec.task.stress_fields):
-            lo, hi = previews.clip_range(surf["fields"][field]["values"])
+            values = surf["fields"][field]["values"]
+            lo, hi = previews.clip_range(values)
+            true = f"true range {_fmt(float(np.nanmin(values)))} – {_fmt(float(np.nanmax(values)))}"
             stress.append(FIGURE.substitute(
                 title=f"{_e(name)}: coloured by {_e(field)}",
-                body=_caption("stress") + f"<p>colour scale {_e(_fmt(lo))} – {_e(_fmt(hi))}</p>"
+                body=_caption("stress") + f"<p>colour scale {_e(_fmt(lo))} – {_e(_fmt(hi))}; {_e(true)}</p>"
                 + _img(previews.mesh_picture_png(surf, field, title=f"{name}: {field}", clip=True), field)))
         if any(q in low for q in spec.task.quality_fields):
             values = previews.cell_values(meshes, field)

@@ -116,7 +116,7 @@ def test_report_leads_with_results_and_folds_parameters_away(toy):
     v = surf["fields"]["von_mises"]["values"]
     p1, p99 = np.percentile(v, [1, 99])
     assert p99 < 0.2 * v.max()  # the toy's one hot cell would take the whole scale
-    assert f"colour scale {p1:.5g} – {p99:.5g}" in mesh
+    assert f"colour scale {p1:.5g} – {p99:.5g}; true range {v.min():.5g} – {v.max():.5g}" in mesh
     assert "clipped to the 1–99th percentile; the true range is given beside it" in mesh
 
 
