@@ -523,7 +523,6 @@ def test_graph_reads_at_the_default_size_and_stages_link(browser_page, tmp_path)
         page.wait_for_function("document.querySelector('#banner-text').textContent.includes('nope')")
         assert page.text_content("#banner-text") == ("#stage=nope: no such stage in this workflow; stages are: "
                                                      "scan, prep, recon, smooth, fused, segmentation, mesh")
-        page.errors.clear()  # the banner's line, not a fault of the page
     assert page.errors == []
 
 
