@@ -81,3 +81,10 @@ def test_a_volume_alone_exports_as_an_image_pyramid(exported, tmp_path):
     (out,) = wf.export("vol", tmp_path / "vol.ome.zarr")
     root = zarr.open_group(str(out), mode="r")
     assert "labels" not in root and len(dict(root.attrs)["ome"]["multiscales"][0]["datasets"]) == 2
+
+
+def test_a_256_cubed_volume_gets_four_levels_down_to_32():
+    from ctflow.artifacts import pyramid_shapes
+
+    assert pyramid_shapes((256, 256, 256)) == [(256,) * 3, (128,) * 3, (64,) * 3, (32,) * 3]
+    assert pyramid_shapes((32, 256, 256))[-1] == (16, 128, 128)
