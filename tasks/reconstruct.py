@@ -35,7 +35,7 @@ from .kernels.fbp import (
     fdk_filter,
     find_center,
 )
-from .kernels.filters import FILTERS
+from .kernels.filters import FILTERS, FilterSpec
 from .kernels.gridrec import gridrec
 
 VERSION = "1"
@@ -70,6 +70,7 @@ def reconstruct_slice(
     algorithm: Literal["fbp", "gridrec"] = "fbp",
     filter: str = "ramp",
     cutoff: float = 1.0,
+    order: int = 4,
     center: float | None = None,
 ) -> np.ndarray:
     """Reconstruct one parallel-beam slice.
@@ -85,6 +86,8 @@ def reconstruct_slice(
         ramp | shepp-logan | cosine | hamming | hann | parzen | butterworth.
     cutoff : float
         Fraction of the Nyquist frequency in (0, 1]; the filter is zero above it.
+    order : int
+        The Butterworth window's order.
     center : float, optional
         Detector column of the rotation axis; ``(n_det - 1) / 2`` by default.
 
@@ -109,10 +112,11 @@ def reconstruct_slice(
     if sino.ndim != 2 or sino.shape[0] != np.size(theta):
         raise ValueError(f"sinogram shape {sino.shape} does not match {np.size(theta)} angles "
                          "(expected (n_angles, n_det))")
+    spec = FilterSpec(filter, cutoff, order)
     if algorithm == "fbp":
-        return fbp_parallel(sino[:, None, :], theta, filter=filter, cutoff=cutoff, center=center)[0]
+        return fbp_parallel(sino[:, None, :], theta, filter=spec, center=center)[0]
     if algorithm == "gridrec":
-        return gridrec(sino[:, None, :], theta, filter=filter, cutoff=cutoff, center=center)[0]
+        return gridrec(sino[:, None, :], theta, filter=spec, center=center)[0]
     raise ValueError(f"unknown algorithm {algorithm!r} for one parallel-beam slice; pick 'fbp' or 'gridrec'")
 
 
@@ -139,8 +143,7 @@ def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarra
 
 def _recon_block(sub, theta, rows, row0, geo, p):
     sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
-    kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], cutoff=p["cutoff"],
-              center=geo["center"])
+    kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], center=geo["center"])
     if p["algorithm"] == "gridrec":
         out = gridrec(sino, theta, **kw)
     elif geo["type"] == "fan":
@@ -152,7 +155,7 @@ def _recon_block(sub, theta, rows, row0, geo, p):
 
 def _fdk_filter_block(block, theta, rows, geo, p):
     return fdk_filter(block, theta, rows=rows, r_src=geo["r_src"], r_det=geo["r_det"], center=geo["center"],
-                      center_row=geo["center_row"], filter=p["filter"], cutoff=p["cutoff"])
+                      center_row=geo["center_row"], filter=p["filter"])
 
 
 def _fdk_block(sub, theta, row0, z_rows, geo):
@@ -205,7 +208,7 @@ def run(ctx: StageContext) -> dict:
     magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
     geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
            "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
-    pd = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff}
+    pd = {"algorithm": p.algorithm, "filter": FilterSpec(p.filter, p.cutoff, p.order)}
     # a block of slices reads every angle and column of its rows: bound its bytes
     # (sinogram rows and slices, float32), so that a task's memory does not grow with the volume
     slice_bytes = (n_angles * n_det + ny * nx) * 4
@@ -241,6 +244,7 @@ def run(ctx: StageContext) -> dict:
     volume = da.concatenate(blocks, axis=0)
     origin = [-(n - 1) / 2.0 * voxel for n in (nz, ny, nx)]
     info = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff,
+            **({"order": p.order} if p.filter == "butterworth" else {}),
             "cutoff_convention": "fraction of the Nyquist frequency (ASTRA FilterD)",
             "center_col": center, "center_mode": "auto" if p.center == "auto" else (
                 "scan" if p.center is None else "given"), "beam": beam, "unit": "1/mm"}

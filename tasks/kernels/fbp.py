@@ -18,7 +18,7 @@ from .backproject import (
     parker_weights,
     scan_arc,
 )
-from .filters import filter_projections
+from .filters import FilterSpec, filter_projections
 
 FULL_SCAN_TOLERANCE = 1e-3  # radians: a scan within this of 2 pi is a full scan
 
@@ -29,8 +29,7 @@ def fbp_parallel(
     *,
     shape: tuple[int, int] | None = None,
     pixel: float = 1.0,
-    filter: str = "ramp",
-    cutoff: float = 1.0,
+    filter: FilterSpec | str = "ramp",
     center: float | None = None,
 ) -> np.ndarray:
     """Parallel-beam filtered back-projection of a stack of sinograms.
@@ -45,8 +44,9 @@ def fbp_parallel(
         Slice shape; ``(n_det, n_det)`` by default.
     pixel : float
         Slice pixel size in detector pixels.
-    filter, cutoff : str, float
-        The window and its cut-off as a fraction of Nyquist (:mod:`.filters`).
+    filter : FilterSpec or str
+        The window, its cut-off as a fraction of Nyquist and its order
+        (:class:`.filters.FilterSpec`; a name alone takes the defaults).
     center : float, optional
         Detector column of the rotation axis; ``(n_det - 1) / 2`` by default.
 
@@ -61,7 +61,7 @@ def fbp_parallel(
     center = (n_det - 1) / 2.0 if center is None else float(center)
     theta = np.asarray(theta, dtype=np.float64)
     weights = angle_weights(theta, total=np.pi)
-    q = filter_projections(sino, filter=filter, cutoff=cutoff)
+    q = filter_projections(sino, filter=filter)
     return backproject_parallel(q, np.cos(theta), np.sin(theta), weights, center, ny, nx, float(pixel))
 
 
@@ -107,8 +107,7 @@ def fbp_fan(
     r_det: float,
     shape: tuple[int, int] | None = None,
     pixel: float = 1.0,
-    filter: str = "ramp",
-    cutoff: float = 1.0,
+    filter: FilterSpec | str = "ramp",
     center: float | None = None,
 ) -> np.ndarray:
     """Fan-beam (flat detector) weighted filtered back-projection, Kak & Slaney 3.4.2.
@@ -125,7 +124,7 @@ def fbp_fan(
         Source angles in radians.
     r_src, r_det : float
         Source-to-axis and axis-to-detector distances in detector pixels.
-    shape, pixel, filter, cutoff, center
+    shape, pixel, filter, center
         As for :func:`fbp_parallel`; ``center`` is the column of the central ray.
 
     Returns
@@ -139,13 +138,13 @@ def fbp_fan(
     center = (n_det - 1) / 2.0 if center is None else float(center)
     theta = np.asarray(theta, dtype=np.float64)
     q = _weighted_filtered(sino, theta, None, r_src=r_src, r_det=r_det, center=center,
-                           center_row=0.0, filter=filter, cutoff=cutoff)
+                           center_row=0.0, filter=filter)
     _, quad = fan_weights(theta, np.arange(n_det) - center, r_src=r_src, r_det=r_det)
     return backproject_fan(q, np.cos(theta), np.sin(theta), quad, center, ny, nx, float(pixel),
                            float(r_src), float(r_det))
 
 
-def _weighted_filtered(sino, theta, rows, *, r_src, r_det, center, center_row, filter, cutoff):
+def _weighted_filtered(sino, theta, rows, *, r_src, r_det, center, center_row, filter):
     """Cosine- and redundancy-weight fan/cone projections, then filter them (1/a scaled)."""
     n_det = sino.shape[-1]
     mag = r_src + r_det
@@ -155,7 +154,7 @@ def _weighted_filtered(sino, theta, rows, *, r_src, r_det, center, center_row, f
     redundancy, _ = fan_weights(theta, u, r_src=r_src, r_det=r_det)  # (K, n_det)
     g = sino * cosw[None, :, :] * redundancy[:, None, :]
     # filtering on the virtual detector through the axis, of spacing a = R / (R + D)
-    return filter_projections(g, filter=filter, cutoff=cutoff) * np.float32(mag / r_src)
+    return filter_projections(g, filter=filter) * np.float32(mag / r_src)
 
 
 def fdk_filter(
@@ -167,8 +166,7 @@ def fdk_filter(
     r_det: float,
     center: float,
     center_row: float,
-    filter: str = "ramp",
-    cutoff: float = 1.0,
+    filter: FilterSpec | str = "ramp",
 ) -> np.ndarray:
     """FDK's weighting and row-wise filtering of a window of cone-beam detector rows.
 
@@ -178,7 +176,7 @@ def fdk_filter(
         Line integrals of the detector rows ``rows``.
     rows : (n_rows,) ndarray
         Absolute index of each row.
-    theta, r_src, r_det, center, center_row, filter, cutoff
+    theta, r_src, r_det, center, center_row, filter
         See :func:`fdk`.
 
     Returns
@@ -187,7 +185,7 @@ def fdk_filter(
     """
     sino = _check(projections, theta)
     return _weighted_filtered(sino, np.asarray(theta, float), rows, r_src=r_src, r_det=r_det,
-                              center=center, center_row=center_row, filter=filter, cutoff=cutoff)
+                              center=center, center_row=center_row, filter=filter)
 
 
 def fdk_backproject(
@@ -262,8 +260,7 @@ def fdk(
     r_det: float,
     shape: tuple[int, int, int] | None = None,
     pixel: float = 1.0,
-    filter: str = "ramp",
-    cutoff: float = 1.0,
+    filter: FilterSpec | str = "ramp",
     center: float | None = None,
     center_row: float | None = None,
 ) -> np.ndarray:
@@ -295,7 +292,7 @@ def fdk(
     center = (n_det - 1) / 2.0 if center is None else float(center)
     center_row = (n_rows - 1) / 2.0 if center_row is None else float(center_row)
     q = fdk_filter(sino, theta, rows=np.arange(n_rows), r_src=r_src, r_det=r_det, center=center,
-                   center_row=center_row, filter=filter, cutoff=cutoff)
+                   center_row=center_row, filter=filter)
     z = (np.arange(nz) - (nz - 1) / 2.0) * pixel
     return fdk_backproject(q, theta, row0=0, z=z, r_src=r_src, r_det=r_det, center=center,
                            center_row=center_row, shape=(ny, nx), pixel=pixel)

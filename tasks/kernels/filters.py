@@ -33,9 +33,59 @@ Conventions
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 FILTERS = ("ramp", "shepp-logan", "cosine", "hamming", "hann", "parzen", "butterworth")
+
+
+@dataclass(frozen=True)
+class FilterSpec:
+    """The filter of a filtered back-projection: the window, its cut-off and order.
+
+    One value travels from a stage's params to the filter itself, so that no
+    option is validated (and hashed) but dropped on the way.
+
+    Parameters
+    ----------
+    window : str
+        One of :data:`FILTERS`.
+    cutoff : float
+        A fraction of the Nyquist frequency in (0, 1]; the filter is zero above it.
+    order : int
+        The Butterworth order (the other windows have none).
+
+    Examples
+    --------
+    >>> FilterSpec("butterworth", cutoff=0.5, order=8)
+    FilterSpec(window='butterworth', cutoff=0.5, order=8)
+    >>> FilterSpec.of("hann").cutoff
+    1.0
+    """
+
+    window: str = "ramp"
+    cutoff: float = 1.0
+    order: int = 4
+
+    def __post_init__(self):
+        if self.window not in FILTERS:
+            raise ValueError(f"unknown filter {self.window!r}; pick one of {', '.join(FILTERS)}")
+        if not 0 < self.cutoff <= 1:
+            raise ValueError(f"cutoff = {self.cutoff}: must be in (0, 1], a fraction of the Nyquist frequency")
+        if int(self.order) != self.order or self.order < 1:
+            raise ValueError(f"order = {self.order}: the Butterworth order must be a positive integer")
+        object.__setattr__(self, "cutoff", float(self.cutoff))
+        object.__setattr__(self, "order", int(self.order))
+
+    @classmethod
+    def of(cls, spec: "FilterSpec | str") -> "FilterSpec":
+        """``spec`` itself, or the window named ``spec`` with the default cut-off and order."""
+        return spec if isinstance(spec, FilterSpec) else cls(spec)
+
+    def response(self, n_pad: int) -> np.ndarray:
+        """The windowed ramp on the ``rfft`` bins of ``n_pad`` (see :func:`fbp_filter`)."""
+        return fbp_filter(n_pad, filter=self.window, cutoff=self.cutoff, order=self.order)
 
 
 #: padded samples filtered at once (bounds the FFT's working memory to about 100 MB)
@@ -148,9 +198,7 @@ def fbp_filter(n_pad: int, *, filter: str = "ramp", cutoff: float = 1.0, order: 
 def filter_projections(
     projections: np.ndarray,
     *,
-    filter: str = "ramp",
-    cutoff: float = 1.0,
-    order: int = 4,
+    filter: FilterSpec | str = "ramp",
     n_pad: int | None = None,
 ) -> np.ndarray:
     """Filter projections along their last (detector column) axis.
@@ -159,8 +207,8 @@ def filter_projections(
     ----------
     projections : (..., n_det) ndarray
         Line integrals, any leading shape (angles, rows).
-    filter, cutoff, order
-        See :func:`window`.
+    filter : FilterSpec or str
+        The window, cut-off and order (a name alone takes the defaults).
     n_pad : int, optional
         The FFT length; by default :func:`padded_length` of ``n_det``.
 
@@ -175,7 +223,7 @@ def filter_projections(
     n_pad = n_pad or padded_length(n_det)
     if n_pad < n_det:
         raise ValueError(f"n_pad = {n_pad} is shorter than the detector ({n_det} columns)")
-    H = fbp_filter(n_pad, filter=filter, cutoff=cutoff, order=order).astype(np.float32)
+    H = FilterSpec.of(filter).response(n_pad).astype(np.float32)
     # a few projection rows at a time: the padded complex spectrum is 8 times the
     # rows' own size (and more with padding), so the whole block at once would
     # make the memory of a task grow with the detector, not with the chunk

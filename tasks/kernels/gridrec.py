@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .filters import fbp_filter, padded_length
+from .filters import FilterSpec, padded_length
 
 
 def _finufft():
@@ -39,8 +39,7 @@ def gridrec(
     *,
     shape: tuple[int, int] | None = None,
     pixel: float = 1.0,
-    filter: str = "ramp",
-    cutoff: float = 1.0,
+    filter: FilterSpec | str = "ramp",
     center: float | None = None,
     weights: np.ndarray | None = None,
     eps: float = 1e-6,
@@ -58,8 +57,8 @@ def gridrec(
         Slice shape; ``(n_det, n_det)`` by default.
     pixel : float
         Slice pixel size in detector pixels.
-    filter, cutoff : str, float
-        See :func:`ctflow.tasks.kernels.filters.window`.
+    filter : FilterSpec or str
+        The window, cut-off and order (:class:`.filters.FilterSpec`).
     center : float, optional
         Detector column of the rotation axis; ``(n_det - 1) / 2`` by default.
     weights : (n_angles,) ndarray, optional
@@ -86,7 +85,7 @@ def gridrec(
     # the windowed ramp on the full spectrum, in fftfreq order
     m = np.fft.fftfreq(n_pad) * n_pad
     rho = m / n_pad  # cycles per detector pixel
-    H = fbp_filter(n_pad, filter=filter, cutoff=cutoff)[np.abs(m).astype(int)] * np.sinc(rho) ** 2
+    H = FilterSpec.of(filter).response(n_pad)[np.abs(m).astype(int)] * np.sinc(rho) ** 2
     wy = 2 * np.pi * pixel * (np.sin(theta)[:, None] * rho[None, :])  # radians per slice pixel
     wx = 2 * np.pi * pixel * (np.cos(theta)[:, None] * rho[None, :])
     # the strengths: the ramp, the quadrature weight, the phase that refers the

@@ -2,7 +2,15 @@
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels.filters import FILTERS, fbp_filter, padded_length, ramp_spatial, window
+from ctflow.tasks.kernels.filters import (
+    FILTERS,
+    FilterSpec,
+    fbp_filter,
+    filter_projections,
+    padded_length,
+    ramp_spatial,
+    window,
+)
 
 
 def test_padding_is_at_least_twice_the_detector():
@@ -41,3 +49,26 @@ def test_bad_filter_and_cutoff_are_named():
         window(np.zeros(3), filter="lanczos")
     with pytest.raises(ValueError, match="fraction of the Nyquist"):
         window(np.zeros(3), cutoff=1.7)
+
+
+def test_butterworth_order_reaches_the_filter():
+    p = np.random.default_rng(0).standard_normal((3, 64))
+    q4 = filter_projections(p, filter=FilterSpec("butterworth", cutoff=0.5, order=4))
+    q8 = filter_projections(p, filter=FilterSpec("butterworth", cutoff=0.5, order=8))
+    assert np.abs(q8 - q4).max() > 1e-3 * np.abs(q4).max()
+    # a higher order is flatter in the pass band and steeper at the cut-off
+    nu = np.array([0.25, 0.45])
+    w4 = window(nu, filter="butterworth", cutoff=0.5, order=4)
+    w8 = window(nu, filter="butterworth", cutoff=0.5, order=8)
+    assert w8[0] > w4[0] and np.allclose(FilterSpec("butterworth", 0.5, 8).response(256),
+                                         fbp_filter(256, filter="butterworth", cutoff=0.5, order=8))
+
+
+def test_filter_spec_validates_and_names_what_is_accepted():
+    with pytest.raises(ValueError, match="pick one of"):
+        FilterSpec("lanczos")
+    with pytest.raises(ValueError, match="fraction of the Nyquist"):
+        FilterSpec("hann", cutoff=0.0)
+    with pytest.raises(ValueError, match="positive integer"):
+        FilterSpec("butterworth", order=0)
+    assert FilterSpec.of("hann") == FilterSpec("hann", 1.0, 4)

@@ -188,6 +188,17 @@ def test_stage_chunked_equals_single_chunk(workflow, algorithm):
     assert meta["metrics"]["cutoff"] == 0.5
 
 
+def test_stage_butterworth_order_changes_the_volume(workflow):
+    text = WORKFLOW.format(algorithm="fbp").replace('"shepp-logan"', '"butterworth"')
+    wf4 = workflow(text, name="order4.toml")
+    assert wf4.run(scheduler="sync").ok
+    wf8 = workflow(text, name="order8.toml", overrides={"recon.order": 8})
+    assert wf8.run(scheduler="sync").ok
+    v4, v8 = np.asarray(wf4.array("recon")), np.asarray(wf8.array("recon"))
+    assert np.abs(v8 - v4).max() > 1e-3 * np.abs(v4).max()
+    assert wf8.meta("recon")["metrics"]["order"] == 8
+
+
 def test_stage_disc_in_per_mm(workflow):
     wf = workflow("""
     [workflow]
