@@ -35,6 +35,7 @@ from .kernels.fbp import (
     fdk_filter,
     find_center,
 )
+from .kernels.coverage import check_angles, check_center, field_of_view, half_fan
 from .kernels.filters import FILTERS, FilterSpec
 from .kernels.gridrec import gridrec
 
@@ -141,6 +142,12 @@ def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarra
     return out
 
 
+def _slices_covered(n_rows: int, center_row: float, rows_per_slice: float) -> int:
+    """The most slices, centred on ``center_row``, whose rows lie on the detector."""
+    half = min(center_row, n_rows - 1 - center_row) / rows_per_slice
+    return int(np.floor(2 * half + 1e-6)) + 1
+
+
 def _recon_block(sub, theta, rows, row0, geo, p):
     sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
     kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], center=geo["center"])
@@ -203,8 +210,24 @@ def run(ctx: StageContext) -> dict:
         center = float(g.get("center_col", (n_det - 1) / 2.0))
     else:
         center = float(p.center)
+    try:
+        check_center(center, n_det)
+    except ValueError as e:
+        key = "center" if p.center is not None else "center (the scan's center_col)"
+        raise _fail(ctx, f"{key} = {center:g}: {e}") from e
     r_src = float(g.get("source_origin_mm") or 0.0) / col_pitch
     r_det = float(g.get("origin_detector_mm") or 0.0) / col_pitch
+    fan = half_fan(n_det, center, r_src=r_src, r_det=r_det)
+    try:
+        check_angles(theta, min_arc=np.pi + 2 * fan, need=f"{p.algorithm!r} on a {beam}-beam scan")
+    except ValueError as e:
+        raise _fail(ctx, f"the input's angles: {e}") from e
+    fov = field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch  # mm about the axis
+    if 0.5 * max(ny, nx) * voxel > fov + 0.5 * voxel:
+        raise _fail(ctx, f"shape = {[nz, ny, nx]} of voxel_mm = {voxel:g}: the slices' inscribed circle "
+                         f"(radius {0.5 * max(ny, nx) * voxel:.3f} mm) is wider than the field of view the "
+                         f"detector covers (radius {fov:.3f} mm); give at most {int(2 * fov / voxel)} voxels "
+                         f"across at {voxel:g} mm, or voxel_mm <= {2 * fov / max(ny, nx):.4g}")
     magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
     geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
            "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
@@ -217,11 +240,13 @@ def run(ctx: StageContext) -> dict:
     z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
 
     blocks = []
+    rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
+    if rows_all.min() < -1e-6 or rows_all.max() > n_rows - 1 + 1e-6:
+        raise _fail(ctx, f"shape = {[nz, ny, nx]} of voxel_mm = {voxel:g}: the {nz} slices reach detector rows "
+                         f"{rows_all.min():.1f}..{rows_all.max():.1f}, outside the detector's 0..{n_rows - 1}; "
+                         f"give at most {_slices_covered(n_rows, center_row, voxel * magnification / row_pitch)} "
+                         f"slices at {voxel:g} mm")
     if beam in ("parallel", "fan"):
-        rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
-        if rows_all.min() < -1e-6 or rows_all.max() > n_rows - 1 + 1e-6:
-            raise _fail(ctx, f"the volume's {nz} slices of {voxel} mm reach detector rows "
-                             f"{rows_all.min():.1f}..{rows_all.max():.1f}, outside 0..{n_rows - 1}")
         rows_all = np.clip(rows_all, 0, n_rows - 1)
         for z0 in range(0, nz, per_chunk):
             rows = rows_all[z0:z0 + per_chunk]

@@ -234,3 +234,66 @@ def test_gridrec_on_fan_data_is_refused():
 
     with pytest.raises(ValueError, match="pick 'fbp' or 'gridrec'"):
         rs(np.zeros((4, 8)), np.arange(4.0), algorithm="fdk")
+
+
+# ---------------------------------------------------------------- bad input: one line each
+
+BAD_SCAN = """
+[workflow]
+name = "bad"
+chunks = [2, 32, 32]
+[stages.scan]
+task = "testscan"
+n_cols = 32
+n_rows = 2
+n_angles = 24
+{scan}
+[stages.prep]
+task = "preprocess"
+input = "scan"
+[stages.recon]
+task = "reconstruct"
+input = "prep"
+{recon}
+"""
+
+_STEP = 180.0 / 24
+BAD_INPUTS = {
+    "angles-not-increasing": ("angles_deg = " + str([i * _STEP for i in range(12)][::-1]
+                                                     + [i * _STEP for i in range(12, 24)]), "",
+                              r"angles: angle 1 \(75\.000 deg\) is below angle 0 .* strictly increasing"),
+    "angles-duplicated": ("angles_deg = " + str([0.0] + [i * _STEP for i in range(23)]), "",
+                          r"angles: angle 1 \(0\.000 deg\) repeats angle 0; .*without duplicates"),
+    "angles-short": ("angles_deg = " + str([i * 6.0 for i in range(24)]), "",
+                     r"angles: the angles cover 144\.00 deg; 'fbp' on a parallel-beam scan needs at least 180 deg"),
+    "centre-off-detector": ("", "center = 40.0",
+                            r"center = 40: 40 is outside the detector: a column in \[0, 31\]"),
+    "shape-wider-than-detector": ("", "shape = [2, 48, 48]",
+                                  r"shape = \[2, 48, 48\] of voxel_mm = 1: .*wider than the field of view .*"
+                                  r"at most 32 voxels across"),
+    "shape-taller-than-detector": ("", "shape = [6, 32, 32]",
+                                   r"shape = \[6, 32, 32\] .*outside the detector's 0\.\.1; give at most 2 slices"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS)
+def test_bad_input_fails_the_stage_with_one_line_naming_the_key(workflow, case):
+    scan, recon, pattern = BAD_INPUTS[case]
+    wf = workflow(BAD_SCAN.format(scan=scan, recon=recon))
+    result = wf.run(scheduler="sync")
+    assert result.failed == ["recon"]
+    error = result.stages["recon"].error
+    assert error.startswith("StageError: stage 'recon' (reconstruct): ") and "\n" not in error
+    import re
+
+    assert re.search(pattern, error), error
+
+
+def test_bad_input_from_the_cli_is_one_line_and_no_traceback(write_workflow, cli):
+    scan, recon, pattern = BAD_INPUTS["centre-off-detector"]
+    path = write_workflow(BAD_SCAN.format(scan=scan, recon=recon))
+    proc = cli("run", path, "--scheduler", "sync", cwd=path.parent)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("ctflow: ")]
+    assert len(lines) == 1 and "outside the detector" in lines[0], proc.stderr

@@ -36,12 +36,13 @@ class ScanParams(Params):
     gain_error: float = 0.0  # relative per-column gain error in the projections (not the flats)
     spectrum: list[tuple[float, float, float]] = []  # (keV, weight, mu_per_mm) of a polychromatic beam
     seed: int = 0
+    angles_deg: list[float] = []  # the projection angles as given (any order); n_angles over 180 deg by default
 
 
 def run(ctx: StageContext):
     p = ctx.params
     rng = np.random.default_rng(p.seed)
-    theta = np.linspace(0, np.pi, p.n_angles, endpoint=False)
+    theta = np.radians(p.angles_deg) if p.angles_deg else np.linspace(0, np.pi, p.n_angles, endpoint=False)
     half = p.n_cols / 2 * p.radius_fraction
     if p.phantom == "disc":
         shapes = [(1.0, 0.0, 0.0, half, half, 0.0)]
@@ -71,13 +72,13 @@ def run(ctx: StageContext):
     for r, c in p.dead_pixels:
         proj[:, r, c] = dark_level
         flats[:, r, c] = dark_level + 5
-    ctx.write_array("projections", np.clip(proj, 0, 65535).astype(np.uint16), chunks=(p.n_angles, 1, p.n_cols))
+    ctx.write_array("projections", np.clip(proj, 0, 65535).astype(np.uint16), chunks=(theta.size, 1, p.n_cols))
     ctx.write_array("flats", flats.astype(np.uint16))
     ctx.write_array("darks", darks.astype(np.uint16))
     ctx.write_array("angles", theta)
     ctx.write_array("truth/zingers", truth_zingers)
     g = ctx.group()
-    g.attrs["geometry"] = {"type": "parallel", "n_angles": p.n_angles, "n_rows": p.n_rows, "n_cols": p.n_cols,
+    g.attrs["geometry"] = {"type": "parallel", "n_angles": theta.size, "n_rows": p.n_rows, "n_cols": p.n_cols,
                            "pixel_pitch_mm": [p.pixel_mm, p.pixel_mm], "source_origin_mm": None,
                            "origin_detector_mm": None, "center_col": (p.n_cols - 1) / 2,
                            "center_row": (p.n_rows - 1) / 2, "voxel_size_mm": p.pixel_mm,
