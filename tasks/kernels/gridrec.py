@@ -9,20 +9,48 @@ with ``P_k`` the DFT of projection ``k`` (padded to ``n_pad``, phase referred to
 the rotation axis), ``rho_m = m / n_pad`` cycles per pixel and ``H`` the
 windowed ramp of :mod:`.filters`. The double sum is one type-1 non-uniform
 FFT from the polar points ``2 pi rho_m u_k`` onto the image grid, which
-``finufft`` evaluates to a set tolerance in O(N^2 log N + K n_pad). The
-interpolation along the detector is therefore exact (band-limited) where a
-back-projector interpolates linearly; to give both algorithms the same
-resolution (and the cut-off the same meaning) the ramp here is apodised by
-``sinc(rho)^2``, the frequency response of that linear interpolation. Without
-it the sharper, ringing edges raise the RMSE against a pixel-averaged phantom
-by a third.
+``finufft`` evaluates to a set tolerance in O(N^2 log N + K n_pad).
+
+What decides the accuracy, measured against exact line integrals of the
+ellipse phantom (tests/tasks/analytic.py) and its pixel-averaged image
+(512^2, 720 angles, ramp; RMSE over ctflow's ``fbp``):
+
+* **Apodisation.** The NUFFT interpolates the filtered projections exactly
+  (band-limited), where a back-projector interpolates linearly; the bare sum
+  rings at edges (1.34x). The strengths are multiplied by ``sinc(f)^2``, the
+  frequency response of linear interpolation, which gives the resolution of
+  ``fbp`` and the cut-off the same meaning (1.045x). The NUFFT's own
+  spreading kernel is deconvolved by finufft itself.
+* **The replica.** A back-projector's linear interpolation passes, besides
+  the baseband ``|f| <= 1/2``, the first replica of the sampled spectrum
+  (``sinc^2`` is 0.41 at ``f = 1/2`` and 0.09 at ``3/4``), and the pixel grid
+  aliases it as the pixel-averaged truth aliases its own edges. Summing the
+  replica up to ``F_MAX = 3/4`` cycle per pixel, where ``P(f) = conj P(1 - f)``,
+  brings the RMSE to 0.99x ``fbp``'s (0.5x more points; the whole replica
+  to 1 changes the RMSE by 1e-3 of it). Only ``f >= 0`` is summed, twice: the
+  image is real.
+* **Tolerance.** Single precision with ``eps = 1e-3`` moves no pixel by more
+  than 2.4e-4 of the phantom's unit contrast (the RMSE by under 1e-4 of it)
+  against ``1e-4`` and spreads with a narrower kernel.
+* **Density compensation** is the ramp itself: the polar points are uniform
+  in angle and radius, so ``|f| df dtheta`` is the spatial-domain ramp times
+  the angle weights, exact at DC (no ``f = 0`` hole).
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from .filters import FilterSpec, padded_length
+
+#: the NUFFT's relative tolerance, single precision (see the module docstring)
+EPS = 1e-3
+#: slices transformed together by one finufft plan
+SLICE_BATCH = 8
+#: the highest frequency summed, cycles per detector pixel (see the module docstring)
+F_MAX = 0.75
 
 
 def _finufft():
@@ -31,6 +59,56 @@ def _finufft():
     except ImportError as e:  # pragma: no cover - finufft is a dependency
         raise ImportError("algorithm 'gridrec' needs finufft: pip install finufft") from e
     return finufft
+
+
+def worker_threads() -> int:
+    """Threads a kernel may use: the dask worker's own, or 1 outside a worker."""
+    try:
+        from distributed import get_worker
+
+        return max(1, int(get_worker().state.nthreads))
+    except (ImportError, ValueError, AttributeError):
+        return 1
+
+
+@lru_cache(maxsize=8)
+def _polar_points(theta_bytes: bytes, weight_bytes: bytes, n_pad: int, shape: tuple[int, int], pixel: float,
+                  center: float, spec: FilterSpec, f_max: float):
+    """The NUFFT's points, the strengths' factor and the DFT bins that enter (cached per geometry).
+
+    The frequencies are ``f = m / n_pad`` for ``m = 0 .. f_max n_pad``: the
+    baseband (``f <= 1/2``) and, above it, the first replica of the sampled
+    spectrum, ``P(f) = conj P(1 - f)`` by the DFT's period and symmetry.
+    """
+    theta = np.frombuffer(theta_bytes)
+    weights = np.frombuffer(weight_bytes)
+    ny, nx = shape
+    half = n_pad // 2
+    m = np.arange(int(np.floor(f_max * n_pad)) + 1)
+    m = m[m < n_pad]
+    f = m / n_pad  # cycles per detector pixel
+    base = np.minimum(m, n_pad - m)  # the rfft bin of each frequency (conjugated above n_pad / 2)
+    H = spec.response(n_pad)[base] * np.sinc(f) ** 2
+    H[1:] *= 2.0  # f and -f: the image is real (DC once)
+    if m[-1] >= half:
+        H[half] /= 2.0  # the Nyquist bin's conjugate pair is itself
+    bins = np.nonzero(H)[0]
+    f, H, base = f[bins], H[bins], base[bins]
+    wy = 2 * np.pi * pixel * (np.sin(theta)[:, None] * f[None, :])  # radians per slice pixel
+    wx = 2 * np.pi * pixel * (np.cos(theta)[:, None] * f[None, :])
+    # the ramp, the quadrature weight, the phase that refers the columns to the
+    # rotation axis, and the one that moves finufft's mode origin (n // 2) to
+    # the pixel-centre origin ((n - 1) / 2)
+    oy = ny // 2 - (ny - 1) / 2.0
+    ox = nx // 2 - (nx - 1) / 2.0
+    factor = (weights[:, None] * (H / n_pad)[None, :] * np.exp(2j * np.pi * f * center)[None, :]
+              * np.exp(1j * (wy * oy + wx * ox)))
+    keep = ((np.abs(wy) < 3 * np.pi) & (np.abs(wx) < 3 * np.pi)).ravel()
+    upper = m[bins] > half  # replica frequencies take the conjugate bin
+    return (np.ascontiguousarray(wy.ravel()[keep], dtype=np.float32),
+            np.ascontiguousarray(wx.ravel()[keep], dtype=np.float32),
+            np.ascontiguousarray(factor.ravel()[keep], dtype=np.complex64), base, np.broadcast_to(upper, wy.shape).ravel()[keep],
+            keep)
 
 
 def gridrec(
@@ -42,8 +120,10 @@ def gridrec(
     filter: FilterSpec | str = "ramp",
     center: float | None = None,
     weights: np.ndarray | None = None,
-    eps: float = 1e-6,
+    eps: float = EPS,
     n_pad: int | None = None,
+    threads: int | None = None,
+    f_max: float = F_MAX,
 ) -> np.ndarray:
     """Reconstruct parallel-beam slices with a NUFFT (gridrec-class).
 
@@ -67,6 +147,8 @@ def gridrec(
         The NUFFT's relative tolerance.
     n_pad : int, optional
         The FFT length along the detector.
+    threads : int, optional
+        finufft's threads; by default the dask worker's (1 outside a worker).
 
     Returns
     -------
@@ -74,39 +156,30 @@ def gridrec(
         Attenuation per detector pixel.
     """
     finufft = _finufft()
-    sino = np.asarray(sinograms, dtype=np.float64)
+    sino = np.asarray(sinograms, dtype=np.float32)
     n_angles, n_slices, n_det = sino.shape
-    theta = np.asarray(theta, dtype=np.float64)
-    ny, nx = shape or (n_det, n_det)
+    theta = np.ascontiguousarray(theta, dtype=np.float64)
+    ny, nx = (int(v) for v in (shape or (n_det, n_det)))
     center = (n_det - 1) / 2.0 if center is None else float(center)
     n_pad = n_pad or padded_length(n_det)
     if weights is None:
         weights = np.full(n_angles, np.pi / n_angles)
-    # the windowed ramp on the full spectrum, in fftfreq order
-    m = np.fft.fftfreq(n_pad) * n_pad
-    rho = m / n_pad  # cycles per detector pixel
-    H = FilterSpec.of(filter).response(n_pad)[np.abs(m).astype(int)] * np.sinc(rho) ** 2
-    wy = 2 * np.pi * pixel * (np.sin(theta)[:, None] * rho[None, :])  # radians per slice pixel
-    wx = 2 * np.pi * pixel * (np.cos(theta)[:, None] * rho[None, :])
-    # the strengths: the ramp, the quadrature weight, the phase that refers the
-    # columns to the rotation axis, and the one that moves finufft's mode
-    # origin (n // 2) to the pixel-centre origin ((n - 1) / 2)
-    oy = ny // 2 - (ny - 1) / 2.0
-    ox = nx // 2 - (nx - 1) / 2.0
-    factor = (np.asarray(weights, dtype=np.float64)[:, None] * (H / n_pad)[None, :]
-              * np.exp(2j * np.pi * rho * center)[None, :]
-              * np.exp(1j * (wy * oy + wx * ox)))
-    keep = ((np.abs(wy) <= np.pi) & (np.abs(wx) <= np.pi) & (H[None, :] != 0)).ravel()
-    pts_y = np.ascontiguousarray(wy.ravel()[keep])
-    pts_x = np.ascontiguousarray(wx.ravel()[keep])
-    factor = factor.ravel()[keep]
+    pts_y, pts_x, factor, bins, upper, keep = _polar_points(
+        theta.tobytes(), np.ascontiguousarray(weights, dtype=np.float64).tobytes(), int(n_pad), (ny, nx),
+        float(pixel), center, FilterSpec.of(filter), float(f_max))
     out = np.empty((n_slices, ny, nx), dtype=np.float32)
-    batch = 4
-    for s0 in range(0, n_slices, batch):
-        s1 = min(n_slices, s0 + batch)
-        spec = np.fft.fft(sino[:, s0:s1], n=n_pad, axis=-1)  # (K, b, n_pad)
-        c = np.moveaxis(spec, 1, 0).reshape(s1 - s0, -1)[:, keep] * factor[None, :]
-        img = finufft.nufft2d1(pts_y, pts_x, np.ascontiguousarray(c if s1 - s0 > 1 else c[0]),
-                               (ny, nx), isign=1, eps=eps, nthreads=1)
-        out[s0:s1] = np.real(img).reshape(s1 - s0, ny, nx)
+    plans: dict[int, object] = {}
+    for s0 in range(0, n_slices, SLICE_BATCH):
+        b = min(n_slices, s0 + SLICE_BATCH) - s0
+        if b not in plans:  # one plan (and one sort of the points) per batch size
+            plans[b] = finufft.Plan(1, (ny, nx), n_trans=b, eps=eps, isign=1, dtype="complex64",
+                                    nthreads=int(threads or worker_threads()))
+            plans[b].setpts(pts_y, pts_x)
+        spec = np.fft.rfft(sino[:, s0:s0 + b], n=n_pad, axis=-1)[:, :, bins]  # (K, b, bins)
+        strengths = np.ascontiguousarray(np.moveaxis(spec, 1, 0).reshape(b, -1)[:, keep])
+        if upper.any():
+            strengths[:, upper] = np.conj(strengths[:, upper])
+        strengths *= factor[None, :]
+        img = plans[b].execute(strengths if b > 1 else strengths[0])
+        out[s0:s0 + b] = np.real(img).reshape(b, ny, nx)
     return out

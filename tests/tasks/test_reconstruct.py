@@ -48,6 +48,25 @@ def test_accuracy_within_1_1_of_astra(algorithm):
     assert _rmse(img, truth, mask) <= 1.1 * ASTRA_RMSE_256_360
 
 
+@pytest.mark.parametrize("window", ["ramp", "shepp-logan", "hann", "butterworth"])
+@pytest.mark.parametrize("cutoff", [1.0, 0.5])
+def test_gridrec_within_1_05_of_fbp_for_every_window(window, cutoff):
+    theta, sino, truth, mask = _phantom(128, 180)
+    fbp = _rmse(reconstruct_slice(sino, theta, filter=window, cutoff=cutoff), truth, mask)
+    grid = _rmse(reconstruct_slice(sino, theta, algorithm="gridrec", filter=window, cutoff=cutoff), truth, mask)
+    assert grid <= 1.05 * fbp
+
+
+def test_gridrec_threads_give_the_same_image():
+    from ctflow.tasks.kernels.gridrec import gridrec
+
+    theta, sino, _, _ = _phantom(64, 90)
+    stack = np.stack([sino, 0.5 * sino, sino[:, ::-1]], axis=1)  # three slices: one batch of the plan
+    one, two = gridrec(stack, theta, threads=1), gridrec(stack, theta, threads=2)
+    np.testing.assert_allclose(one, two, atol=2e-3)  # float32 at the NUFFT tolerance, 1e-3
+    np.testing.assert_allclose(one[1], 0.5 * one[0], atol=2e-3)
+
+
 def test_against_astra_live(require):
     try:
         import astra
