@@ -24,9 +24,25 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, fastmath=False)
+#: bytes of the accumulator that a tile of slice rows keeps in a core's L2 cache
+TILE_BYTES = 1 << 18
+
+
+def _tile_rows(nx: int, n_slices: int) -> int:
+    """Slice rows per tile: the (rows, nx, n_slices) float64 accumulator within :data:`TILE_BYTES`."""
+    return max(1, TILE_BYTES // max(1, nx * n_slices * 8))
+
+
+def _by_column(filtered: np.ndarray) -> np.ndarray:
+    """(n_angles, n_det, n_slices) float32: each detector column's values of all slices together."""
+    return np.ascontiguousarray(np.asarray(filtered, dtype=np.float32).transpose(0, 2, 1))
+
+
 def backproject_parallel(filtered, cos, sin, weight, center, ny, nx, pixel):
     """Back-project parallel-beam projections onto slices.
+
+    The geometry of each (angle, pixel) is computed once for all the slices of
+    the block, and the slices are the innermost, contiguous loop.
 
     Parameters
     ----------
@@ -45,38 +61,57 @@ def backproject_parallel(filtered, cos, sin, weight, center, ny, nx, pixel):
     -------
     out : (n_slices, ny, nx) float32 ndarray
     """
-    n_angles, n_slices, n_det = filtered.shape
+    n_slices = filtered.shape[1]
+    return _parallel(_by_column(filtered), cos, sin, weight, float(center), int(ny), int(nx), float(pixel),
+                     _tile_rows(nx, n_slices))
+
+
+@numba.njit(cache=True, fastmath=False)
+def _parallel(q, cos, sin, weight, center, ny, nx, pixel, tile):
+    n_angles, n_det, n_slices = q.shape
     out = np.zeros((n_slices, ny, nx), dtype=np.float32)
-    acc = np.zeros((ny, nx), dtype=np.float64)
+    acc = np.zeros((tile, nx, n_slices), dtype=np.float64)
     cx = (nx - 1) / 2.0
     cy = (ny - 1) / 2.0
-    for s in range(n_slices):
-        acc[:, :] = 0.0
+    for i0 in range(0, ny, tile):
+        i1 = min(ny, i0 + tile)
+        acc[:, :, :] = 0.0
         for k in range(n_angles):
-            row = filtered[k, s]
             c = cos[k] * pixel
             sn = sin[k] * pixel
             w = weight[k]
-            for i in range(ny):
+            for i in range(i0, i1):
                 t = (0.0 - cx) * c + (i - cy) * sn + center
+                a = acc[i - i0]
                 for j in range(nx):
                     fl = np.floor(t)
                     idx = int(fl)
                     if idx >= 0 and idx < n_det - 1:
                         f = t - fl
-                        acc[i, j] += w * ((1.0 - f) * row[idx] + f * row[idx + 1])
+                        g = 1.0 - f
+                        q0 = q[k, idx]
+                        q1 = q[k, idx + 1]
+                        aj = a[j]
+                        for s in range(n_slices):
+                            aj[s] += w * (g * q0[s] + f * q1[s])
                     elif idx == n_det - 1 and t == fl:
-                        acc[i, j] += w * row[idx]
+                        q0 = q[k, idx]
+                        aj = a[j]
+                        for s in range(n_slices):
+                            aj[s] += w * q0[s]
                     t += c
-        for i in range(ny):
+        for i in range(i0, i1):
             for j in range(nx):
-                out[s, i, j] = acc[i, j]
+                for s in range(n_slices):
+                    out[s, i, j] = acc[i - i0, j, s]
     return out
 
 
-@numba.njit(cache=True, fastmath=False)
 def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det):
     """Back-project fan-beam projections (flat detector) with the ``1/U^2`` weight.
+
+    Each (angle, pixel)'s column and distance weight are computed once for all
+    the slices of the block (the fan slices share the geometry).
 
     Parameters
     ----------
@@ -97,21 +132,29 @@ def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_
     -------
     out : (n_slices, ny, nx) float32 ndarray
     """
-    n_angles, n_slices, n_det = filtered.shape
+    n_slices = filtered.shape[1]
+    return _fan(_by_column(filtered), cos, sin, weight, float(center), int(ny), int(nx), float(pixel),
+                float(r_src), float(r_det), _tile_rows(nx, n_slices))
+
+
+@numba.njit(cache=True, fastmath=False)
+def _fan(q, cos, sin, weight, center, ny, nx, pixel, r_src, r_det, tile):
+    n_angles, n_det, n_slices = q.shape
     out = np.zeros((n_slices, ny, nx), dtype=np.float32)
-    acc = np.zeros((ny, nx), dtype=np.float64)
+    acc = np.zeros((tile, nx, n_slices), dtype=np.float64)
     cx = (nx - 1) / 2.0
     cy = (ny - 1) / 2.0
     mag = r_src + r_det
-    for s in range(n_slices):
-        acc[:, :] = 0.0
+    for i0 in range(0, ny, tile):
+        i1 = min(ny, i0 + tile)
+        acc[:, :, :] = 0.0
         for k in range(n_angles):
-            row = filtered[k, s]
             c = cos[k]
             sn = sin[k]
             w = weight[k]
-            for i in range(ny):
+            for i in range(i0, i1):
                 y = (i - cy) * pixel
+                a = acc[i - i0]
                 for j in range(nx):
                     x = (j - cx) * pixel
                     pu = x * c + y * sn
@@ -123,16 +166,26 @@ def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_
                     idx = int(fl)
                     if idx >= 0 and idx < n_det - 1:
                         f = t - fl
-                        acc[i, j] += w * (r_src * r_src / (pd * pd)) * ((1.0 - f) * row[idx] + f * row[idx + 1])
-        for i in range(ny):
+                        g = 1.0 - f
+                        wg = w * (r_src * r_src / (pd * pd))
+                        q0 = q[k, idx]
+                        q1 = q[k, idx + 1]
+                        aj = a[j]
+                        for s in range(n_slices):
+                            aj[s] += wg * (g * q0[s] + f * q1[s])
+        for i in range(i0, i1):
             for j in range(nx):
-                out[s, i, j] = acc[i, j]
+                for s in range(n_slices):
+                    out[s, i, j] = acc[i - i0, j, s]
     return out
 
 
-@numba.njit(cache=True, fastmath=False)
 def backproject_cone(filtered, row0, cos, sin, weight, center, center_row, z, ny, nx, pixel, r_src, r_det):
     """FDK back-projection of weighted, filtered cone-beam projections.
+
+    Everything that does not depend on the slice height (each (angle, pixel)'s
+    magnification, column, column weights and distance weight) is computed once
+    for all the slices of the block; the slice loop is the innermost.
 
     Parameters
     ----------
@@ -155,22 +208,32 @@ def backproject_cone(filtered, row0, cos, sin, weight, center, center_row, z, ny
     -------
     out : (n_slices, ny, nx) float32 ndarray
     """
+    z = np.ascontiguousarray(z, dtype=np.float64)
+    return _cone(np.ascontiguousarray(filtered, dtype=np.float32), int(row0), cos, sin, weight, float(center),
+                 float(center_row), z, int(ny), int(nx), float(pixel), float(r_src), float(r_det),
+                 _tile_rows(nx, z.size))
+
+
+@numba.njit(cache=True, fastmath=False)
+def _cone(filtered, row0, cos, sin, weight, center, center_row, z, ny, nx, pixel, r_src, r_det, tile):
     n_angles, n_rows, n_det = filtered.shape
     n_slices = z.shape[0]
     out = np.zeros((n_slices, ny, nx), dtype=np.float32)
-    acc = np.zeros((ny, nx), dtype=np.float64)
+    acc = np.zeros((tile, nx, n_slices), dtype=np.float64)
     cx = (nx - 1) / 2.0
     cy = (ny - 1) / 2.0
     mag = r_src + r_det
-    for s in range(n_slices):
-        acc[:, :] = 0.0
-        zs = z[s]
+    for i0 in range(0, ny, tile):
+        i1 = min(ny, i0 + tile)
+        acc[:, :, :] = 0.0
         for k in range(n_angles):
             c = cos[k]
             sn = sin[k]
             w = weight[k]
-            for i in range(ny):
+            fk = filtered[k]
+            for i in range(i0, i1):
                 y = (i - cy) * pixel
+                acc_i = acc[i - i0]
                 for j in range(nx):
                     x = (j - cx) * pixel
                     pu = x * c + y * sn
@@ -179,20 +242,27 @@ def backproject_cone(filtered, row0, cos, sin, weight, center, center_row, z, ny
                         continue
                     m = mag / pd
                     t = pu * m + center
-                    v = zs * m + center_row - row0
                     ft = np.floor(t)
-                    fv = np.floor(v)
                     it = int(ft)
-                    iv = int(fv)
-                    if it >= 0 and it < n_det - 1 and iv >= 0 and iv < n_rows - 1:
-                        a = t - ft
-                        b = v - fv
-                        val = ((1.0 - b) * ((1.0 - a) * filtered[k, iv, it] + a * filtered[k, iv, it + 1])
-                               + b * ((1.0 - a) * filtered[k, iv + 1, it] + a * filtered[k, iv + 1, it + 1]))
-                        acc[i, j] += w * (r_src * r_src / (pd * pd)) * val
-        for i in range(ny):
+                    if it < 0 or it >= n_det - 1:
+                        continue
+                    a = t - ft
+                    ga = 1.0 - a
+                    wg = w * (r_src * r_src / (pd * pd))
+                    aj = acc_i[j]
+                    for s in range(n_slices):
+                        v = z[s] * m + center_row - row0
+                        fv = np.floor(v)
+                        iv = int(fv)
+                        if iv >= 0 and iv < n_rows - 1:
+                            b = v - fv
+                            val = ((1.0 - b) * (ga * fk[iv, it] + a * fk[iv, it + 1])
+                                   + b * (ga * fk[iv + 1, it] + a * fk[iv + 1, it + 1]))
+                            aj[s] += wg * val
+        for i in range(i0, i1):
             for j in range(nx):
-                out[s, i, j] = acc[i, j]
+                for s in range(n_slices):
+                    out[s, i, j] = acc[i - i0, j, s]
     return out
 
 
