@@ -1,8 +1,8 @@
 """The ``reconstruct`` stage: attenuation sinograms to a volume in 1/mm.
 
 Algorithms: ``fbp`` (parallel beam, and fan beam by weighted FBP without
-rebinning), ``gridrec`` (parallel beam, a NUFFT Fourier path) and ``fdk``
-(cone beam). The filter's ``cutoff`` is a fraction of the Nyquist frequency
+rebinning), ``gridrec`` (a NUFFT Fourier path: parallel beam, and fan beam
+by exact rebinning to parallel beam) and ``fdk`` (cone beam). The filter's ``cutoff`` is a fraction of the Nyquist frequency
 (ASTRA's ``FilterD`` convention; the filter is zero above it); see
 :mod:`ctflow.tasks.kernels.filters`. ``center`` is a detector column in index
 coordinates where ``(n_det - 1) / 2`` is geometric; ``None`` takes the scan's
@@ -37,7 +37,7 @@ from .kernels.fbp import (
 )
 from .kernels.coverage import check_angles, check_center, field_of_view, half_fan
 from .kernels.filters import FILTERS, FilterSpec
-from .kernels.gridrec import gridrec
+from .kernels.gridrec import gridrec, gridrec_fan
 
 VERSION = "1"
 Algorithm = Literal["fbp", "gridrec", "fdk"]
@@ -50,7 +50,7 @@ assert set(FilterName.__args__) == set(FILTERS)
 BLOCK_BYTES = 34 << 20
 
 class ReconstructParams(Params):
-    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel) or 'fdk' (cone)")
+    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel, fan) or 'fdk' (cone)")
     filter: FilterName = Field("ramp", description="the window applied to the ramp")
     cutoff: float = Field(1.0, gt=0, le=1, description="a fraction of the Nyquist frequency")
     order: int = Field(4, ge=1, le=32, description="the Butterworth filter's order")
@@ -151,7 +151,9 @@ def _slices_covered(n_rows: int, center_row: float, rows_per_slice: float) -> in
 def _recon_block(sub, theta, rows, row0, geo, p):
     sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
     kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], center=geo["center"])
-    if p["algorithm"] == "gridrec":
+    if p["algorithm"] == "gridrec" and geo["type"] == "fan":
+        out = gridrec_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
+    elif p["algorithm"] == "gridrec":
         out = gridrec(sino, theta, **kw)
     elif geo["type"] == "fan":
         out = fbp_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
@@ -190,8 +192,8 @@ def run(ctx: StageContext) -> dict:
     theta = np.asarray(group["angles"][...], dtype=np.float64)
     n_angles, n_rows, n_det = sino.shape
     beam = g["type"]
-    if p.algorithm == "gridrec" and beam != "parallel":
-        raise _fail(ctx, f"algorithm 'gridrec' needs a parallel-beam scan; this one is {beam!r}: use 'fbp'")
+    if p.algorithm == "gridrec" and beam == "cone":
+        raise _fail(ctx, "algorithm 'gridrec' needs a parallel- or fan-beam scan; this one is 'cone': use 'fdk'")
     if p.algorithm == "fdk" and beam != "cone":
         raise _fail(ctx, f"algorithm 'fdk' needs a cone-beam scan; this one is {beam!r}: use 'fbp'")
     if p.algorithm == "fbp" and beam == "cone":
@@ -290,5 +292,5 @@ task = Task(
     inputs={"input": "zarr/sinograms"},
     output="zarr/volume",
     run=run,
-    description="FBP (parallel, fan), gridrec (Fourier) and FDK (cone) reconstruction in 1/mm",
+    description="FBP (parallel, fan), gridrec (Fourier: parallel, fan) and FDK (cone) reconstruction in 1/mm",
 )

@@ -73,7 +73,7 @@ def worker_threads() -> int:
 
 @lru_cache(maxsize=8)
 def _polar_points(theta_bytes: bytes, weight_bytes: bytes, n_pad: int, shape: tuple[int, int], pixel: float,
-                  center: float, spec: FilterSpec, f_max: float):
+                  center: float, spec: FilterSpec, f_max: float, apodise: bool):
     """The NUFFT's points, the strengths' factor and the DFT bins that enter (cached per geometry).
 
     The frequencies are ``f = m / n_pad`` for ``m = 0 .. f_max n_pad``: the
@@ -88,7 +88,7 @@ def _polar_points(theta_bytes: bytes, weight_bytes: bytes, n_pad: int, shape: tu
     m = m[m < n_pad]
     f = m / n_pad  # cycles per detector pixel
     base = np.minimum(m, n_pad - m)  # the rfft bin of each frequency (conjugated above n_pad / 2)
-    H = spec.response(n_pad)[base] * np.sinc(f) ** 2
+    H = spec.response(n_pad)[base] * (np.sinc(f) ** 2 if apodise else (f <= 0.5))
     H[1:] *= 2.0  # f and -f: the image is real (DC once)
     if m[-1] >= half:
         H[half] /= 2.0  # the Nyquist bin's conjugate pair is itself
@@ -124,6 +124,7 @@ def gridrec(
     n_pad: int | None = None,
     threads: int | None = None,
     f_max: float = F_MAX,
+    apodise: bool = True,
 ) -> np.ndarray:
     """Reconstruct parallel-beam slices with a NUFFT (gridrec-class).
 
@@ -166,7 +167,7 @@ def gridrec(
         weights = np.full(n_angles, np.pi / n_angles)
     pts_y, pts_x, factor, bins, upper, keep = _polar_points(
         theta.tobytes(), np.ascontiguousarray(weights, dtype=np.float64).tobytes(), int(n_pad), (ny, nx),
-        float(pixel), center, FilterSpec.of(filter), float(f_max))
+        float(pixel), center, FilterSpec.of(filter), float(f_max), bool(apodise))
     out = np.empty((n_slices, ny, nx), dtype=np.float32)
     plans: dict[int, object] = {}
     for s0 in range(0, n_slices, SLICE_BATCH):
@@ -183,3 +184,51 @@ def gridrec(
         img = plans[b].execute(strengths if b > 1 else strengths[0])
         out[s0:s0 + b] = np.real(img).reshape(b, ny, nx)
     return out
+
+
+def gridrec_fan(
+    sinograms: np.ndarray,
+    theta: np.ndarray,
+    *,
+    r_src: float,
+    r_det: float,
+    shape: tuple[int, int] | None = None,
+    pixel: float = 1.0,
+    filter: FilterSpec | str = "ramp",
+    center: float | None = None,
+    threads: int | None = None,
+) -> np.ndarray:
+    """Reconstruct flat-detector fan-beam slices: exact rebinning to parallel beam, then :func:`gridrec`.
+
+    Parameters
+    ----------
+    sinograms : (n_angles, n_slices, n_det) ndarray
+        Fan-beam line integrals, one detector row per slice.
+    theta : (n_angles,) ndarray
+        Source angles in radians, uniformly spaced: a full scan (2 pi) or a
+        short one (pi plus the fan, Parker weighted).
+    r_src, r_det : float
+        Source-to-axis and axis-to-detector distances in detector pixels.
+    shape, pixel, filter, center, threads
+        As for :func:`.fbp.fbp_fan`; the cut-off keeps its meaning there, a
+        fraction of the Nyquist frequency of the detector's pitch at the axis.
+
+    Returns
+    -------
+    slices : (n_slices, ny, nx) float32 ndarray
+        Attenuation per detector pixel (lengths measured in detector pitches).
+    """
+    from .rebin import fan_to_parallel
+
+    n_det = np.shape(sinograms)[-1]
+    ny, nx = shape or (n_det, n_det)
+    parallel, theta_par, weights, pitch = fan_to_parallel(sinograms, theta, r_src=r_src, r_det=r_det,
+                                                          center=center)
+    spec = FilterSpec.of(filter)
+    # the parallel pitch is finer than the fan detector's at the axis: scale the
+    # cut-off so that it stays the same frequency in the object
+    finer = pitch / (r_src / (r_src + r_det))
+    spec = FilterSpec(spec.window, spec.cutoff * finer, spec.order)
+    out = gridrec(parallel, theta_par, shape=(ny, nx), pixel=pixel / pitch, filter=spec, weights=weights,
+                  threads=threads)
+    return out / np.float32(pitch)

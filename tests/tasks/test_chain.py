@@ -46,7 +46,7 @@ algorithm = "{algorithm}"
 
 
 @pytest.mark.parametrize("geometry,algorithm", [("parallel", "fbp"), ("parallel", "gridrec"), ("fan", "fbp"),
-                                                ("cone", "fdk")])
+                                                ("fan", "gridrec"), ("cone", "fdk")])
 def test_sphere_comes_back_where_it_is(workflow, geometry, algorithm):
     wf = workflow(CHAIN.format(geometry=geometry, algorithm=algorithm))
     result = wf.run("threads")

@@ -140,6 +140,42 @@ def test_fan_beam_disc_is_round_with_the_right_diameter(arc):
     assert np.median(img[inside]) == pytest.approx(1.0, abs=0.02)
 
 
+@pytest.mark.parametrize("arc", ["full", "short"])
+def test_fan_gridrec_within_1_1_of_the_direct_fan_fbp(arc):
+    from ctflow.tasks.kernels.filters import FilterSpec
+    from ctflow.tasks.kernels.gridrec import gridrec_fan
+
+    n, r_src, r_det = 128, 185.0, 185.0  # a 9.8 degree half fan, as in hand.toml
+    pixel = r_src / (r_src + r_det)
+    half_fan = np.arctan((n / 2) / (r_src + r_det))
+    theta = (np.linspace(0, 2 * np.pi, 360, endpoint=False) if arc == "full"
+             else np.linspace(0, np.pi + 2 * half_fan, 220, endpoint=False))
+    sino = fan_sinogram(theta, n, scaled(ELLIPSES, n / 2 * 0.9 * pixel), r_src=r_src, r_det=r_det)
+    truth = ellipse_image(n, scaled(ELLIPSES, n / 2 * 0.9))
+    c = np.arange(n) - (n - 1) / 2
+    mask = (c[None] ** 2 + c[:, None] ** 2) < (n / 2 - 2) ** 2
+    for spec in (FilterSpec("ramp"), FilterSpec("shepp-logan", 0.3)):
+        direct = fbp_fan(sino[:, None], theta, r_src=r_src, r_det=r_det, pixel=pixel, filter=spec)[0]
+        fourier = gridrec_fan(sino[:, None], theta, r_src=r_src, r_det=r_det, pixel=pixel, filter=spec)[0]
+        assert _rmse(fourier, truth, mask) <= 1.1 * _rmse(direct, truth, mask), spec
+
+
+def test_rebinning_is_exact_on_a_centred_disc():
+    from ctflow.tasks.kernels.rebin import fan_to_parallel
+
+    # a centred disc's parallel projection is the same at every angle: the
+    # rebinned sinogram must be that chord, whatever the fan angle of the ray
+    n, r_src, r_det, radius = 96, 150.0, 100.0, 20.0
+    theta = np.linspace(0, 2 * np.pi, 240, endpoint=False)
+    sino = fan_sinogram(theta, n, [(1.0, 0.0, 0.0, radius, radius, 0.0)], r_src=r_src, r_det=r_det)
+    par, theta_par, weights, pitch = fan_to_parallel(sino[:, None], theta, r_src=r_src, r_det=r_det)
+    assert weights.sum() == pytest.approx(np.pi) and np.all(np.diff(theta_par) > 0)
+    t = (np.arange(par.shape[-1]) - (par.shape[-1] - 1) / 2) * pitch
+    chord = 2 * np.sqrt(np.clip(radius**2 - t**2, 0, None))
+    inner = np.abs(t) < radius - 2 * pitch  # away from the chord's infinite slope at the rim
+    assert np.abs(par[:, 0, inner] - chord[inner]).max() < 0.02 * chord.max()
+
+
 def test_parker_weights_sum_to_one_over_conjugate_rays():
     gamma = np.linspace(-0.18, 0.18, 19)  # inside the fan (|gamma| < half_fan)
     beta = np.linspace(0, np.pi + 0.4, 200)
