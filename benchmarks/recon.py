@@ -1,146 +1,336 @@
-"""Issue 4 benchmark: ctflow fbp and gridrec against ASTRA CPU FBP and scikit-image iradon.
+"""Reconstruction against its peers, side by side in one run (issues 4 and 19).
 
-512^2 slice, 720 angles, parallel beam, exact line integrals of an ellipse
-phantom; prints the median time and the RMSE (inside the reconstruction
-circle) of each, and the ratios to ASTRA. Needs the bench extra (astra-toolbox).
-Run: .venv/bin/python benchmarks/recon.py [--repeat 3]
+Sections (``--sections``, all by default):
+
+* ``slices``: one 512^2 parallel-beam slice from 720 angles (exact line
+  integrals of an ellipse phantom): ASTRA's CPU FBP, algotom's numba FBP (1
+  and 2 threads), ctflow ``fbp`` and ``gridrec`` (1 and 2 finufft threads),
+  and the Fourier floor (one finufft type-1 transform of 720 x 1024 points
+  onto 512^2, double precision, eps 1e-6). Median time, RMSE inside the
+  reconstruction circle against the pixel-averaged phantom, ratios to ASTRA.
+* ``blocks``: the time per slice in a block of 32 slices (the stage's unit of
+  work): algotom (1 thread) on 32 parallel sinograms, ctflow ``fbp`` parallel
+  and fan, ``gridrec`` parallel and fan; and the fan slice's RMSE (720 views
+  over 360 deg, a 10 deg half fan) of the direct fan FBP and of gridrec's
+  rebinning.
+* ``fdk``: a 96^3 cone-beam volume from 240 views of two spheres: RTK's CPU
+  FDK (itk-rtk) against ctflow ``fdk``, one thread each, and their RMSE
+  against the spheres (8 samples per voxel).
+* ``volumes``: the whole reconstruct stage of hand.toml (256^3, 720 fan
+  views) and of large.toml (512^3), per algorithm, on a LocalCluster of 2
+  workers (median of ``--repeat``; the cluster's start excluded), with the RMSE
+  against the simulated attenuation; the peers' time for the same work is
+  their slice time (from ``slices``, the same slice size) times the number
+  of slices. Scanning and preprocessing run once, before the timings.
+
+Every section interleaves its methods repeat by repeat; the machine is shared,
+so compare ratios within one run. Needs the bench extra (astra-toolbox,
+algotom, itk-rtk). Run: .venv/bin/python benchmarks/recon.py [--repeat 3]
 """
 
+from __future__ import annotations
+
 import argparse
+import os
 import sys
+import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tasks"))
-from analytic import ELLIPSES, ellipse_image, parallel_sinogram, scaled  # noqa: E402
-from ctflow.tasks.reconstruct import reconstruct_slice  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests" / "tasks"))
+from analytic import (  # noqa: E402
+    ELLIPSES,
+    cone_sphere_projections,
+    ellipse_image,
+    fan_sinogram,
+    parallel_sinogram,
+    scaled,
+)
+
+from ctflow.tasks.kernels.fbp import fbp_fan, fbp_parallel, fdk  # noqa: E402
+from ctflow.tasks.kernels.gridrec import gridrec, gridrec_fan  # noqa: E402
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--n", type=int, default=512)
-    ap.add_argument("--angles", type=int, default=720)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--volume", type=int, default=128, help="edge of the volume for the 1- vs 2-worker run (0: skip)")
-    a = ap.parse_args()
-    n, k = a.n, a.angles
+def timed(runs: dict, repeat: int) -> dict:
+    """{name: (median seconds, last result)}, the methods interleaved repeat by repeat."""
+    results, times = {}, {}
+    for name, fn in list(runs.items()):
+        try:
+            results[name] = fn()  # warm-up: numba JIT, plans, imports
+        except ImportError as e:
+            print(f"{name}: skipped ({e})")
+            runs.pop(name)
+    for _ in range(repeat):
+        for name, fn in runs.items():
+            t = time.perf_counter()
+            results[name] = fn()
+            times.setdefault(name, []).append(time.perf_counter() - t)
+    return {name: (float(np.median(times[name])), results[name]) for name in runs}
+
+
+def _disc_mask(n: int) -> np.ndarray:
+    c = np.arange(n) - (n - 1) / 2
+    return (c[None] ** 2 + c[:, None] ** 2) < (n / 2 - 2) ** 2
+
+
+def _rmse(img, truth, mask) -> float:
+    return float(np.sqrt(np.mean((np.asarray(img) - truth)[mask] ** 2)))
+
+
+# ---------------------------------------------------------------- peers
+
+def astra_fbp(sino: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    import astra
+
+    n = sino.shape[1]
+    vg = astra.create_vol_geom(n, n)
+    pg = astra.create_proj_geom("parallel", 1.0, n, theta)
+    sid = astra.data2d.create("-sino", pg, sino)
+    rid = astra.data2d.create("-vol", vg)
+    cfg = astra.astra_dict("FBP")
+    cfg.update(ReconstructionDataId=rid, ProjectionDataId=sid, ProjectorId=astra.create_projector("linear", pg, vg))
+    alg = astra.algorithm.create(cfg)
+    astra.algorithm.run(alg)
+    out = astra.data2d.get(rid)[::-1]  # ASTRA's rows run along -y
+    astra.algorithm.delete(alg)
+    astra.data2d.delete([sid, rid])
+    return out
+
+
+def algotom_fbp(sino: np.ndarray, theta: np.ndarray, *, ncore: int) -> np.ndarray:
+    """algotom's CPU FBP (ramp, no smoothing window), mapped onto ctflow's axes."""
+    from algotom.rec.reconstruction import fbp_reconstruction
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out = fbp_reconstruction(np.array(sino, dtype=np.float32), (sino.shape[-1] - 1) / 2.0, angles=theta,
+                                 apply_log=False, gpu=False, ncore=ncore, filter_name=None, ratio=None)
+    return out
+
+
+def _orient(img: np.ndarray, truth: np.ndarray, mask: np.ndarray):
+    """The flip or transpose (of 8) that maps a peer's axes onto ctflow's, favouring the peer."""
+    cands = {"id": lambda m: m, "ud": lambda m: m[..., ::-1, :], "lr": lambda m: m[..., ::-1],
+             "T": lambda m: np.swapaxes(m, -1, -2), "rot180": lambda m: m[..., ::-1, ::-1],
+             "T-ud": lambda m: np.swapaxes(m, -1, -2)[..., ::-1, :], "T-lr": lambda m: np.swapaxes(m, -1, -2)[..., ::-1],
+             "T-rot180": lambda m: np.swapaxes(m, -1, -2)[..., ::-1, ::-1]}
+    name = min(cands, key=lambda k: _rmse(cands[k](img if img.ndim == 2 else img[0]), truth, mask))
+    return cands[name]
+
+
+# ---------------------------------------------------------------- sections
+
+def slices(repeat: int, n: int = 512, k: int = 720) -> dict:
+    import finufft
+
     theta = np.linspace(0, np.pi, k, endpoint=False)
     ell = scaled(ELLIPSES, n / 2 * 0.9)
     sino = parallel_sinogram(theta, n, ell).astype(np.float32)
-    truth = ellipse_image(n, ell)
-    c = np.arange(n) - (n - 1) / 2
-    mask = (c[None] ** 2 + c[:, None] ** 2) < (n / 2 - 2) ** 2
-
-    def astra_fbp():
-        import astra
-
-        vg = astra.create_vol_geom(n, n)
-        pg = astra.create_proj_geom("parallel", 1.0, n, theta)
-        sid = astra.data2d.create("-sino", pg, sino)
-        rid = astra.data2d.create("-vol", vg)
-        cfg = astra.astra_dict("FBP")
-        cfg.update(ReconstructionDataId=rid, ProjectionDataId=sid,
-                   ProjectorId=astra.create_projector("linear", pg, vg))
-        alg = astra.algorithm.create(cfg)
-        astra.algorithm.run(alg)
-        out = astra.data2d.get(rid)[::-1]  # ASTRA's rows run along -y
-        astra.algorithm.delete(alg)
-        astra.data2d.delete([sid, rid])
-        return out
-
-    def _iradon(offset, flip):
-        from skimage.transform import iradon
-
-        img = iradon(sino.T, theta=np.degrees(theta) + offset, filter_name="ramp", circle=True)
-        return flip(img)
-
-    # scikit-image's angle origin and image axes differ from ours: take the
-    # mapping (of 16 candidates) that fits the phantom best, favouring the peer
-    flips = {"id": lambda m: m, "ud": np.flipud, "lr": np.fliplr, "T": lambda m: m.T}
-    best = min(((off, f) for off in (0, 90, -90, 180) for f in flips),
-               key=lambda c: np.mean((_iradon(c[0], flips[c[1]]) - truth)[mask] ** 2))
-
-    def skimage_iradon():
-        return _iradon(best[0], flips[best[1]])
-
-    runs = {"ctflow fbp": lambda: reconstruct_slice(sino, theta, algorithm="fbp"),
-            "ctflow gridrec": lambda: reconstruct_slice(sino, theta, algorithm="gridrec"),
-            "skimage iradon": skimage_iradon, "astra cpu fbp": astra_fbp}
-    rows = {}
-    for name, fn in runs.items():
-        try:
-            img = fn()  # warm-up (numba JIT, plans)
-        except ImportError as e:
-            print(f"{name}: skipped ({e})")
-            continue
-        times = []
-        for _ in range(a.repeat):
-            t = time.perf_counter()
-            img = fn()
-            times.append(time.perf_counter() - t)
-        rows[name] = (float(np.median(times)), float(np.sqrt(np.mean((img - truth)[mask] ** 2))))
-    print(f"scikit-image orientation: theta {best[0]:+d} deg, axes {best[1]}")
-    ref = rows.get("astra cpu fbp")
-    print(f"{n}^2 x {k} angles, median of {a.repeat}")
-    print(f"{'method':16s} {'time s':>8s} {'RMSE':>9s} {'t/astra':>8s} {'rmse/astra':>10s}")
-    for name, (t, r) in rows.items():
-        tr = f"{t / ref[0]:8.2f}" if ref else "       -"
-        rr = f"{r / ref[1]:10.3f}" if ref else "         -"
-        print(f"{name:16s} {t:8.3f} {r:9.5f} {tr} {rr}")
-    if a.volume:
-        volume_speedup(a.volume)
+    truth, mask = ellipse_image(n, ell), _disc_mask(n)
+    one = sino[:, None]
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-np.pi, np.pi, (2, k * 2 * n))
+    strengths = rng.standard_normal(k * 2 * n) + 0j
+    orient = _orient(algotom_fbp(sino, theta, ncore=1), truth, mask)
+    runs = {
+        "astra cpu fbp": lambda: astra_fbp(sino, theta),
+        "algotom fbp 1 thread": lambda: orient(algotom_fbp(sino, theta, ncore=1)),
+        "algotom fbp 2 threads": lambda: orient(algotom_fbp(sino, theta, ncore=2)),
+        "ctflow fbp": lambda: fbp_parallel(one, theta)[0],
+        "ctflow gridrec 1 thread": lambda: gridrec(one, theta, threads=1)[0],
+        "ctflow gridrec 2 threads": lambda: gridrec(one, theta, threads=2)[0],
+        "finufft type-1 (floor)": lambda: finufft.nufft2d1(pts[0], pts[1], strengths, (n, n), eps=1e-6, nthreads=1),
+    }
+    res = timed(runs, repeat)
+    ref_t, ref_img = res["astra cpu fbp"]
+    ref_r = _rmse(ref_img, truth, mask)
+    print(f"\n## one {n}^2 parallel-beam slice, {k} angles (median of {repeat})\n")
+    print("| method | time s | t / ASTRA | RMSE | RMSE / ASTRA |")
+    print("|---|---|---|---|---|")
+    for name, (t, img) in res.items():
+        floor = "floor" in name
+        r = "" if floor else f"{_rmse(img, truth, mask):.5f}"
+        rr = "" if floor else f"{_rmse(img, truth, mask) / ref_r:.3f}"
+        print(f"| {name} | {t:.3f} | {t / ref_t:.3f} | {r} | {rr} |")
+    return {name: t for name, (t, _) in res.items()}
 
 
-def volume_speedup(size: int) -> None:
-    """A full-volume reconstruction (the stage) on a LocalCluster of 1 and of 2 workers."""
-    import os
-    import tempfile
+def blocks(repeat: int, n: int = 512, k: int = 720, slices_per_block: int = 32) -> dict:
+    theta = np.linspace(0, np.pi, k, endpoint=False)
+    ell = scaled(ELLIPSES, n / 2 * 0.9)
+    sino = parallel_sinogram(theta, n, ell).astype(np.float32)
+    stack = np.repeat(sino[:, None], slices_per_block, axis=1)
+    # fan: a 10 degree half fan over the phantom's circle, as hand.toml's
+    half_fan = np.radians(10.0)
+    r_src = (n / 2) / np.sin(half_fan) / 2  # source to axis, detector pixels (magnification 2)
+    r_det = r_src
+    pixel = r_src / (r_src + r_det)
+    theta_fan = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    n_det = 2 * int(np.ceil((r_src + r_det) * np.tan(np.arcsin(0.5 * n * pixel / r_src)) + 1))
+    fan = fan_sinogram(theta_fan, n_det, scaled(ELLIPSES, n / 2 * 0.9 * pixel), r_src=r_src, r_det=r_det)
+    fan = fan.astype(np.float32)
+    fan_stack = np.repeat(fan[:, None], slices_per_block, axis=1)
+    truth, mask = ellipse_image(n, ell), _disc_mask(n)
+    kw = dict(r_src=r_src, r_det=r_det, pixel=pixel, shape=(n, n))
+    runs = {
+        "algotom fbp, parallel (1 thread)": lambda: algotom_fbp(stack, theta, ncore=1),
+        "ctflow fbp, parallel": lambda: fbp_parallel(stack, theta),
+        "ctflow fbp, fan": lambda: fbp_fan(fan_stack, theta_fan, **kw),
+        "ctflow gridrec, parallel (1 thread)": lambda: gridrec(stack, theta, threads=1),
+        "ctflow gridrec, fan (1 thread)": lambda: gridrec_fan(fan_stack, theta_fan, threads=1, **kw),
+    }
+    res = timed(runs, max(1, repeat - 1))
+    print(f"\n## per slice in a block of {slices_per_block} slices of {n}^2, {k} views (the stage's unit of work)\n")
+    print("| method | s per slice | / algotom's |")
+    print("|---|---|---|")
+    ref = res["algotom fbp, parallel (1 thread)"][0] / slices_per_block if "algotom fbp, parallel (1 thread)" in res \
+        else None
+    per_slice = {}
+    for name, (t, _) in res.items():
+        per_slice[name] = t / slices_per_block
+        print(f"| {name} | {t / slices_per_block:.4f} | {t / slices_per_block / ref:.3f} |" if ref else
+              f"| {name} | {t / slices_per_block:.4f} | |")
+    direct = _rmse(res["ctflow fbp, fan"][1][0], truth, mask)
+    fourier = _rmse(res["ctflow gridrec, fan (1 thread)"][1][0], truth, mask)
+    print(f"\nfan slice RMSE ({n_det} columns, {k} views over 360 deg, half fan "
+          f"{np.degrees(np.arctan(n_det / 2 / (r_src + r_det))):.1f} deg): direct fan FBP {direct:.5f}, "
+          f"gridrec (rebinned) {fourier:.5f}, ratio {fourier / direct:.3f}")
+    return per_slice
 
+
+def fdk_vs_rtk(repeat: int, n: int = 96, k: int = 240) -> None:
+    import itk
+    from itk import RTK as rtk
+
+    itk.MultiThreaderBase.SetGlobalDefaultNumberOfThreads(1)
+    r_src, r_det = 2.5 * n, 2.5 * n
+    pixel = r_src / (r_src + r_det)
+    theta = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    spheres = [(1.0, 0.0, 0.0, 0.0, 0.4 * n * pixel), (0.5, 0.15 * n * pixel, -0.1 * n * pixel, 0.1 * n * pixel,
+                                                       0.12 * n * pixel)]
+    proj = cone_sphere_projections(theta, n, n, spheres, r_src=r_src, r_det=r_det).astype(np.float32)
+    # the truth: each sphere's indicator averaged over 2^3 samples per voxel
+    s = (np.arange(2) + 0.5) / 2 - 0.5
+    c = (np.arange(n) - (n - 1) / 2)
+    truth = np.zeros((n, n, n))
+    for dz in s:
+        for dy in s:
+            for dx in s:
+                z, y, x = ((c + dz)[:, None, None], (c + dy)[None, :, None], (c + dx)[None, None, :])
+                for mu, x0, y0, z0, r in spheres:
+                    truth += mu * ((x * pixel - x0) ** 2 + (y * pixel - y0) ** 2 + (z * pixel - z0) ** 2 < r * r)
+    truth /= 8
+    zz, yy, xx = np.meshgrid(c, c, c, indexing="ij")
+    mask = (xx**2 + yy**2 < (n / 2 - 2) ** 2) & (np.abs(zz) < n / 2 - n / 8)  # inside the cone's full views
+
+    image_type = itk.Image[itk.F, 3]
+
+    def rtk_fdk():
+        geometry = rtk.ThreeDCircularProjectionGeometry.New()
+        for a in np.degrees(theta):
+            geometry.AddProjection(r_src, r_src + r_det, float(a), 0.0, 0.0)
+        p = itk.image_from_array(proj)
+        p.SetSpacing([1.0, 1.0, 1.0])
+        p.SetOrigin([-(n - 1) / 2.0, -(n - 1) / 2.0, 0.0])
+        src = rtk.ConstantImageSource[image_type].New()
+        src.SetOrigin([-(n - 1) / 2.0 * pixel] * 3)
+        src.SetSpacing([pixel] * 3)
+        src.SetSize([n] * 3)
+        src.SetConstant(0.0)
+        f = rtk.FDKConeBeamReconstructionFilter[image_type].New()
+        f.SetInput(0, src.GetOutput())
+        f.SetInput(1, p)
+        f.SetGeometry(geometry)
+        f.Update()
+        return itk.array_from_image(f.GetOutput())
+
+    first = rtk_fdk()
+    maps = {"(z,y,x) = (-y,+z,+x)": lambda v: np.swapaxes(v[::-1], 0, 1), "(z,y,x) = (+y,+z,+x)": lambda v:
+            np.swapaxes(v, 0, 1), "(z,y,x) = (y,-z,x)": lambda v: np.swapaxes(v, 0, 1)[:, ::-1],
+            "(z,y,x) = (-y,-z,x)": lambda v: np.swapaxes(v[::-1], 0, 1)[:, ::-1]}
+    best = min(maps, key=lambda m: _rmse(maps[m](first), truth, mask))
+    runs = {"rtk fdk (1 thread)": lambda: maps[best](rtk_fdk()),
+            "ctflow fdk (1 thread)": lambda: fdk(proj, theta, r_src=r_src, r_det=r_det, pixel=pixel,
+                                                 shape=(n, n, n))}
+    import numba
+
+    numba.set_num_threads(1)
+    res = timed(runs, repeat)
+    ref = res["rtk fdk (1 thread)"]
+    print(f"\n## FDK, {n}^3 from {k} cone-beam views of {n}^2, one thread each (median of {repeat}; RTK axes {best})\n")
+    print("| method | time s | t / RTK | RMSE | RMSE / RTK's |")
+    print("|---|---|---|---|---|")
+    for name, (t, vol) in res.items():
+        print(f"| {name} | {t:.2f} | {t / ref[0]:.3f} | {_rmse(vol, truth, mask):.5f} | "
+              f"{_rmse(vol, truth, mask) / _rmse(ref[1], truth, mask):.3f} |")
+
+
+def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict) -> None:
     from ctflow import Workflow
 
-    text = f"""
-[workflow]
-name = "recon-bench"
-store = "store"
-chunks = [16, {size}, {size}]
-
-[stages.scan]
-task = "simulate"
-phantom = "hand"
-shape = [{size}, {size}, {size}]
-geometry = "parallel"
-angles = 360
-
-[stages.prep]
-task = "preprocess"
-input = "scan"
-
-[stages.recon]
-task = "reconstruct"
-input = "prep"
-filter = "shepp-logan"
-cutoff = 0.3
-"""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "wf.toml"
-        path.write_text(text)
-        Workflow.load(path).run("threads", only=["prep"])
-        seconds = {}
-        for workers in (1, 2, 1, 2, 1, 2):
-            os.environ["CTFLOW_WORKERS"] = str(workers)
+    print("\n## the reconstruct stage, whole volumes, LocalCluster of 2 workers "
+          f"(median of {repeat}; the cluster's start excluded)\n")
+    print("| workflow | volume | algorithm | stage s | RMSE 1/mm | peers for the same work (slice time x slices) |")
+    print("|---|---|---|---|---|---|")
+    for name in names:
+        text = (ROOT / "workflows" / f"{name}.toml").read_text()
+        with tempfile.TemporaryDirectory(dir=os.environ.get("CTFLOW_BENCH_TMP")) as tmp:
+            path = Path(tmp) / f"{name}.toml"
+            path.write_text(text)
             wf = Workflow.load(path)
-            result = wf.run(None, force=["recon"])
+            result = wf.run(None, only=["prep"])
             assert result.ok, result.failed
-            seconds.setdefault(workers, []).append(wf.meta("recon")["seconds"])
-        os.environ.pop("CTFLOW_WORKERS")
-    t1, t2 = (float(np.median(seconds[w])) for w in (1, 2))
-    print()
-    print(f"reconstruct stage, {size}^3 from 360 parallel projections, LocalCluster (median of 3; cluster start excluded)")
-    print(f"{'workers':>8s} {'stage s':>8s}")
-    print(f"{1:>8d} {t1:8.2f}\n{2:>8d} {t2:8.2f}")
-    print(f"speed-up 2 vs 1 worker: {t1 / t2:.2f}")
+            mu = wf.artifact("scan")["truth/mu"]
+            nz = mu.shape[0]
+            seconds, rmse = {}, {}
+            os.environ["CTFLOW_WORKERS"] = "2"
+            try:
+                for _ in range(repeat):
+                    for algorithm in ("fbp", "gridrec"):
+                        w = Workflow.load(path, overrides={"recon.algorithm": algorithm})
+                        result = w.run(None, only=["recon"], force=["recon"])
+                        assert result.ok, {n: s.error for n, s in result.stages.items()}
+                        seconds.setdefault(algorithm, []).append(w.meta("recon")["seconds"])
+                        if algorithm not in rmse:
+                            rec = w.array("recon")
+                            err = [float(np.sum((np.asarray(rec[z0:z0 + 32]) - mu[z0:z0 + 32]) ** 2))
+                                   for z0 in range(0, nz, 32)]
+                            rmse[algorithm] = float(np.sqrt(sum(err) / mu.size))
+            finally:
+                os.environ.pop("CTFLOW_WORKERS", None)
+            shape = "x".join(str(v) for v in mu.shape)
+            n = mu.shape[1]
+            peers = []
+            if n == 512 and slice_times:
+                peers.append(f"ASTRA {slice_times['astra cpu fbp'] * nz:.0f} s (1 thread)")
+                peers.append(f"algotom {slice_times['algotom fbp 2 threads'] * nz:.0f} s (2 threads)")
+            elif slice_times:
+                scale = (n / 512) ** 2  # a back-projector's work goes with the pixels
+                peers.append(f"ASTRA ~{slice_times['astra cpu fbp'] * scale * nz:.0f} s (1 thread, 512^2 time x "
+                             f"{scale:.2f})")
+                peers.append(f"algotom ~{slice_times['algotom fbp 2 threads'] * scale * nz:.0f} s (2 threads)")
+            for algorithm in ("fbp", "gridrec"):
+                print(f"| {name}.toml | {shape} | {algorithm} | {np.median(seconds[algorithm]):.1f} | "
+                      f"{rmse[algorithm]:.5f} | {'; '.join(peers)} |", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--sections", default="slices,blocks,fdk,volumes")
+    ap.add_argument("--volumes", default="hand,large", help="workflows whose reconstruct stage to time")
+    a = ap.parse_args()
+    sections = a.sections.split(",")
+    slice_times = slices(a.repeat) if "slices" in sections else {}
+    per_slice = blocks(a.repeat) if "blocks" in sections else {}
+    if "fdk" in sections:
+        fdk_vs_rtk(a.repeat)
+    if "volumes" in sections:
+        volumes(max(1, a.repeat - 1), a.volumes.split(","), slice_times, per_slice)
 
 
 if __name__ == "__main__":

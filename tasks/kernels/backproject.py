@@ -28,6 +28,11 @@ import numpy as np
 TILE_BYTES = 1 << 18
 
 
+#: blocks of fewer slices are back-projected slice by slice (the geometry per
+#: slice costs less than the slice loop's overhead there)
+STACK_MIN = 2
+
+
 def _tile_rows(nx: int, n_slices: int) -> int:
     """Slice rows per tile: the (rows, nx, n_slices) float64 accumulator within :data:`TILE_BYTES`."""
     return max(1, TILE_BYTES // max(1, nx * n_slices * 8))
@@ -62,6 +67,9 @@ def backproject_parallel(filtered, cos, sin, weight, center, ny, nx, pixel):
     out : (n_slices, ny, nx) float32 ndarray
     """
     n_slices = filtered.shape[1]
+    if n_slices < STACK_MIN:
+        return _parallel_one_by_one(np.ascontiguousarray(filtered, dtype=np.float32), cos, sin, weight,
+                                    float(center), int(ny), int(nx), float(pixel))
     return _parallel(_by_column(filtered), cos, sin, weight, float(center), int(ny), int(nx), float(pixel),
                      _tile_rows(nx, n_slices))
 
@@ -82,23 +90,18 @@ def _parallel(q, cos, sin, weight, center, ny, nx, pixel, tile):
             w = weight[k]
             for i in range(i0, i1):
                 t = (0.0 - cx) * c + (i - cy) * sn + center
-                a = acc[i - i0]
+                ii = i - i0
                 for j in range(nx):
                     fl = np.floor(t)
                     idx = int(fl)
                     if idx >= 0 and idx < n_det - 1:
                         f = t - fl
                         g = 1.0 - f
-                        q0 = q[k, idx]
-                        q1 = q[k, idx + 1]
-                        aj = a[j]
                         for s in range(n_slices):
-                            aj[s] += w * (g * q0[s] + f * q1[s])
+                            acc[ii, j, s] += w * (g * q[k, idx, s] + f * q[k, idx + 1, s])
                     elif idx == n_det - 1 and t == fl:
-                        q0 = q[k, idx]
-                        aj = a[j]
                         for s in range(n_slices):
-                            aj[s] += w * q0[s]
+                            acc[ii, j, s] += w * q[k, idx, s]
                     t += c
         for i in range(i0, i1):
             for j in range(nx):
@@ -133,6 +136,9 @@ def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_
     out : (n_slices, ny, nx) float32 ndarray
     """
     n_slices = filtered.shape[1]
+    if n_slices < STACK_MIN:
+        return _fan_one_by_one(np.ascontiguousarray(filtered, dtype=np.float32), cos, sin, weight, float(center),
+                               int(ny), int(nx), float(pixel), float(r_src), float(r_det))
     return _fan(_by_column(filtered), cos, sin, weight, float(center), int(ny), int(nx), float(pixel),
                 float(r_src), float(r_det), _tile_rows(nx, n_slices))
 
@@ -154,7 +160,7 @@ def _fan(q, cos, sin, weight, center, ny, nx, pixel, r_src, r_det, tile):
             w = weight[k]
             for i in range(i0, i1):
                 y = (i - cy) * pixel
-                a = acc[i - i0]
+                ii = i - i0
                 for j in range(nx):
                     x = (j - cx) * pixel
                     pu = x * c + y * sn
@@ -168,11 +174,8 @@ def _fan(q, cos, sin, weight, center, ny, nx, pixel, r_src, r_det, tile):
                         f = t - fl
                         g = 1.0 - f
                         wg = w * (r_src * r_src / (pd * pd))
-                        q0 = q[k, idx]
-                        q1 = q[k, idx + 1]
-                        aj = a[j]
                         for s in range(n_slices):
-                            aj[s] += wg * (g * q0[s] + f * q1[s])
+                            acc[ii, j, s] += wg * (g * q[k, idx, s] + f * q[k, idx + 1, s])
         for i in range(i0, i1):
             for j in range(nx):
                 for s in range(n_slices):
@@ -230,10 +233,9 @@ def _cone(filtered, row0, cos, sin, weight, center, center_row, z, ny, nx, pixel
             c = cos[k]
             sn = sin[k]
             w = weight[k]
-            fk = filtered[k]
             for i in range(i0, i1):
                 y = (i - cy) * pixel
-                acc_i = acc[i - i0]
+                ii = i - i0
                 for j in range(nx):
                     x = (j - cx) * pixel
                     pu = x * c + y * sn
@@ -249,20 +251,87 @@ def _cone(filtered, row0, cos, sin, weight, center, center_row, z, ny, nx, pixel
                     a = t - ft
                     ga = 1.0 - a
                     wg = w * (r_src * r_src / (pd * pd))
-                    aj = acc_i[j]
                     for s in range(n_slices):
                         v = z[s] * m + center_row - row0
                         fv = np.floor(v)
                         iv = int(fv)
                         if iv >= 0 and iv < n_rows - 1:
                             b = v - fv
-                            val = ((1.0 - b) * (ga * fk[iv, it] + a * fk[iv, it + 1])
-                                   + b * (ga * fk[iv + 1, it] + a * fk[iv + 1, it + 1]))
-                            aj[s] += wg * val
+                            val = ((1.0 - b) * (ga * filtered[k, iv, it] + a * filtered[k, iv, it + 1])
+                                   + b * (ga * filtered[k, iv + 1, it] + a * filtered[k, iv + 1, it + 1]))
+                            acc[ii, j, s] += wg * val
         for i in range(i0, i1):
             for j in range(nx):
                 for s in range(n_slices):
                     out[s, i, j] = acc[i - i0, j, s]
+    return out
+
+
+@numba.njit(cache=True, fastmath=False)
+def _parallel_one_by_one(filtered, cos, sin, weight, center, ny, nx, pixel):
+    """Slice by slice, the geometry recomputed for each: faster for a single slice (the same sums)."""
+    n_angles, n_slices, n_det = filtered.shape
+    out = np.zeros((n_slices, ny, nx), dtype=np.float32)
+    acc = np.zeros((ny, nx), dtype=np.float64)
+    cx = (nx - 1) / 2.0
+    cy = (ny - 1) / 2.0
+    for s in range(n_slices):
+        acc[:, :] = 0.0
+        for k in range(n_angles):
+            row = filtered[k, s]
+            c = cos[k] * pixel
+            sn = sin[k] * pixel
+            w = weight[k]
+            for i in range(ny):
+                t = (0.0 - cx) * c + (i - cy) * sn + center
+                for j in range(nx):
+                    fl = np.floor(t)
+                    idx = int(fl)
+                    if idx >= 0 and idx < n_det - 1:
+                        f = t - fl
+                        acc[i, j] += w * ((1.0 - f) * row[idx] + f * row[idx + 1])
+                    elif idx == n_det - 1 and t == fl:
+                        acc[i, j] += w * row[idx]
+                    t += c
+        for i in range(ny):
+            for j in range(nx):
+                out[s, i, j] = acc[i, j]
+    return out
+
+
+@numba.njit(cache=True, fastmath=False)
+def _fan_one_by_one(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det):
+    """Slice by slice, the geometry recomputed for each: faster for a single slice (the same sums)."""
+    n_angles, n_slices, n_det = filtered.shape
+    out = np.zeros((n_slices, ny, nx), dtype=np.float32)
+    acc = np.zeros((ny, nx), dtype=np.float64)
+    cx = (nx - 1) / 2.0
+    cy = (ny - 1) / 2.0
+    mag = r_src + r_det
+    for s in range(n_slices):
+        acc[:, :] = 0.0
+        for k in range(n_angles):
+            row = filtered[k, s]
+            c = cos[k]
+            sn = sin[k]
+            w = weight[k]
+            for i in range(ny):
+                y = (i - cy) * pixel
+                for j in range(nx):
+                    x = (j - cx) * pixel
+                    pu = x * c + y * sn
+                    pd = r_src - x * sn + y * c
+                    if pd <= 0.0:
+                        continue
+                    t = pu * mag / pd + center
+                    fl = np.floor(t)
+                    idx = int(fl)
+                    if idx >= 0 and idx < n_det - 1:
+                        f = t - fl
+                        acc[i, j] += w * (r_src * r_src / (pd * pd)) * ((1.0 - f) * row[idx] + f * row[idx + 1])
+        for i in range(ny):
+            for j in range(nx):
+                out[s, i, j] = acc[i, j]
     return out
 
 
