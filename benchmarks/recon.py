@@ -269,7 +269,7 @@ def fdk_vs_rtk(repeat: int, n: int = 96, k: int = 240) -> None:
               f"{_rmse(vol, truth, mask) / _rmse(ref[1], truth, mask):.3f} |")
 
 
-def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict) -> None:
+def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict, *, downstream: bool) -> None:
     from ctflow import Workflow
 
     print("\n## the reconstruct stage, whole volumes, LocalCluster of 2 workers "
@@ -300,6 +300,16 @@ def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict) -
                             err = [float(np.sum((np.asarray(rec[z0:z0 + 32]) - mu[z0:z0 + 32]) ** 2))
                                    for z0 in range(0, nz, 32)]
                             rmse[algorithm] = float(np.sqrt(sum(err) / mu.size))
+                if downstream:  # the segmentation of each reconstruction, scored against the truth
+                    for algorithm in ("fbp", "gridrec"):
+                        w = Workflow.load(path, overrides={"recon.algorithm": algorithm})
+                        result = w.run(None, only=["seg"])
+                        assert result.ok, {n: s.error for n, s in result.stages.items()}
+                        score = w.meta("seg")["metrics"]["score"]
+                        dice = {k: v for k, v in score["dice"].items()}
+                        print(f"{name}.toml, {algorithm}: segmentation Dice per truth label {dice}, "
+                              f"min object {score['min_object_dice']}, merged {score['merged']}, "
+                              f"split {score['split']}", flush=True)
             finally:
                 os.environ.pop("CTFLOW_WORKERS", None)
             shape = "x".join(str(v) for v in mu.shape)
@@ -323,6 +333,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sections", default="slices,blocks,fdk,volumes")
     ap.add_argument("--volumes", default="hand,large", help="workflows whose reconstruct stage to time")
+    ap.add_argument("--downstream", action="store_true", help="also segment each volume and print the Dice")
     a = ap.parse_args()
     sections = a.sections.split(",")
     slice_times = slices(a.repeat) if "slices" in sections else {}
@@ -330,7 +341,7 @@ def main() -> None:
     if "fdk" in sections:
         fdk_vs_rtk(a.repeat)
     if "volumes" in sections:
-        volumes(max(1, a.repeat - 1), a.volumes.split(","), slice_times, per_slice)
+        volumes(max(1, a.repeat - 1), a.volumes.split(","), slice_times, per_slice, downstream=a.downstream)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .filters import FilterSpec, padded_length
+from .filters import FilterSpec
 
 #: the NUFFT's relative tolerance, single precision (see the module docstring)
 EPS = 1e-3
@@ -147,7 +147,7 @@ def gridrec(
     eps : float
         The NUFFT's relative tolerance.
     n_pad : int, optional
-        The FFT length along the detector.
+        The (even) FFT length along the detector; twice the detector, to a multiple of 16, by default.
     threads : int, optional
         finufft's threads; by default the dask worker's (1 outside a worker).
 
@@ -162,7 +162,9 @@ def gridrec(
     theta = np.ascontiguousarray(theta, dtype=np.float64)
     ny, nx = (int(v) for v in (shape or (n_det, n_det)))
     center = (n_det - 1) / 2.0 if center is None else float(center)
-    n_pad = n_pad or padded_length(n_det)
+    # twice the detector, as for the FFT filter, but not rounded up to a power of
+    # two: the number of NUFFT points goes with it (and numpy's FFT takes any length)
+    n_pad = n_pad or 16 * int(np.ceil(2 * n_det / 16))
     if weights is None:
         weights = np.full(n_angles, np.pi / n_angles)
     pts_y, pts_x, factor, bins, upper, keep = _polar_points(
