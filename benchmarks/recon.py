@@ -31,6 +31,7 @@ algotom, itk-rtk). Run: .venv/bin/python benchmarks/recon.py [--repeat 3]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
@@ -269,7 +270,8 @@ def fdk_vs_rtk(repeat: int, n: int = 96, k: int = 240) -> None:
               f"{_rmse(vol, truth, mask) / _rmse(ref[1], truth, mask):.3f} |")
 
 
-def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict, *, downstream: bool) -> None:
+def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict, *, downstream: bool,
+            store: str | None) -> None:
     from ctflow import Workflow
 
     print("\n## the reconstruct stage, whole volumes, LocalCluster of 2 workers "
@@ -278,8 +280,9 @@ def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict, *
     print("|---|---|---|---|---|---|")
     for name in names:
         text = (ROOT / "workflows" / f"{name}.toml").read_text()
-        with tempfile.TemporaryDirectory(dir=os.environ.get("CTFLOW_BENCH_TMP")) as tmp:
-            path = Path(tmp) / f"{name}.toml"
+        with contextlib.nullcontext(store) if store else tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name / f"{name}.toml"
+            path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(text)
             wf = Workflow.load(path)
             result = wf.run(None, only=["prep"])
@@ -334,6 +337,8 @@ def main() -> None:
     ap.add_argument("--sections", default="slices,blocks,fdk,volumes")
     ap.add_argument("--volumes", default="hand,large", help="workflows whose reconstruct stage to time")
     ap.add_argument("--downstream", action="store_true", help="also segment each volume and print the Dice")
+    ap.add_argument("--store", help="a directory to keep the workflows' stores in (scans and sinograms are "
+                                    "then cached between runs); a temporary one by default")
     a = ap.parse_args()
     sections = a.sections.split(",")
     slice_times = slices(a.repeat) if "slices" in sections else {}
@@ -341,7 +346,8 @@ def main() -> None:
     if "fdk" in sections:
         fdk_vs_rtk(a.repeat)
     if "volumes" in sections:
-        volumes(max(1, a.repeat - 1), a.volumes.split(","), slice_times, per_slice, downstream=a.downstream)
+        volumes(max(1, a.repeat - 1), a.volumes.split(","), slice_times, per_slice, downstream=a.downstream,
+                store=a.store)
 
 
 if __name__ == "__main__":
