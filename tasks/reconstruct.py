@@ -2,8 +2,9 @@
 
 Algorithms: ``fbp`` (parallel beam, and fan beam by weighted FBP without
 rebinning), ``gridrec`` (a NUFFT Fourier path: parallel beam, and fan beam
-by exact rebinning to parallel beam) and ``fdk`` (cone beam). The filter's ``cutoff`` is a fraction of the Nyquist frequency
-(ASTRA's ``FilterD`` convention; the filter is zero above it); see
+by exact rebinning to parallel beam) and ``fdk`` (cone beam). The filter's
+``cutoff`` is a fraction of the Nyquist frequency (ASTRA's ``FilterD``
+convention; the filter is zero above it), ``order`` the Butterworth window's; see
 :mod:`ctflow.tasks.kernels.filters`. ``center`` is a detector column in index
 coordinates where ``(n_det - 1) / 2`` is geometric; ``None`` takes the scan's
 ``center_col`` and ``"auto"`` fits it from the data (parallel beam).
@@ -35,7 +36,15 @@ from .kernels.fbp import (
     fdk_filter,
     find_center,
 )
-from .kernels.coverage import check_angles, check_center, field_of_view, half_fan
+from .kernels.coverage import (
+    check_angles,
+    check_center,
+    check_field_of_view,
+    check_rows,
+    check_uniform,
+    field_of_view,
+    half_fan,
+)
 from .kernels.filters import FILTERS, FilterSpec
 from .kernels.gridrec import gridrec, gridrec_fan
 
@@ -50,7 +59,8 @@ assert set(FilterName.__args__) == set(FILTERS)
 BLOCK_BYTES = 34 << 20
 
 class ReconstructParams(Params):
-    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel, fan) or 'fdk' (cone)")
+    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel, fan) "
+                                                    "or 'fdk' (cone)")
     filter: FilterName = Field("ramp", description="the window applied to the ramp")
     cutoff: float = Field(1.0, gt=0, le=1, description="a fraction of the Nyquist frequency")
     order: int = Field(4, ge=1, le=32, description="the Butterworth filter's order")
@@ -142,12 +152,6 @@ def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarra
     return out
 
 
-def _slices_covered(n_rows: int, center_row: float, rows_per_slice: float) -> int:
-    """The most slices, centred on ``center_row``, whose rows lie on the detector."""
-    half = min(center_row, n_rows - 1 - center_row) / rows_per_slice
-    return int(np.floor(2 * half + 1e-6)) + 1
-
-
 def _recon_block(sub, theta, rows, row0, geo, p):
     sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
     kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], center=geo["center"])
@@ -224,13 +228,19 @@ def run(ctx: StageContext) -> dict:
         check_angles(theta, min_arc=np.pi + 2 * fan, need=f"{p.algorithm!r} on a {beam}-beam scan")
     except ValueError as e:
         raise _fail(ctx, f"the input's angles: {e}") from e
-    fov = field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch  # mm about the axis
-    if 0.5 * max(ny, nx) * voxel > fov + 0.5 * voxel:
-        raise _fail(ctx, f"shape = {[nz, ny, nx]} of voxel_mm = {voxel:g}: the slices' inscribed circle "
-                         f"(radius {0.5 * max(ny, nx) * voxel:.3f} mm) is wider than the field of view the "
-                         f"detector covers (radius {fov:.3f} mm); give at most {int(2 * fov / voxel)} voxels "
-                         f"across at {voxel:g} mm, or voxel_mm <= {2 * fov / max(ny, nx):.4g}")
+    if p.algorithm == "gridrec" and beam == "fan":
+        try:
+            check_uniform(theta, need="'gridrec' on a fan-beam scan (rebinning)")
+        except ValueError as e:
+            raise _fail(ctx, f"the input's angles: {e}") from e
     magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
+    z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
+    rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
+    try:
+        check_field_of_view((ny, nx), voxel, field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch)
+        check_rows(rows_all, n_rows, center_row=center_row, rows_per_slice=voxel * magnification / row_pitch)
+    except ValueError as e:
+        raise _fail(ctx, f"shape = {[nz, ny, nx]} of voxel_mm = {voxel:g}: {e}") from e
     geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
            "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
     pd = {"algorithm": p.algorithm, "filter": FilterSpec(p.filter, p.cutoff, p.order)}
@@ -239,15 +249,8 @@ def run(ctx: StageContext) -> dict:
     slice_bytes = (n_angles * n_det + ny * nx) * 4
     per_chunk = int(p.slices_per_chunk or max(1, min(ctx.default_chunks((nz, ny, nx))[0],
                                                      BLOCK_BYTES // slice_bytes)))
-    z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
 
     blocks = []
-    rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
-    if rows_all.min() < -1e-6 or rows_all.max() > n_rows - 1 + 1e-6:
-        raise _fail(ctx, f"shape = {[nz, ny, nx]} of voxel_mm = {voxel:g}: the {nz} slices reach detector rows "
-                         f"{rows_all.min():.1f}..{rows_all.max():.1f}, outside the detector's 0..{n_rows - 1}; "
-                         f"give at most {_slices_covered(n_rows, center_row, voxel * magnification / row_pitch)} "
-                         f"slices at {voxel:g} mm")
     if beam in ("parallel", "fan"):
         rows_all = np.clip(rows_all, 0, n_rows - 1)
         for z0 in range(0, nz, per_chunk):

@@ -98,3 +98,36 @@ def field_of_view(n_det: int, center: float, *, r_src: float = 0.0, r_det: float
     if r_src <= 0:
         return float(u)
     return float(r_src * np.sin(np.arctan(u / (r_src + r_det))))
+
+
+def check_uniform(theta: np.ndarray, *, need: str) -> None:
+    """Raise unless the angles are uniformly spaced (to 1e-3 of a step), as rebinning needs."""
+    theta = np.asarray(theta, dtype=float)
+    step = (theta[-1] - theta[0]) / max(1, theta.size - 1)
+    worst = float(np.abs(np.diff(theta) - step).max()) if theta.size > 2 else 0.0
+    if worst > 1e-3 * abs(step):
+        raise ValueError(f"{need} needs uniformly spaced angles; these stray by up to {np.degrees(worst):.4f} deg "
+                         f"from a step of {np.degrees(step):.4f} deg (use algorithm 'fbp')")
+
+
+def check_field_of_view(shape_yx: tuple[int, int], voxel: float, fov: float) -> None:
+    """Raise unless the slices' inscribed circle (radius ``max(shape) * voxel / 2``) lies within ``fov``.
+
+    ``voxel`` and ``fov`` (the radius of :func:`field_of_view`) in the same
+    unit (mm); half a voxel of slack.
+    """
+    radius = 0.5 * max(shape_yx) * voxel
+    if radius > fov + 0.5 * voxel:
+        raise ValueError(f"the slices' inscribed circle (radius {radius:.3f} mm) is wider than the field of view "
+                         f"the detector covers (radius {fov:.3f} mm); give at most {int(2 * fov / voxel)} voxels "
+                         f"across at {voxel:g} mm, or voxel_mm <= {2 * fov / max(shape_yx):.4g}")
+
+
+def check_rows(rows: np.ndarray, n_rows: int, *, center_row: float, rows_per_slice: float) -> None:
+    """Raise unless the slices' fractional detector ``rows`` lie on the detector's ``0 .. n_rows - 1``."""
+    rows = np.asarray(rows, dtype=float)
+    if rows.min() < -1e-6 or rows.max() > n_rows - 1 + 1e-6:
+        half = min(center_row, n_rows - 1 - center_row) / rows_per_slice
+        most = int(np.floor(2 * half + 1e-6)) + 1
+        raise ValueError(f"the {rows.size} slices reach detector rows {rows.min():.1f}..{rows.max():.1f}, "
+                         f"outside the detector's 0..{n_rows - 1}; give at most {most} slices at this voxel size")

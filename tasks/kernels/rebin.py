@@ -46,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 
 from .backproject import parker_weights, scan_arc
-from .coverage import ARC_TOLERANCE
+from .coverage import ARC_TOLERANCE, check_uniform
 
 
 #: the interpolation kernels along the detector and along the angles (see the module docstring):
@@ -120,8 +120,7 @@ def fan_to_parallel(
     center = (n_det - 1) / 2.0 if center is None else float(center)
     mag = r_src + r_det
     step = (theta[-1] - theta[0]) / (n_angles - 1)
-    if n_angles < 2 or np.abs(np.diff(theta) - step).max() > 1e-3 * step:
-        raise ValueError("rebinning to parallel beam needs uniformly spaced source angles; use algorithm 'fbp'")
+    check_uniform(theta, need="rebinning to parallel beam")
     arc = scan_arc(theta)
     full = arc >= 2 * np.pi - ARC_TOLERANCE
     u_edge = max(center, n_det - 1 - center)

@@ -176,6 +176,15 @@ def test_rebinning_is_exact_on_a_centred_disc():
     assert np.abs(par[:, 0, inner] - chord[inner]).max() < 0.02 * chord.max()
 
 
+def test_rebinning_refuses_uneven_angles():
+    from ctflow.tasks.kernels.rebin import fan_to_parallel
+
+    theta = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    theta[7] += 0.01
+    with pytest.raises(ValueError, match="uniformly spaced angles.*use algorithm 'fbp'"):
+        fan_to_parallel(np.zeros((60, 1, 16)), theta, r_src=50.0, r_det=50.0)
+
+
 def test_parker_weights_sum_to_one_over_conjugate_rays():
     gamma = np.linspace(-0.18, 0.18, 19)  # inside the fan (|gamma| < half_fan)
     beta = np.linspace(0, np.pi + 0.4, 200)
