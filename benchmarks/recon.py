@@ -51,7 +51,6 @@ from analytic import (  # noqa: E402
     parallel_sinogram,
     scaled,
 )
-
 from ctflow.tasks.kernels.fbp import fbp_fan, fbp_parallel, fdk  # noqa: E402
 from ctflow.tasks.kernels.gridrec import gridrec, gridrec_fan  # noqa: E402
 

@@ -28,14 +28,6 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task
 from ctflow.errors import StageError
 
-from .kernels.fbp import (
-    cone_rows_needed,
-    fbp_fan,
-    fbp_parallel,
-    fdk_backproject,
-    fdk_filter,
-    find_center,
-)
 from .kernels.coverage import (
     check_angles,
     check_center,
@@ -44,6 +36,14 @@ from .kernels.coverage import (
     check_uniform,
     field_of_view,
     half_fan,
+)
+from .kernels.fbp import (
+    cone_rows_needed,
+    fbp_fan,
+    fbp_parallel,
+    fdk_backproject,
+    fdk_filter,
+    find_center,
 )
 from .kernels.filters import FILTERS, FilterSpec
 from .kernels.gridrec import gridrec, gridrec_fan

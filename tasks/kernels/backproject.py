@@ -23,7 +23,6 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-
 #: bytes of the accumulator that a tile of slice rows keeps in a core's L2 cache
 TILE_BYTES = 1 << 18
 

@@ -79,7 +79,7 @@ class FilterSpec:
         object.__setattr__(self, "order", int(self.order))
 
     @classmethod
-    def of(cls, spec: "FilterSpec | str") -> "FilterSpec":
+    def of(cls, spec: FilterSpec | str) -> FilterSpec:
         """``spec`` itself, or the window named ``spec`` with the default cut-off and order."""
         return spec if isinstance(spec, FilterSpec) else cls(spec)
 

@@ -48,7 +48,6 @@ import numpy as np
 from .backproject import parker_weights, scan_arc
 from .coverage import ARC_TOLERANCE, check_uniform
 
-
 #: the interpolation kernels along the detector and along the angles (see the module docstring):
 #: "linear", "cubic" (Keys, a = -1/2) or "lanczos<a>"
 COLUMN_KERNEL = "lanczos3"
