@@ -1,9 +1,10 @@
 """The ``reconstruct`` stage: attenuation sinograms to a volume in 1/mm.
 
 Algorithms: ``fbp`` (parallel beam, and fan beam by weighted FBP without
-rebinning), ``gridrec`` (parallel beam, a NUFFT Fourier path) and ``fdk``
-(cone beam). The filter's ``cutoff`` is a fraction of the Nyquist frequency
-(ASTRA's ``FilterD`` convention; the filter is zero above it); see
+rebinning), ``gridrec`` (a NUFFT Fourier path: parallel beam, and fan beam
+by exact rebinning to parallel beam) and ``fdk`` (cone beam). The filter's
+``cutoff`` is a fraction of the Nyquist frequency (ASTRA's ``FilterD``
+convention; the filter is zero above it), ``order`` the Butterworth window's; see
 :mod:`ctflow.tasks.kernels.filters`. ``center`` is a detector column in index
 coordinates where ``(n_det - 1) / 2`` is geometric; ``None`` takes the scan's
 ``center_col`` and ``"auto"`` fits it from the data (parallel beam).
@@ -20,11 +21,18 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
+from dask import delayed
 from pydantic import Field
 
 from ctflow import Params, StageContext, Task
 
-from .kernels.filters import FILTERS
+from ._lazy import lazy_module
+from .kernels.filters import FILTERS, FilterSpec
+
+da = lazy_module("dask.array")
+coverage = lazy_module("ctflow.tasks.kernels.coverage")
+fbp = lazy_module("ctflow.tasks.kernels.fbp")
+fourier = lazy_module("ctflow.tasks.kernels.gridrec")
 
 VERSION = "1"
 Algorithm = Literal["fbp", "gridrec", "fdk"]
@@ -37,7 +45,8 @@ assert set(FilterName.__args__) == set(FILTERS)
 BLOCK_BYTES = 34 << 20
 
 class ReconstructParams(Params):
-    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel) or 'fdk' (cone)")
+    algorithm: Algorithm = Field("fbp", description="'fbp' (parallel, fan), 'gridrec' (parallel, fan) "
+                                                    "or 'fdk' (cone)")
     filter: FilterName = Field("ramp", description="the window applied to the ramp")
     cutoff: float = Field(1.0, gt=0, le=1, description="a fraction of the Nyquist frequency")
     order: int = Field(4, ge=1, le=32, description="the Butterworth filter's order")
@@ -58,6 +67,7 @@ def reconstruct_slice(
     algorithm: Literal["fbp", "gridrec"] = "fbp",
     filter: str = "ramp",
     cutoff: float = 1.0,
+    order: int = 4,
     center: float | None = None,
 ) -> np.ndarray:
     """Reconstruct one parallel-beam slice.
@@ -73,6 +83,8 @@ def reconstruct_slice(
         ramp | shepp-logan | cosine | hamming | hann | parzen | butterworth.
     cutoff : float
         Fraction of the Nyquist frequency in (0, 1]; the filter is zero above it.
+    order : int
+        The Butterworth window's order.
     center : float, optional
         Detector column of the rotation axis; ``(n_det - 1) / 2`` by default.
 
@@ -93,17 +105,15 @@ def reconstruct_slice(
     >>> round(float(image[24:40, 24:40].mean()), 2)
     0.5
     """
-    from .kernels.fbp import fbp_parallel
-    from .kernels.gridrec import gridrec
-
     sino = np.asarray(sinogram, dtype=np.float32)
     if sino.ndim != 2 or sino.shape[0] != np.size(theta):
         raise ValueError(f"sinogram shape {sino.shape} does not match {np.size(theta)} angles "
                          "(expected (n_angles, n_det))")
+    spec = FilterSpec(filter, cutoff, order)
     if algorithm == "fbp":
-        return fbp_parallel(sino[:, None, :], theta, filter=filter, cutoff=cutoff, center=center)[0]
+        return fbp.fbp_parallel(sino[:, None, :], theta, filter=spec, center=center)[0]
     if algorithm == "gridrec":
-        return gridrec(sino[:, None, :], theta, filter=filter, cutoff=cutoff, center=center)[0]
+        return fourier.gridrec(sino[:, None, :], theta, filter=spec, center=center)[0]
     raise ValueError(f"unknown algorithm {algorithm!r} for one parallel-beam slice; pick 'fbp' or 'gridrec'")
 
 
@@ -129,32 +139,26 @@ def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarra
 
 
 def _recon_block(sub, theta, rows, row0, geo, p):
-    from .kernels.fbp import fbp_fan, fbp_parallel
-    from .kernels.gridrec import gridrec
-
     sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
-    kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], cutoff=p["cutoff"],
-              center=geo["center"])
-    if p["algorithm"] == "gridrec":
-        out = gridrec(sino, theta, **kw)
+    kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], center=geo["center"])
+    if p["algorithm"] == "gridrec" and geo["type"] == "fan":
+        out = fourier.gridrec_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
+    elif p["algorithm"] == "gridrec":
+        out = fourier.gridrec(sino, theta, **kw)
     elif geo["type"] == "fan":
-        out = fbp_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
+        out = fbp.fbp_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
     else:
-        out = fbp_parallel(sino, theta, **kw)
+        out = fbp.fbp_parallel(sino, theta, **kw)
     return out / np.float32(geo["col_pitch"])
 
 
 def _fdk_filter_block(block, theta, rows, geo, p):
-    from .kernels.fbp import fdk_filter
-
-    return fdk_filter(block, theta, rows=rows, r_src=geo["r_src"], r_det=geo["r_det"], center=geo["center"],
-                      center_row=geo["center_row"], filter=p["filter"], cutoff=p["cutoff"])
+    return fbp.fdk_filter(block, theta, rows=rows, r_src=geo["r_src"], r_det=geo["r_det"], center=geo["center"],
+                      center_row=geo["center_row"], filter=p["filter"])
 
 
 def _fdk_block(sub, theta, row0, z_rows, geo):
-    from .kernels.fbp import fdk_backproject
-
-    out = fdk_backproject(np.asarray(sub), theta, row0=row0, z=z_rows, r_src=geo["r_src"], r_det=geo["r_det"],
+    out = fbp.fdk_backproject(np.asarray(sub), theta, row0=row0, z=z_rows, r_src=geo["r_src"], r_det=geo["r_det"],
                           center=geo["center"], center_row=geo["center_row"], shape=geo["shape_yx"],
                           pixel=geo["pixel"])
     return out / np.float32(geo["col_pitch"])
@@ -163,11 +167,6 @@ def _fdk_block(sub, theta, row0, z_rows, geo):
 # ---------------------------------------------------------------- the stage
 
 def run(ctx: StageContext) -> dict:
-    import dask.array as da
-    from dask import delayed
-
-    from .kernels.fbp import cone_rows_needed, find_center
-
     p: ReconstructParams = ctx.params
     src = ctx.input()
     group = src.group()
@@ -179,8 +178,8 @@ def run(ctx: StageContext) -> dict:
     theta = np.asarray(group["angles"][...], dtype=np.float64)
     n_angles, n_rows, n_det = sino.shape
     beam = g["type"]
-    if p.algorithm == "gridrec" and beam != "parallel":
-        raise ctx.fail(f"needs a parallel-beam scan; this one is {beam!r}: use 'fbp'", key="algorithm")
+    if p.algorithm == "gridrec" and beam == "cone":
+        raise ctx.fail("needs a parallel- or fan-beam scan; this one is 'cone': use 'fdk'", key="algorithm")
     if p.algorithm == "fdk" and beam != "cone":
         raise ctx.fail(f"needs a cone-beam scan; this one is {beam!r}: use 'fbp'", key="algorithm")
     if p.algorithm == "fbp" and beam == "cone":
@@ -194,30 +193,50 @@ def run(ctx: StageContext) -> dict:
             raise ctx.fail(f"'auto' needs a parallel-beam scan; give the column for {beam!r} beam", key="center")
         (mid,) = ctx.compute([sino[:, int(round(center_row)) if 0 <= center_row < n_rows else n_rows // 2, :]],
                              label="centre")
-        center = find_center(mid, theta)
+        center = fbp.find_center(mid, theta)
     elif p.center is None:
         center = float(g.get("center_col", (n_det - 1) / 2.0))
     else:
         center = float(p.center)
+    try:
+        coverage.check_center(center, n_det)
+    except ValueError as e:
+        if p.center is not None:
+            raise ctx.fail(str(e), key="center") from e
+        raise ctx.fail(f"the scan's center_col = {center:g}: {e}; give center = COLUMN") from e
     r_src = float(g.get("source_origin_mm") or 0.0) / col_pitch
     r_det = float(g.get("origin_detector_mm") or 0.0) / col_pitch
+    fan = coverage.half_fan(n_det, center, r_src=r_src, r_det=r_det)
+    try:
+        coverage.check_angles(theta, min_arc=np.pi + 2 * fan, need=f"{p.algorithm!r} on a {beam}-beam scan")
+    except ValueError as e:
+        raise ctx.fail(f"the input's angles: {e}") from e
+    if p.algorithm == "gridrec" and beam == "fan":
+        try:
+            coverage.check_uniform(theta, need="'gridrec' on a fan-beam scan (rebinning)")
+        except ValueError as e:
+            raise ctx.fail(f"the input's angles: {e}") from e
     magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
+    z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
+    rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
+    try:
+        coverage.check_field_of_view((ny, nx), voxel, coverage.field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch)
+        coverage.check_rows(rows_all, n_rows, center_row=center_row, rows_per_slice=voxel * magnification / row_pitch)
+    except ValueError as e:
+        if p.shape:
+            raise ctx.fail(f"{e} (voxel_mm = {voxel:g})", key="shape") from e
+        raise ctx.fail(f"the scan's volume_shape {[nz, ny, nx]} of voxel_mm = {voxel:g}: {e}; give shape = [Z, Y, X]") from e
     geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
            "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
-    pd = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff}
+    pd = {"algorithm": p.algorithm, "filter": FilterSpec(p.filter, p.cutoff, p.order)}
     # a block of slices reads every angle and column of its rows: bound its bytes
     # (sinogram rows and slices, float32), so that a task's memory does not grow with the volume
     slice_bytes = (n_angles * n_det + ny * nx) * 4
     per_chunk = int(p.slices_per_chunk or max(1, min(ctx.default_chunks((nz, ny, nx))[0],
                                                      BLOCK_BYTES // slice_bytes)))
-    z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
 
     blocks = []
     if beam in ("parallel", "fan"):
-        rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
-        if rows_all.min() < -1e-6 or rows_all.max() > n_rows - 1 + 1e-6:
-            raise ctx.fail(f"the volume's {nz} slices of {voxel} mm reach detector rows "
-                             f"{rows_all.min():.1f}..{rows_all.max():.1f}, outside 0..{n_rows - 1}")
         rows_all = np.clip(rows_all, 0, n_rows - 1)
         for z0 in range(0, nz, per_chunk):
             rows = rows_all[z0:z0 + per_chunk]
@@ -233,13 +252,14 @@ def run(ctx: StageContext) -> dict:
         radius = np.hypot(nx, ny) / 2.0 * geo["pixel"]
         for z0 in range(0, nz, per_chunk):
             z_rows = z_mm[z0:z0 + per_chunk] / row_pitch  # heights in detector rows
-            r0, r1 = cone_rows_needed(z_rows, radius=radius, r_src=r_src, r_det=r_det,
+            r0, r1 = fbp.cone_rows_needed(z_rows, radius=radius, r_src=r_src, r_det=r_det,
                                       center_row=center_row, n_rows=n_rows)
             part = delayed(_fdk_block, pure=True)(filtered[:, r0:r1, :], theta, r0, z_rows, geo)
             blocks.append(da.from_delayed(part, shape=(z_rows.size, ny, nx), dtype=np.float32))
     volume = da.concatenate(blocks, axis=0)
     origin = [-(n - 1) / 2.0 * voxel for n in (nz, ny, nx)]
     info = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff,
+            **({"order": p.order} if p.filter == "butterworth" else {}),
             "cutoff_convention": "fraction of the Nyquist frequency (ASTRA FilterD)",
             "center_col": center, "center_mode": "auto" if p.center == "auto" else (
                 "scan" if p.center is None else "given"), "beam": beam, "unit": "1/mm"}
@@ -261,5 +281,5 @@ task = Task(
     output="zarr/volume",
     run=run,
     libraries=("numpy", "numba", "finufft"),
-    description="FBP (parallel, fan), gridrec (Fourier) and FDK (cone) reconstruction in 1/mm",
+    description="FBP (parallel, fan), gridrec (Fourier: parallel, fan) and FDK (cone) reconstruction in 1/mm",
 )

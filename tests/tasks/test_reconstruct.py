@@ -48,6 +48,25 @@ def test_accuracy_within_1_1_of_astra(algorithm):
     assert _rmse(img, truth, mask) <= 1.1 * ASTRA_RMSE_256_360
 
 
+@pytest.mark.parametrize("window", ["ramp", "shepp-logan", "hann", "butterworth"])
+@pytest.mark.parametrize("cutoff", [1.0, 0.5])
+def test_gridrec_within_1_05_of_fbp_for_every_window(window, cutoff):
+    theta, sino, truth, mask = _phantom(128, 180)
+    fbp = _rmse(reconstruct_slice(sino, theta, filter=window, cutoff=cutoff), truth, mask)
+    grid = _rmse(reconstruct_slice(sino, theta, algorithm="gridrec", filter=window, cutoff=cutoff), truth, mask)
+    assert grid <= 1.05 * fbp
+
+
+def test_gridrec_threads_give_the_same_image():
+    from ctflow.tasks.kernels.gridrec import gridrec
+
+    theta, sino, _, _ = _phantom(64, 90)
+    stack = np.stack([sino, 0.5 * sino, sino[:, ::-1]], axis=1)  # three slices: one batch of the plan
+    one, two = gridrec(stack, theta, threads=1), gridrec(stack, theta, threads=2)
+    np.testing.assert_allclose(one, two, atol=2e-3)  # float32 at the NUFFT tolerance, 1e-3
+    np.testing.assert_allclose(one[1], 0.5 * one[0], atol=2e-3)
+
+
 def test_against_astra_live(require):
     try:
         import astra
@@ -121,6 +140,51 @@ def test_fan_beam_disc_is_round_with_the_right_diameter(arc):
     assert np.median(img[inside]) == pytest.approx(1.0, abs=0.02)
 
 
+@pytest.mark.parametrize("arc", ["full", "short"])
+def test_fan_gridrec_within_1_1_of_the_direct_fan_fbp(arc):
+    from ctflow.tasks.kernels.filters import FilterSpec
+    from ctflow.tasks.kernels.gridrec import gridrec_fan
+
+    n, r_src, r_det = 128, 185.0, 185.0  # a 9.8 degree half fan, as in hand.toml
+    pixel = r_src / (r_src + r_det)
+    half_fan = np.arctan((n / 2) / (r_src + r_det))
+    theta = (np.linspace(0, 2 * np.pi, 360, endpoint=False) if arc == "full"
+             else np.linspace(0, np.pi + 2 * half_fan, 220, endpoint=False))
+    sino = fan_sinogram(theta, n, scaled(ELLIPSES, n / 2 * 0.9 * pixel), r_src=r_src, r_det=r_det)
+    truth = ellipse_image(n, scaled(ELLIPSES, n / 2 * 0.9))
+    c = np.arange(n) - (n - 1) / 2
+    mask = (c[None] ** 2 + c[:, None] ** 2) < (n / 2 - 2) ** 2
+    for spec in (FilterSpec("ramp"), FilterSpec("shepp-logan", 0.3)):
+        direct = fbp_fan(sino[:, None], theta, r_src=r_src, r_det=r_det, pixel=pixel, filter=spec)[0]
+        fourier = gridrec_fan(sino[:, None], theta, r_src=r_src, r_det=r_det, pixel=pixel, filter=spec)[0]
+        assert _rmse(fourier, truth, mask) <= 1.1 * _rmse(direct, truth, mask), spec
+
+
+def test_rebinning_is_exact_on_a_centred_disc():
+    from ctflow.tasks.kernels.rebin import fan_to_parallel
+
+    # a centred disc's parallel projection is the same at every angle: the
+    # rebinned sinogram must be that chord, whatever the fan angle of the ray
+    n, r_src, r_det, radius = 96, 150.0, 100.0, 20.0
+    theta = np.linspace(0, 2 * np.pi, 240, endpoint=False)
+    sino = fan_sinogram(theta, n, [(1.0, 0.0, 0.0, radius, radius, 0.0)], r_src=r_src, r_det=r_det)
+    par, theta_par, weights, pitch = fan_to_parallel(sino[:, None], theta, r_src=r_src, r_det=r_det)
+    assert weights.sum() == pytest.approx(np.pi) and np.all(np.diff(theta_par) > 0)
+    t = (np.arange(par.shape[-1]) - (par.shape[-1] - 1) / 2) * pitch
+    chord = 2 * np.sqrt(np.clip(radius**2 - t**2, 0, None))
+    inner = np.abs(t) < radius - 2 * pitch  # away from the chord's infinite slope at the rim
+    assert np.abs(par[:, 0, inner] - chord[inner]).max() < 0.02 * chord.max()
+
+
+def test_rebinning_refuses_uneven_angles():
+    from ctflow.tasks.kernels.rebin import fan_to_parallel
+
+    theta = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    theta[7] += 0.01
+    with pytest.raises(ValueError, match="uniformly spaced angles.*use algorithm 'fbp'"):
+        fan_to_parallel(np.zeros((60, 1, 16)), theta, r_src=50.0, r_det=50.0)
+
+
 def test_parker_weights_sum_to_one_over_conjugate_rays():
     gamma = np.linspace(-0.18, 0.18, 19)  # inside the fan (|gamma| < half_fan)
     beta = np.linspace(0, np.pi + 0.4, 200)
@@ -188,6 +252,17 @@ def test_stage_chunked_equals_single_chunk(workflow, algorithm):
     assert meta["metrics"]["cutoff"] == 0.5
 
 
+def test_stage_butterworth_order_changes_the_volume(workflow):
+    text = WORKFLOW.format(algorithm="fbp").replace('"shepp-logan"', '"butterworth"')
+    wf4 = workflow(text, name="order4.toml")
+    assert wf4.run(scheduler="sync").ok
+    wf8 = workflow(text, name="order8.toml", overrides={"recon.order": 8})
+    assert wf8.run(scheduler="sync").ok
+    v4, v8 = np.asarray(wf4.array("recon")), np.asarray(wf8.array("recon"))
+    assert np.abs(v8 - v4).max() > 1e-3 * np.abs(v4).max()
+    assert wf8.meta("recon")["metrics"]["order"] == 8
+
+
 def test_stage_disc_in_per_mm(workflow):
     wf = workflow("""
     [workflow]
@@ -223,3 +298,66 @@ def test_gridrec_on_fan_data_is_refused():
 
     with pytest.raises(ValueError, match="pick 'fbp' or 'gridrec'"):
         rs(np.zeros((4, 8)), np.arange(4.0), algorithm="fdk")
+
+
+# ---------------------------------------------------------------- bad input: one line each
+
+BAD_SCAN = """
+[workflow]
+name = "bad"
+chunks = [2, 32, 32]
+[stages.scan]
+task = "testscan"
+n_cols = 32
+n_rows = 2
+n_angles = 24
+{scan}
+[stages.prep]
+task = "preprocess"
+input = "scan"
+[stages.recon]
+task = "reconstruct"
+input = "prep"
+{recon}
+"""
+
+_STEP = 180.0 / 24
+BAD_INPUTS = {
+    "angles-not-increasing": ("angles_deg = " + str([i * _STEP for i in range(12)][::-1]
+                                                     + [i * _STEP for i in range(12, 24)]), "",
+                              r"angles: angle 1 \(75\.000 deg\) is below angle 0 .* strictly increasing"),
+    "angles-duplicated": ("angles_deg = " + str([0.0] + [i * _STEP for i in range(23)]), "",
+                          r"angles: angle 1 \(0\.000 deg\) repeats angle 0; .*without duplicates"),
+    "angles-short": ("angles_deg = " + str([i * 6.0 for i in range(24)]), "",
+                     r"angles: the angles cover 144\.00 deg; 'fbp' on a parallel-beam scan needs at least 180 deg"),
+    "centre-off-detector": ("", "center = 40.0",
+                            r"stages\.recon\.center = 40(\.0)?: 40 is outside the detector: a column in \[0, 31\]"),
+    "shape-wider-than-detector": ("", "shape = [2, 48, 48]",
+                                  r"stages\.recon\.shape = \[2, 48, 48\]: .*wider than the field of view .*"
+                                  r"at most 32 voxels across"),
+    "shape-taller-than-detector": ("", "shape = [6, 32, 32]",
+                                   r"stages\.recon\.shape = \[6, 32, 32\]: .*outside the detector's 0\.\.1; give at most 2 slices"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS)
+def test_bad_input_fails_the_stage_with_one_line_naming_the_key(workflow, case):
+    scan, recon, pattern = BAD_INPUTS[case]
+    wf = workflow(BAD_SCAN.format(scan=scan, recon=recon))
+    result = wf.run(scheduler="sync")
+    assert result.failed == ["recon"]
+    error = result.stages["recon"].error
+    assert error.startswith("StageError: workflow.toml: stage 'recon' (reconstruct): ") and "\n" not in error
+    import re
+
+    assert re.search(pattern, error), error
+
+
+def test_bad_input_from_the_cli_is_one_line_and_no_traceback(write_workflow, cli):
+    scan, recon, pattern = BAD_INPUTS["centre-off-detector"]
+    path = write_workflow(BAD_SCAN.format(scan=scan, recon=recon))
+    proc = cli("run", path, "--scheduler", "sync", cwd=path.parent)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("ctflow: ")]
+    assert len(lines) == 1 and "outside the detector" in lines[0], proc.stderr
