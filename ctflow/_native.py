@@ -1,8 +1,8 @@
 """Leaving a process that loaded a native library with faulty exit handlers.
 
 Some native libraries free their objects twice in their C-level exit handlers
-(pymeshlab's plugin manager and its Qt objects, for one: a use-after-free that
-aborts the process at random). The code that loads such a library names it
+(a plugin manager that frees its Qt objects twice, for one: a use-after-free
+that aborts the process at random). The code that loads such a library names it
 with :func:`skip_exit_handlers_of` (the engine names none itself); once one is
 loaded, and Python's own clean-up is done, a process leaves without running
 them.

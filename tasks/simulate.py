@@ -275,14 +275,15 @@ def run(ctx: StageContext) -> dict:
     vchunks = ctx.default_chunks((nz, ny, nx))
     paths = {}
     for name, dtype in (("labels", "uint8"), ("mu", "float32"), ("materials", "uint8")):
-        truth.create_array(name, shape=(nz, ny, nx), chunks=vchunks, dtype=dtype, fill_value=0, overwrite=True)
+        truth.create_array(name, shape=(nz, ny, nx), chunks=vchunks, dtype=dtype, fill_value=0, overwrite=True,
+                           dimension_names=("z", "y", "x"))
         paths[name] = str(ctx.path / "data.zarr" / "truth" / name)
     zc = vchunks[0]
     writes = [delayed(_truth_block, pure=False)(ph, mu_eff, z0, min(nz, z0 + zc), paths) for z0 in range(0, nz, zc)]
     ctx.compute(writes, label="truth")
     scale = [p.voxel_size] * 3
-    truth.attrs["ome"] = {"version": "0.5", "multiscales": [
-        ngff_multiscale(n, axes=("z", "y", "x"), scale=scale) for n in ("labels", "mu", "materials")]}
+    # one multiscale per group (NGFF): the truth's image is mu; labels and materials lie beside it, on its grid
+    truth.attrs["ome"] = {"version": "0.5", "multiscales": [ngff_multiscale("mu", axes=("z", "y", "x"), scale=scale)]}
     truth["mu"].attrs.update({"units": "1/mm", "energy_kev": e_eff})
     truth["labels"].attrs.update({"labels": {str(k): v for k, v in ph.label_names.items()}})
     t_truth = time.perf_counter()

@@ -164,7 +164,8 @@ def test_scan_layout_and_metadata(run_stage):
     assert g["truth/mu"].dtype == np.float32
     assert dict(g.attrs)["ctflow"]["main"] == "projections"
     ms = dict(g["truth"].attrs)["ome"]["multiscales"]
-    assert {m["datasets"][0]["path"] for m in ms} >= {"labels", "mu"}
+    assert [m["datasets"][0]["path"] for m in ms] == ["mu"]  # one multiscale per group; labels beside it
+    assert g["truth/labels"].metadata.dimension_names == ("z", "y", "x")
     assert ms[0]["datasets"][0]["coordinateTransformations"][0]["scale"] == [0.15] * 3
     assert geom["arc_deg"] == 360 and geom["center_col"] == (geom["n_cols"] - 1) / 2
     for key in ("kvp", "photons_per_pixel", "spectrum", "effective_energy_kev", "polychromatic", "materials",
