@@ -100,3 +100,14 @@ def test_the_store_interface_knows_no_implementation():
     modules = project_modules()
     assert imports_of("ctflow.store", modules["ctflow.store"], modules).isdisjoint(
         {"ctflow.localstore", "ctflow.objstore", "ctflow.stores"})
+
+
+def test_modules_stay_small():
+    """The house's size rules: no module of ctflow/ or tasks/ over 600 lines, no stage module over 400."""
+    repo = Path(__file__).parents[2]
+    big = {str(p.relative_to(repo)): n for p in [*repo.glob("ctflow/**/*.py"), *repo.glob("tasks/**/*.py")]
+           if (n := len(p.read_text().splitlines())) > 600}
+    assert not big, big
+    stages = {p.name: n for p in repo.glob("tasks/*.py") if not p.name.startswith("_")
+              if (n := len(p.read_text().splitlines())) > 400}
+    assert not stages, stages
