@@ -53,6 +53,7 @@ from analytic import (  # noqa: E402
 )
 from ctflow.tasks.kernels.fbp import fbp_fan, fbp_parallel, fdk  # noqa: E402
 from ctflow.tasks.kernels.gridrec import gridrec, gridrec_fan  # noqa: E402
+from recon_peers import astra_fbp  # noqa: E402
 
 
 def timed(runs: dict, repeat: int) -> dict:
@@ -82,24 +83,6 @@ def _rmse(img, truth, mask) -> float:
 
 
 # ---------------------------------------------------------------- peers
-
-def astra_fbp(sino: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    import astra
-
-    n = sino.shape[1]
-    vg = astra.create_vol_geom(n, n)
-    pg = astra.create_proj_geom("parallel", 1.0, n, theta)
-    sid = astra.data2d.create("-sino", pg, sino)
-    rid = astra.data2d.create("-vol", vg)
-    cfg = astra.astra_dict("FBP")
-    cfg.update(ReconstructionDataId=rid, ProjectionDataId=sid, ProjectorId=astra.create_projector("linear", pg, vg))
-    alg = astra.algorithm.create(cfg)
-    astra.algorithm.run(alg)
-    out = astra.data2d.get(rid)[::-1]  # ASTRA's rows run along -y
-    astra.algorithm.delete(alg)
-    astra.data2d.delete([sid, rid])
-    return out
-
 
 def algotom_fbp(sino: np.ndarray, theta: np.ndarray, *, ncore: int) -> np.ndarray:
     """algotom's CPU FBP (ramp, no smoothing window), mapped onto ctflow's axes."""

@@ -510,8 +510,8 @@ def _palette(n: int) -> list[dict[str, Any]]:
     return colours
 
 
-def _write_multiscale(group, arr, geo: dict[str, Any], *, name: str, labels: bool) -> tuple[dict[str, Any], int]:
-    """The pyramid of ``arr`` as arrays ``0``, ``1``, ... of ``group`` with its ``multiscales``; the levels."""
+def _write_multiscale(group, arr, geo: dict[str, Any], *, name: str, labels: bool) -> dict[str, Any]:
+    """The pyramid of ``arr`` as arrays ``0``, ``1``, ... of ``group``; its ``multiscales`` entry."""
     import dask.array as da
 
     levels = _levels(arr, labels=labels)
@@ -529,7 +529,7 @@ def _write_multiscale(group, arr, geo: dict[str, Any], *, name: str, labels: boo
     entry = ngff_multiscale("0", axes=geo["axes"], scale=geo["scale"], unit=geo["unit"] or "millimeter",
                             name=name)
     entry["datasets"] = datasets
-    return entry, len(levels)
+    return entry
 
 
 def write_ngff(out: Path, image, geo: dict[str, Any], *, name: str, labels: Mapping[str, Any] | None = None) -> Path:
@@ -548,7 +548,7 @@ def write_ngff(out: Path, image, geo: dict[str, Any], *, name: str, labels: Mapp
     if out.exists():
         raise ArtifactError(f"{out}: already exists; choose a new path")
     root = zarr.open_group(str(out), mode="w", zarr_format=3)
-    entry, _ = _write_multiscale(root, image, geo, name=name, labels=False)
+    entry = _write_multiscale(root, image, geo, name=name, labels=False)
     root.attrs["ome"] = {"version": "0.5", "multiscales": [entry]}
     if labels:
         holder = root.create_group("labels")
@@ -558,7 +558,7 @@ def write_ngff(out: Path, image, geo: dict[str, Any], *, name: str, labels: Mapp
                 raise ArtifactError(f"{out}: labels {label_name!r} of shape {list(arr.shape)} do not match the "
                                     f"image's {list(image.shape)}")
             g = holder.create_group(label_name)
-            lentry, _ = _write_multiscale(g, arr, geo, name=label_name, labels=True)
+            lentry = _write_multiscale(g, arr, geo, name=label_name, labels=True)
             n = int(da.from_zarr(arr).max().compute())
             g.attrs["ome"] = {"version": "0.5", "multiscales": [lentry],
                               "image-label": {"version": "0.5", "colors": _palette(n), "source": {"image": "../../"}}}

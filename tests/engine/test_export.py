@@ -22,12 +22,11 @@ origin = [1.0, 2.0, 3.0]
 
 
 @pytest.fixture(scope="module")
-def wf(tmp_path_factory):
+def wf(tmp_path_factory, workflow_files):
     tmp = tmp_path_factory.mktemp("export")
     rng = np.random.default_rng(0)
-    np.save(tmp / "vol.npy", rng.normal(size=(10, 12, 14)).astype(np.float32))
-    (tmp / "workflow.toml").write_text(WORKFLOW)
-    w = Workflow.load(tmp / "workflow.toml")
+    vol = rng.normal(size=(10, 12, 14)).astype(np.float32)
+    w = Workflow.load(workflow_files(tmp, WORKFLOW, arrays={"vol.npy": vol}))
     assert w.run("sync").ok
     return w
 

@@ -26,13 +26,11 @@ input = "vol"
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory, hand):
+def exported(tmp_path_factory, workflow_files, hand):
     from ctflow import Workflow
 
     tmp = tmp_path_factory.mktemp("ngff")
-    np.save(tmp / "vol.npy", hand[0])
-    (tmp / "workflow.toml").write_text(WORKFLOW)
-    wf = Workflow.load(tmp / "workflow.toml")
+    wf = Workflow.load(workflow_files(tmp, WORKFLOW, arrays={"vol.npy": hand[0]}))
     assert wf.run("sync").ok
     (out,) = wf.export("seg", tmp / "hand.ome.zarr")
     return wf, out

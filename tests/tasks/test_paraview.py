@@ -4,8 +4,6 @@ scaled Jacobian equal to ctflow's."""
 
 from __future__ import annotations
 
-import textwrap
-
 import numpy as np
 import pytest
 
@@ -36,13 +34,11 @@ load = { fix = "zmin", displace = { set = "zmax", axis = "z", value = -0.01 } }
 
 
 @pytest.fixture(scope="module")
-def wf(tmp_path_factory):
+def wf(tmp_path_factory, workflow_files):
     tmp = tmp_path_factory.mktemp("paraview")
     z, y, x = np.mgrid[:16, :14, :14].astype(float)
     lab = np.where(((x - 6.5) ** 2 + (y - 6.5) ** 2 <= 25) & (z >= 2) & (z < 14), 2, 0).astype(np.uint32)
-    np.save(tmp / "labels.npy", lab)
-    (tmp / "workflow.toml").write_text(textwrap.dedent(WORKFLOW))
-    w = Workflow.load(tmp / "workflow.toml")
+    w = Workflow.load(workflow_files(tmp, WORKFLOW, arrays={"labels.npy": lab}))
     r = w.run("sync")
     assert r.ok, {n: s.error for n, s in r.stages.items()}
     return w

@@ -73,19 +73,10 @@ def test_against_astra_live(require):
     except ImportError:
         astra = None
     require(astra is not None, "astra-toolbox (the bench extra, which make install installs) is missing")
+    from recon_peers import astra_fbp
+
     theta, sino, truth, mask = _phantom(128, 180)
-    n = 128
-    vg = astra.create_vol_geom(n, n)
-    pg = astra.create_proj_geom("parallel", 1.0, n, theta)
-    sid = astra.data2d.create("-sino", pg, sino)
-    rid = astra.data2d.create("-vol", vg)
-    cfg = astra.astra_dict("FBP")
-    cfg.update(ReconstructionDataId=rid, ProjectionDataId=sid, ProjectorId=astra.create_projector("linear", pg, vg))
-    alg = astra.algorithm.create(cfg)
-    astra.algorithm.run(alg)
-    ref = astra.data2d.get(rid)[::-1]  # ASTRA's rows run along -y
-    astra.algorithm.delete(alg)
-    astra.data2d.delete([sid, rid])
+    ref = astra_fbp(sino, theta)
     for algorithm in ("fbp", "gridrec"):
         assert _rmse(reconstruct_slice(sino, theta, algorithm=algorithm), truth, mask) <= 1.1 * _rmse(ref, truth, mask)
 
