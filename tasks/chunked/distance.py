@@ -5,8 +5,13 @@
 * the h-maxima come from the chunked grey-scale reconstruction (exact), their
   tops are chunked connected components, and each top's highest dome is a
   per-chunk maximum reduced over the array: exact;
-* the flooding of ``-distance`` is the chunked watershed (each chunk plus
-  ``watershed_halo`` voxels): an approximation, measured in the tests;
+* the flooding of ``-distance`` is one task over the whole mask
+  (:func:`_flood_task`), reading the persisted distance, markers and mask and
+  writing the regions chunk by chunk: exact. A distance peak or two per
+  object leaves most chunks, halo and all, without a marker, so a per-chunk
+  flood loses or mislabels the objects that cross them. The task holds about
+  21 bytes a voxel (the distance, the int64 markers and regions, the mask)
+  besides scikit-image's queue;
 * the merge reads per-chunk tables (peaks, marker centroids, saddles over the
   faces of each chunk and the faces it shares with its upper neighbours),
   reduced over the array: exact for the regions it is given.
@@ -20,7 +25,6 @@ import numpy as np
 
 from ..kernels import distance as kd
 from .executor import Executor, _block_regions
-from .flooding import watershed
 from .labelling import components
 from .reconstruction import reconstruct_by_erosion
 from .reductions import _lookup
@@ -58,8 +62,29 @@ def _table_task(region, *, regions, dist, markers, n, shape):
     return peaks, kd.saddle_table(r, d, within=within)
 
 
+def _flood_task(*, dist: str, markers: str, mask: str, out: str) -> int:
+    """:func:`.kernels.distance.flood` of the whole arrays at these scratch paths, written to ``out``."""
+    import zarr
+
+    d = zarr.open_array(dist, mode="r")[...]
+    m = zarr.open_array(markers, mode="r")[...]
+    o = zarr.open_array(mask, mode="r")[...]
+    regions = kd.flood(d, m, o)
+    del d, m, o
+    zarr.open_array(out, mode="r+")[...] = regions
+    return 1
+
+
+def flood(dist: da.Array, markers: da.Array, mask: da.Array, ex: Executor) -> da.Array:
+    """The marker-controlled watershed of ``-dist`` inside ``mask`` as one task (all three persisted by ``ex``)."""
+    out = ex.create("distance-flood", dist.shape, (c[0] for c in dist.chunks), np.int64)
+    paths = {k: ex.path_of(a) for k, a in (("dist", dist), ("markers", markers), ("mask", mask))}
+    ex.compute([dask.delayed(_flood_task)(**paths, out=out, dask_key_name=f"distance-flood-{out[-13:-5]}")])
+    return ex.adopt(out, dist.chunks)
+
+
 def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge: bool, neck_ratio: float,
-                     separation: float, relative_h: float = 0.1, spacing=None, watershed_halo: int = 8) -> tuple[da.Array, int, int]:
+                     separation: float, relative_h: float = 0.1, spacing=None) -> tuple[da.Array, int, int]:
     """Chunked :func:`.kernels.distance.distance_regions` on the persisted objects' mask ``obj``.
 
     Returns
@@ -86,8 +111,7 @@ def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge
     renumber[keep] = np.arange(1, int(keep.sum()) + 1)
     n = int(keep.sum())
     markers = ex.persist("distance-markers", numbered.map_blocks(_lookup, table=renumber, dtype=np.int64))
-    regions = watershed(negative, markers, obj if ex.path_of(obj) else ex.persist("objects", obj), ex,
-                        mode="3d", halo=watershed_halo, surface="given")
+    regions = flood(dist, markers, obj if ex.path_of(obj) else ex.persist("objects", obj), ex)
     if n < 2:
         return regions, n, n
     paths = dict(regions=ex.path_of(regions), dist=ex.path_of(dist), markers=ex.path_of(markers))

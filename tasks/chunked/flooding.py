@@ -18,7 +18,7 @@ from ..kernels import watershed as ws
 from .executor import Executor, _box, _chunk_starts, _read_grown
 
 
-def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mode, surface="gradient"):
+def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mode):
     """One chunk: the gradient and the watershed of its box grown by ``halo``; its centre written to ``out``.
 
     Everything is read from the scratch zarrs and the result written there, so
@@ -31,11 +31,8 @@ def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mo
 
     lo, hi = _box(loc, starts, chunks, halo, shape)
     box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
-    if surface == "gradient":
-        v, inner = _read_grown(volume, lo, hi, shape, (1, 1, 1))  # the gradient's own halo
-        grad = morphology.morphological_gradient(v, mode=mode)[inner]
-    else:  # the landscape itself (minus a distance map)
-        grad = zarr.open_array(volume, mode="r")[box]
+    v, inner = _read_grown(volume, lo, hi, shape, (1, 1, 1))  # the gradient's own halo
+    grad = morphology.morphological_gradient(v, mode=mode)[inner]
     m = zarr.open_array(markers, mode="r")[box]
     o = zarr.open_array(mask, mode="r")[box]
     regions = ws.watershed(grad, m, o, mode=mode)
@@ -46,10 +43,8 @@ def _ws_task(loc, *, volume, markers, mask, out, starts, chunks, shape, halo, mo
 
 
 def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor, *, mode: str,
-              halo: int, surface: str = "gradient") -> da.Array:
+              halo: int) -> da.Array:
     """Marker-controlled watershed of the gradient of ``volume``, per chunk plus ``halo`` voxels, from global markers.
-
-    With ``surface="given"``, ``volume`` is the landscape itself (no gradient is taken).
 
     ``volume``, ``markers`` and ``mask`` must be persisted by ``ex`` with the
     same chunks; the result is too. In 2D mode the halo is in-plane only.
@@ -63,7 +58,6 @@ def watershed(volume: da.Array, markers: da.Array, mask: da.Array, ex: Executor,
     depth = (0, halo, halo) if mode == "2d" else (halo, halo, halo)
     tasks = [dask.delayed(_ws_task)(loc, volume=sources[0], markers=sources[1], mask=sources[2], out=out,
                                     starts=starts, chunks=chunks, shape=volume.shape, halo=depth, mode=mode,
-                                    surface=surface,
                                     dask_key_name=f"watershed-{'-'.join(map(str, loc))}-{uuid.uuid4().hex[:8]}")
              for loc in np.ndindex(*volume.numblocks)]
     ex.compute(tasks)

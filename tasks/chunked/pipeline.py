@@ -154,15 +154,15 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             if opts.fill_holes:
                 obj = fill_holes(obj, ex, mode=mode)
         obj = ex.persist("objects", obj)
-        if t_ext is not None and opts.fill_holes:
-            obj = fill_slices(obj, env, ex)
+        if t_ext is not None and opts.fill_holes:  # then the cavities that the slices' rings close
+            obj = ex.persist("extent-filled", fill_holes(fill_slices(obj, env, ex), ex, mode=mode))
         (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts) and opts.markers != "study":
             regions, info.n_markers, k = distance_regions(
                 obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
-                spacing=opts.spacing, watershed_halo=watershed_halo)
+                spacing=opts.spacing)
         elif ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)

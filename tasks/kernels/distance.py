@@ -23,16 +23,18 @@ same functions per chunk (:mod:`ctflow.tasks.chunked.distance`):
 4. :func:`merge_lut`: a peak region is not always an object. Two summits of
    one blob (a rough surface gives several) lie within each other's
    inscribed ball, or stand less than ``relative_h`` of their height above
-   their saddle: they are joined (SNOW trims such "nearby peaks" the same
-   way). With ``markers = "auto"``: A bone whose ends flare has a distance peak in each end and a
+   their saddle: the lower goes to the one higher neighbour across its
+   highest saddle (SNOW trims such "nearby peaks" to the same end), so that a
+   low region touching several objects joins one, not all of them. With
+   ``markers = "auto"``: A bone whose ends flare has a distance peak in each end and a
    saddle along its shaft; two grains in contact have a peak each and a
    saddle at their contact. What tells them apart is where the peaks lie: two
    convex objects in contact have their peaks about their two radii apart
    (``|c_a - c_b| ~ p_a + p_b``), while the bulges of one elongated object lie
    further apart than that, joined by a neck not much narrower than
-   themselves. Two neighbouring regions are one object when both hold:
-   the saddle between them is at least ``neck_ratio`` of the lower peak, and
-   their markers' centroids lie at least ``separation`` times the sum of their
+   themselves. Two neighbouring groups (a peak with the regions it took in) are one object when both
+   hold: the highest saddle between them is at least ``neck_ratio`` of the lower peak, and
+   their peaks' markers lie at least ``separation`` times the sum of their
    peaks apart.
 
 Units: distances and ``h`` are in voxels of the finest spacing.
@@ -238,12 +240,21 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
               spacing: Sequence[float] | None = None) -> np.ndarray:
     """Join neighbouring peak regions that are one object (see the module docstring).
 
-    Two summits of one blob (their markers' centroids closer than the higher
-    peak: each lies in the other's inscribed ball), and two peaks whose
-    saddle is within ``relative_h`` of the lower one (a dynamic under that
-    fraction of the peak's height: a rough surface's bump on a thick object),
-    are always joined; with ``merge_bulges``, so are the bulges of one
-    elongated object.
+    In two steps:
+
+    1. A region that is no peak of its own goes to **one** neighbour: the
+       higher one across its highest saddle (ties: the higher peak, then the
+       lower number), as a flooding from that pass would take it. It is no
+       peak of its own beside a higher neighbour when its marker's centroid
+       lies within that neighbour's inscribed ball (two summits of one blob),
+       or when it stands less than ``relative_h`` of its height above the
+       saddle (a rough surface's bump). A region between several objects (the
+       tissue that a closing lifts between three tubes in a bundle) thus joins
+       one of them instead of chaining them all.
+    2. With ``merge_bulges``, the groups are joined where they are the bulges
+       of one elongated object: the highest saddle between their members is
+       at least ``neck_ratio`` of the lower of their peaks, and their peaks'
+       markers lie at least ``separation`` times the sum of the two peaks apart.
 
     Parameters
     ----------
@@ -262,7 +273,25 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
     s = np.asarray(sampling(spacing))
     count = np.maximum(peaks[:, 1], 1)
     centre = peaks[:, 2:5] / count[:, None] * s
-    parent = np.arange(n + 1)
+    pairs = [(int(a), int(b), float(sd)) for a, b, sd in np.asarray(saddles).reshape(-1, 3)
+             if peaks[int(a), 1] > 0 and peaks[int(b), 1] > 0]
+    # 1. each region that is no peak of its own points to one higher neighbour
+    up = np.arange(n + 1)
+    best: dict[int, tuple] = {}
+    for a, b, saddle in pairs:
+        lo, hi = (a, b) if (peaks[a, 0], -a) < (peaks[b, 0], -b) else (b, a)
+        inside = np.linalg.norm(centre[a] - centre[b]) < peaks[hi, 0]
+        if inside or saddle >= (1.0 - relative_h) * peaks[lo, 0]:
+            key = (saddle, peaks[hi, 0], -hi)
+            if lo not in best or key > best[lo]:
+                best[lo], up[lo] = key, hi
+    top = np.arange(n + 1)
+    for i in range(n + 1):
+        j = i
+        while up[j] != j:
+            j = up[j]
+        top[i] = j
+    parent = top.copy()
 
     def find(i):
         while parent[i] != i:
@@ -270,15 +299,20 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
             i = parent[i]
         return i
 
-    for a, b, saddle in np.asarray(saddles).reshape(-1, 3):
-        a, b = int(a), int(b)
-        pa, pb = peaks[a, 0], peaks[b, 0]
-        gap = np.linalg.norm(centre[a] - centre[b])
-        near = gap < max(pa, pb) or saddle >= (1.0 - relative_h) * min(pa, pb)
-        bulges = merge_bulges and saddle >= neck_ratio * min(pa, pb) and gap >= separation * (pa + pb)
-        if (near or bulges) and peaks[a, 1] > 0 and peaks[b, 1] > 0:
-            ra, rb = find(a), find(b)
-            parent[max(ra, rb)] = min(ra, rb)
+    # 2. bulges of one object: between the groups' tops, across their members' highest saddle
+    if merge_bulges:
+        between: dict[tuple[int, int], float] = {}
+        for a, b, saddle in pairs:
+            ta, tb = int(top[a]), int(top[b])
+            if ta != tb:
+                key2 = (min(ta, tb), max(ta, tb))
+                between[key2] = max(between.get(key2, -np.inf), saddle)
+        for (ta, tb), saddle in sorted(between.items()):
+            pa, pb = peaks[ta, 0], peaks[tb, 0]
+            gap = np.linalg.norm(centre[ta] - centre[tb])
+            if saddle >= neck_ratio * min(pa, pb) and gap >= separation * (pa + pb):
+                ra, rb = find(ta), find(tb)
+                parent[max(ra, rb)] = min(ra, rb)
     roots = np.array([find(i) for i in range(n + 1)])
     lut = np.zeros(n + 1, dtype=np.int64)
     seen: dict[int, int] = {}

@@ -127,6 +127,53 @@ def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio
     return 3 if mid.max() > ratio * max(h[i1], h[i2 - 1], 1.0) else 2
 
 
+#: a threshold must stand this many standard deviations of a class's noise above the class's peak
+PEAK_SIGMAS = 3.0
+
+
+def peak_and_spread(counts: np.ndarray, edges: np.ndarray, *, below: float) -> tuple[float, float] | None:
+    """The highest peak of the histogram under ``below``, and its standard deviation: ``(mode, sigma)``.
+
+    The histogram is smoothed over 3 bins. Sigma comes from the peak's lower
+    flank, which the next class up does not reach: its half width at half
+    maximum over ``sqrt(2 ln 2)`` (a Gaussian's). None when no bin lies under ``below``.
+
+    >>> c = np.exp(-0.5 * ((np.arange(100) - 40.0) / 5) ** 2)
+    >>> m, s = peak_and_spread(c, np.arange(101.0), below=80)
+    >>> round(m, 1), round(s, 1)  # sigma 5, widened a little by the smoothing
+    (40.5, 5.1)
+    """
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    h = np.convolve(np.asarray(counts, dtype=np.float64), np.ones(3) / 3, mode="same")
+    under = np.flatnonzero(centres < below)
+    if under.size == 0 or h[under].max() <= 0:
+        return None
+    m = int(under[np.argmax(h[under])])
+    half = h[m] / 2
+    j = m
+    while j > 0 and h[j] > half:
+        j -= 1
+    x = centres[j] + (half - h[j]) / (h[j + 1] - h[j]) * (centres[j + 1] - centres[j]) if h[j] <= half < h[j + 1] \
+        else centres[j]
+    return float(centres[m]), float((centres[m] - x) / np.sqrt(2 * np.log(2)))
+
+
+def above_peak(threshold: float, counts: np.ndarray, edges: np.ndarray, *, below: float,
+               sigmas: float = PEAK_SIGMAS) -> float:
+    """``threshold``, raised out of the noise of the class beneath it: at least its peak plus ``sigmas`` sigma.
+
+    Otsu's criterion splits a histogram that one class dominates (air around a
+    small sample, tissue around thin bones) inside that class's own peak; such a
+    threshold is no boundary between materials, and everything above it takes
+    in half the class's noise. The class beneath is the highest peak under
+    ``below`` (:func:`peak_and_spread`); a threshold already clear of its noise stands.
+    """
+    peak = peak_and_spread(counts, edges, below=below)
+    if peak is None:
+        return threshold
+    return max(threshold, peak[0] + sigmas * peak[1])
+
+
 def histogram_edges(vmin: float, vmax: float, n_bins: int = N_BINS) -> np.ndarray:
     """Equal bins over [vmin, vmax] (widened a little when the two are equal)."""
     if not np.isfinite(vmin) or not np.isfinite(vmax):

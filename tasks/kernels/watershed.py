@@ -272,9 +272,14 @@ def objects_level(opts: SegmentOptions, n_phases: int, t_env: float | None, afte
 
 
 def envelope_threshold(volume: np.ndarray, opts: SegmentOptions, edges: np.ndarray, before: np.ndarray):
+    """Air against material: :func:`.thresholds.pick` on the volume's histogram, out of the air's noise
+    (:func:`.thresholds.above_peak`; a number given by the user stands). None: no envelope."""
     if opts.envelope_threshold is None:
         return None
-    return thresholds.pick(opts.envelope_threshold, before, edges)
+    t = thresholds.pick(opts.envelope_threshold, before, edges)
+    if isinstance(opts.envelope_threshold, str):  # the air's peak: the highest under t
+        t = thresholds.above_peak(t, before, edges, below=t)
+    return t
 
 
 def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -> tuple[np.ndarray, SegmentInfo]:
@@ -320,7 +325,10 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         lab, n = components(env, mode="3d")
         env = drop_small(lab, n, opts.min_size) > 0
     if t_ext is not None and opts.fill_holes:
-        obj = fill_slices(obj, env)
+        filled = fill_slices(obj, env)
+        if filled is not obj:  # a slice's filled ring can close a cavity in 3D
+            filled = morphology.fill_holes(filled, mode=mode)
+        obj = filled
     info = SegmentInfo(edges=edges, before=before, after=closed,
                        t_envelope=t_env, t_objects=t_obj)
     info.extra["t_extent"] = t_ext
@@ -364,12 +372,19 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
 def extent_level(opts: SegmentOptions, after: np.ndarray, edges: np.ndarray, t_obj: float) -> float | None:
     """The objects' extent threshold on the reconstructed volume (3D watershed only), at most ``t_obj``.
 
+    A threshold picked from the histogram is raised out of the envelope
+    material's noise (:func:`.thresholds.above_peak`): where the objects are
+    faint against the tissue, the lower Otsu class boundary falls inside the
+    tissue's own peak, and the extent would take in the whole sleeve.
     ``None`` (option ``None``, 2D mode or the threshold method): the objects'
     threshold is their extent, and nothing is peeled.
     """
     if opts.extent_threshold is None or opts.mode == "2d" or not method_uses_watershed(opts):
         return None
-    return min(thresholds.pick(opts.extent_threshold, after, edges), t_obj)
+    t = thresholds.pick(opts.extent_threshold, after, edges)
+    if isinstance(opts.extent_threshold, str):  # the envelope material's peak: the highest under t_obj
+        t = thresholds.above_peak(t, after, edges, below=t_obj)
+    return min(t, t_obj)
 
 
 def fill_slices(extent: np.ndarray, envelope: np.ndarray) -> np.ndarray:
