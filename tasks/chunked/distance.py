@@ -5,13 +5,10 @@
 * the h-maxima come from the chunked grey-scale reconstruction (exact), their
   tops are chunked connected components, and each top's highest dome is a
   per-chunk maximum reduced over the array: exact;
-* the flooding of ``-distance`` is one task over the whole mask
-  (:func:`_flood_task`), reading the persisted distance, markers and mask and
-  writing the regions chunk by chunk: exact. A distance peak or two per
-  object leaves most chunks, halo and all, without a marker, so a per-chunk
-  flood loses or mislabels the objects that cross them. The task holds about
-  21 bytes a voxel (the distance, the int64 markers and regions, the mask)
-  besides scikit-image's queue;
+* the flooding of ``-distance`` (:func:`flood`) runs in each connected
+  component's box: exact. A distance peak or two per object leaves most
+  chunks, halo and all, without a marker, so a per-chunk flood would lose or
+  mislabel the objects that cross them;
 * the merge reads per-chunk tables (peaks, marker centroids, saddles over the
   faces of each chunk and the faces it shares with its upper neighbours),
   reduced over the array: exact for the regions it is given.
@@ -22,6 +19,7 @@ from __future__ import annotations
 import dask
 import dask.array as da
 import numpy as np
+from scipy import ndimage as ndi
 
 from ..kernels import distance as kd
 from .executor import Executor, _block_regions
@@ -62,25 +60,99 @@ def _table_task(region, *, regions, dist, markers, n, shape):
     return peaks, kd.saddle_table(r, d, within=within)
 
 
-def _flood_task(*, dist: str, markers: str, mask: str, out: str) -> int:
-    """:func:`.kernels.distance.flood` of the whole arrays at these scratch paths, written to ``out``."""
+#: voxels of component boxes that one flooding task holds (a larger component gets a task of its own)
+FLOOD_BATCH = 1 << 23
+
+
+def _boxes_summary(block, lab):
+    return ndi.find_objects(lab)
+
+
+def component_boxes(lab, lut: np.ndarray, k: int, chunks) -> np.ndarray:
+    """(k + 1, 2, 3) int64: each component's bounding box (lower, upper corner) from the chunks' boxes."""
+    box = np.zeros((k + 1, 2, 3), dtype=np.int64)
+    box[:, 0], box[:, 1] = np.iinfo(np.int64).max, -1
+    for off, region, found in zip(lab.offsets.ravel(), _block_regions(chunks), lab.summaries, strict=True):
+        start = np.array([r.start for r in region])
+        for i, sl in enumerate(found):
+            if sl is not None:
+                c = int(lut[int(off) + i + 1])
+                box[c, 0] = np.minimum(box[c, 0], start + [x.start for x in sl])
+                box[c, 1] = np.maximum(box[c, 1], start + [x.stop for x in sl])
+    return box
+
+
+def _flood_batch(batch, *, dist: str, markers: str, comp: str, out: str) -> int:
+    """:func:`.kernels.distance.flood` in each component's box, written one after another to ``out`` (1-D)."""
     import zarr
 
-    d = zarr.open_array(dist, mode="r")[...]
-    m = zarr.open_array(markers, mode="r")[...]
-    o = zarr.open_array(mask, mode="r")[...]
-    regions = kd.flood(d, m, o)
-    del d, m, o
-    zarr.open_array(out, mode="r+")[...] = regions
+    arrays = {k: zarr.open_array(v, mode="r") for k, v in (("d", dist), ("m", markers), ("c", comp))}
+    dest = zarr.open_array(out, mode="r+")
+    at = 0
+    for c, lo, hi in batch:
+        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+        inside = arrays["c"][box] == c
+        regions = kd.flood(arrays["d"][box], np.where(inside, arrays["m"][box], 0), inside)
+        dest[at: at + regions.size] = regions.ravel()
+        at += regions.size
     return 1
 
 
+def _assemble_block(comp_block, *, pieces, block_info=None):
+    """One chunk of the regions from the flooded boxes that reach it (``pieces``: (c, lo, hi, path, at))."""
+    import zarr
+
+    loc = block_info[0]["array-location"]
+    start, stop = np.array([a for a, _ in loc]), np.array([b for _, b in loc])
+    out = np.zeros(comp_block.shape, dtype=np.int64)
+    for c, lo, hi, path, at in pieces:
+        a, b = np.maximum(lo, start), np.minimum(hi, stop)
+        if np.any(a >= b):
+            continue
+        shape = tuple(int(x) for x in hi - lo)
+        src = zarr.open_array(path, mode="r")[at: at + int(np.prod(shape))].reshape(shape)
+        mine = tuple(slice(int(x - s), int(y - s)) for x, y, s in zip(a, b, start, strict=True))
+        theirs = tuple(slice(int(x - s), int(y - s)) for x, y, s in zip(a, b, lo, strict=True))
+        take = comp_block[mine] == c
+        out[mine][take] = src[theirs][take]
+    return out
+
+
 def flood(dist: da.Array, markers: da.Array, mask: da.Array, ex: Executor) -> da.Array:
-    """The marker-controlled watershed of ``-dist`` inside ``mask`` as one task (all three persisted by ``ex``)."""
-    out = ex.create("distance-flood", dist.shape, (c[0] for c in dist.chunks), np.int64)
-    paths = {k: ex.path_of(a) for k, a in (("dist", dist), ("markers", markers), ("mask", mask))}
-    ex.compute([dask.delayed(_flood_task)(**paths, out=out, dask_key_name=f"distance-flood-{out[-13:-5]}")])
-    return ex.adopt(out, dist.chunks)
+    """The marker-controlled watershed of ``-dist`` inside ``mask``, one connected component at a time (exact).
+
+    A flood never crosses from one 26-connected component of the mask to
+    another, so each component is flooded in its own box: tasks of up to
+    :data:`FLOOD_BATCH` voxels of boxes each (a larger component alone), and
+    the chunks are assembled from the boxes that reach them. A task holds
+    about 21 bytes a voxel of its boxes (the distance, the int64 markers and
+    regions, the mask) besides scikit-image's queue: the largest object's box,
+    not the volume, bounds the memory.
+    """
+    lab, lut, k = components(mask, ex, name="flood-parts", summary=_boxes_summary)
+    comp = ex.persist("flood-components", lab.lookup(lut))
+    box = component_boxes(lab, lut, k, mask.chunks)
+    paths = {"dist": ex.path_of(dist), "markers": ex.path_of(markers), "comp": ex.path_of(comp)}
+    batches, pieces, tasks = [[]], [], []
+    held = 0
+    for c in range(1, k + 1):
+        size = int(np.prod(box[c, 1] - box[c, 0]))
+        if batches[-1] and held + size > FLOOD_BATCH:
+            batches.append([])
+            held = 0
+        batches[-1].append((c, box[c, 0], box[c, 1]))
+        held += size
+    for i, batch in enumerate(b for b in batches if b):
+        total = sum(int(np.prod(hi - lo)) for _, lo, hi in batch)
+        out = ex.create(f"flood-{i}", (total,), (min(total, 1 << 20),), np.int64)
+        at = 0
+        for c, lo, hi in batch:
+            pieces.append((c, lo, hi, out, at))
+            at += int(np.prod(hi - lo))
+        tasks.append(dask.delayed(_flood_batch)(batch, **paths, out=out, dask_key_name=f"distance-flood-{i}-{out[-13:-5]}"))
+    ex.compute(tasks)
+    regions = comp.map_blocks(_assemble_block, pieces=pieces, dtype=np.int64)
+    return ex.persist("distance-flood", regions)
 
 
 def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge: bool, neck_ratio: float,

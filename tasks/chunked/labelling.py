@@ -199,13 +199,15 @@ def union_lut(n: int, pairs: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def components(mask: da.Array, ex: Executor, *, structure: np.ndarray = ws.FULL_3D,
-               name: str = "components") -> tuple[Labelled, np.ndarray, int]:
+               name: str = "components", summary: Callable | None = None) -> tuple[Labelled, np.ndarray, int]:
     """Chunked connected components of ``mask``: (the chunks' labels, the LUT joining them, k).
 
     ``lab.lookup(lut)`` gives labels 1..k numbered by their smallest chunk label
-    (chunk-independent up to renumbering); ``np.bincount(lut, lab.sizes)`` their sizes.
+    (chunk-independent up to renumbering); ``np.bincount(lut, lab.sizes)`` their sizes;
+    ``lab.summaries`` what ``summary(block, chunk labels)`` returned per chunk.
     """
-    lab = label_chunks(mask, ex, label=functools.partial(_label_block, structure=structure), name=name)
+    lab = label_chunks(mask, ex, label=functools.partial(_label_block, structure=structure), name=name,
+                       summary=summary)
     pairs, _ = chunk_pairs(lab, ex, shifts=bool(structure.sum() > 7))
     lut, k = union_lut(lab.n, pairs)
     return lab, lut, k

@@ -122,7 +122,7 @@ def test_chunked_distance_pipeline_equals_the_single_array(ex, markers):
     labels, info = chunked.segment(da.from_array(vol, chunks=(32, 32, 32)), ex, opts)
     labels = labels.compute()
     assert info.extra["phases"] == 2 and info.n_markers >= 10
-    assert (labels == ref).mean() >= 0.9999
+    np.testing.assert_array_equal(labels, ref)
     m = matching.match_objects(truth, labels, truth_ids=2, label_ids=2)
     assert m["matched_fraction"] >= 0.95, m
 
@@ -135,3 +135,19 @@ def test_bad_volumes_are_one_line(volume, message):
     with pytest.raises(ValueError, match=message) as e:
         segment_volume(volume)
     assert "\n" not in str(e.value)
+
+
+def test_chunked_distance_flood_reaches_chunks_without_a_marker(ex):
+    """Tubes along z have their distance peaks in their flared ends: the middle chunks hold no marker, halo
+    and all, and the chunked stage still equals the single array (the flood runs per connected component)."""
+    from segment_families import textured_tubes
+
+    vol, truth, _ = textured_tubes(64, count=2, gap=1.5, radius=(6, 8), seed=2)
+    opts = ws.SegmentOptions(markers="auto")
+    ref, _ = ws.segment_array(vol, opts)
+    labels, info = chunked.segment(da.from_array(vol, chunks=(16, 32, 32)), ex, opts)
+    labels = labels.compute()
+    assert info.n_markers <= 8  # a few peaks, in the ends (a flood per chunk and 8-voxel halo differs here)
+    np.testing.assert_array_equal(labels, ref)
+    m = matching.match_objects(truth, labels, truth_ids=2, label_ids=2)
+    assert m["matched_fraction"] == 1.0 and m["merges"] == 0, m
