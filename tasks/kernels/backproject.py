@@ -31,6 +31,12 @@ TILE_BYTES = 1 << 18
 #: slice costs less than the slice loop's overhead there)
 STACK_MIN = 2
 
+#: fan blocks of fewer slices go row by row, the geometry computed on the fly
+#: (:func:`_fan_rows`); from 8 slices on, the block kernel's shared geometry wins
+#: (512^2, 720 views, one thread: 0.38-0.51 s per slice against 0.55-1.35 s
+#: below 8 slices; 0.41 s against 0.28 s at 8)
+FAN_FUSED_BELOW = 8
+
 
 def _tile_rows(nx: int, n_slices: int) -> int:
     """Slice rows per tile: the (rows, nx, n_slices) float64 accumulator within :data:`TILE_BYTES`."""
@@ -40,6 +46,16 @@ def _tile_rows(nx: int, n_slices: int) -> int:
 def _by_column(filtered: np.ndarray) -> np.ndarray:
     """(n_angles, n_det, n_slices) float32: each detector column's values of all slices together."""
     return np.ascontiguousarray(np.asarray(filtered, dtype=np.float32).transpose(0, 2, 1))
+
+
+def _with_threads(threads: int, kernel, *args):
+    """``kernel(*args)`` on ``threads`` numba threads (at most numba's pool), the caller's count restored."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return kernel(*args)
+    finally:
+        numba.set_num_threads(before)
 
 
 def backproject_parallel(filtered, cos, sin, weight, center, ny, nx, pixel):
@@ -109,11 +125,16 @@ def _parallel(q, cos, sin, weight, center, ny, nx, pixel, tile):
     return out
 
 
-def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det):
+def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det, *, threads=1):
     """Back-project fan-beam projections (flat detector) with the ``1/U^2`` weight.
 
-    Each (angle, pixel)'s column and distance weight are computed once for all
-    the slices of the block (the fan slices share the geometry).
+    A block of :data:`FAN_FUSED_BELOW` slices or more computes each (angle,
+    pixel)'s column and distance weight once for all its slices (the fan slices
+    share the geometry), the slices innermost. A smaller block goes row by row:
+    for each (angle, slice row) a vectorised pass gives every pixel's column
+    and weight (one division), then each slice's row is interpolated, with the
+    row's accumulator in L1; the rows can be split among ``threads``. Both do
+    the same operations in the same order: the same bits, whatever the block.
 
     Parameters
     ----------
@@ -129,15 +150,22 @@ def backproject_fan(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_
         Slice pixel size in detector pixels.
     r_src, r_det : float
         Source-to-axis and axis-to-detector distances in detector pixels.
+    threads : int
+        numba threads for a block under :data:`FAN_FUSED_BELOW` slices, each a
+        band of rows (the same result for any number); 1 by default, as in the
+        stage, whose parallelism is dask's.
 
     Returns
     -------
     out : (n_slices, ny, nx) float32 ndarray
     """
     n_slices = filtered.shape[1]
-    if n_slices < STACK_MIN:
-        return _fan_one_by_one(np.ascontiguousarray(filtered, dtype=np.float32), cos, sin, weight, float(center),
-                               int(ny), int(nx), float(pixel), float(r_src), float(r_det))
+    if n_slices < FAN_FUSED_BELOW:
+        q = np.ascontiguousarray(filtered, dtype=np.float32)
+        args = (q, cos, sin, weight, float(center), int(ny), int(nx), float(pixel), float(r_src), float(r_det))
+        if threads > 1:
+            return _with_threads(int(threads), _fan_fused_parallel, *args, min(int(threads), int(ny)))
+        return _fan_fused(*args)
     return _fan(_by_column(filtered), cos, sin, weight, float(center), int(ny), int(nx), float(pixel),
                 float(r_src), float(r_det), _tile_rows(nx, n_slices))
 
@@ -298,39 +326,73 @@ def _parallel_one_by_one(filtered, cos, sin, weight, center, ny, nx, pixel):
     return out
 
 
-@numba.njit(cache=True, fastmath=False)
-def _fan_one_by_one(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det):
-    """Slice by slice, the geometry recomputed for each: faster for a single slice (the same sums)."""
+@numba.njit(cache=True, error_model="numpy")
+def _fan_columns(icol, fcol, wcol, xs, y, c, sn, w, center, r_src, mag, n_det):
+    """One (angle, slice row)'s detector column (index and fraction) and ``1/U^2`` weight per pixel.
+
+    The expressions of :func:`_fan`, operation for operation, so that both give
+    the same bits. Branch-free, so that the loop vectorises; ``error_model=
+    "numpy"`` drops the zero-division checks that would keep the divisions
+    scalar. A pixel whose ray misses the detector gets weight 0 and column 0.
+    """
+    last = n_det - 1.0
+    r2 = r_src * r_src
+    yu = y * sn
+    yd = y * c
+    for j in range(xs.shape[0]):
+        x = xs[j]
+        pd = r_src - x * sn + yd
+        t = (x * c + yu) * mag / pd + center
+        fl = np.floor(t)
+        inside = (pd > 0.0) & (fl >= 0.0) & (fl < last)
+        icol[j] = np.int32(fl) if inside else np.int32(0)
+        fcol[j] = t - fl if inside else 0.0
+        wcol[j] = w * (r2 / (pd * pd)) if inside else 0.0
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _fan_rows(filtered, cos, sin, weight, center, pixel, r_src, r_det, i0, i1, out):
+    """Rows ``i0 .. i1 - 1`` of every slice of ``out``, one row at a time over all the angles."""
     n_angles, n_slices, n_det = filtered.shape
-    out = np.zeros((n_slices, ny, nx), dtype=np.float32)
-    acc = np.zeros((ny, nx), dtype=np.float64)
-    cx = (nx - 1) / 2.0
+    ny, nx = out.shape[1], out.shape[2]
+    xs = (np.arange(nx) - (nx - 1) / 2.0) * pixel
     cy = (ny - 1) / 2.0
     mag = r_src + r_det
-    for s in range(n_slices):
+    acc = np.zeros((n_slices, nx), dtype=np.float64)
+    icol = np.empty(nx, dtype=np.int32)
+    fcol = np.empty(nx, dtype=np.float64)
+    wcol = np.empty(nx, dtype=np.float64)
+    for i in range(i0, i1):
+        y = (i - cy) * pixel
         acc[:, :] = 0.0
         for k in range(n_angles):
-            row = filtered[k, s]
-            c = cos[k]
-            sn = sin[k]
-            w = weight[k]
-            for i in range(ny):
-                y = (i - cy) * pixel
+            _fan_columns(icol, fcol, wcol, xs, y, cos[k], sin[k], weight[k], center, r_src, mag, n_det)
+            for s in range(n_slices):
+                row = filtered[k, s]
+                a = acc[s]
                 for j in range(nx):
-                    x = (j - cx) * pixel
-                    pu = x * c + y * sn
-                    pd = r_src - x * sn + y * c
-                    if pd <= 0.0:
-                        continue
-                    t = pu * mag / pd + center
-                    fl = np.floor(t)
-                    idx = int(fl)
-                    if idx >= 0 and idx < n_det - 1:
-                        f = t - fl
-                        acc[i, j] += w * (r_src * r_src / (pd * pd)) * ((1.0 - f) * row[idx] + f * row[idx + 1])
-        for i in range(ny):
+                    idx = icol[j]
+                    f = fcol[j]
+                    a[j] += wcol[j] * ((1.0 - f) * row[idx] + f * row[idx + 1])  # as _fan's g * q0 + f * q1
+        for s in range(n_slices):
             for j in range(nx):
-                out[s, i, j] = acc[i, j]
+                out[s, i, j] = acc[s, j]
+
+
+@numba.njit(cache=True)
+def _fan_fused(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det):
+    out = np.zeros((filtered.shape[1], ny, nx), dtype=np.float32)
+    _fan_rows(filtered, cos, sin, weight, center, pixel, r_src, r_det, 0, ny, out)
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _fan_fused_parallel(filtered, cos, sin, weight, center, ny, nx, pixel, r_src, r_det, parts):
+    """:func:`_fan_fused` with the rows split into ``parts`` bands, one per thread (the same sums)."""
+    out = np.zeros((filtered.shape[1], ny, nx), dtype=np.float32)
+    for b in numba.prange(parts):
+        _fan_rows(filtered, cos, sin, weight, center, pixel, r_src, r_det, b * ny // parts, (b + 1) * ny // parts,
+                  out)
     return out
 
 

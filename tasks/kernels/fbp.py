@@ -109,6 +109,7 @@ def fbp_fan(
     pixel: float = 1.0,
     filter: FilterSpec | str = "ramp",
     center: float | None = None,
+    threads: int = 1,
 ) -> np.ndarray:
     """Fan-beam (flat detector) weighted filtered back-projection, Kak & Slaney 3.4.2.
 
@@ -126,6 +127,11 @@ def fbp_fan(
         Source-to-axis and axis-to-detector distances in detector pixels.
     shape, pixel, filter, center
         As for :func:`fbp_parallel`; ``center`` is the column of the central ray.
+    threads : int
+        numba threads for a stack of fewer than
+        :data:`.backproject.FAN_FUSED_BELOW` slices (the same result for any
+        number); 1 by default, as in the reconstruct stage, whose parallelism
+        is dask's.
 
     Returns
     -------
@@ -133,6 +139,8 @@ def fbp_fan(
         Attenuation per detector pixel (lengths measured in detector pitches).
     """
     sino = _check(sinograms, theta)
+    if int(threads) < 1:
+        raise ValueError(f"threads = {threads}: must be a whole number of at least 1")
     n_det = sino.shape[-1]
     ny, nx = shape or (n_det, n_det)
     center = (n_det - 1) / 2.0 if center is None else float(center)
@@ -141,7 +149,7 @@ def fbp_fan(
                            center_row=0.0, filter=filter)
     _, quad = fan_weights(theta, np.arange(n_det) - center, r_src=r_src, r_det=r_det)
     return backproject_fan(q, np.cos(theta), np.sin(theta), quad, center, ny, nx, float(pixel),
-                           float(r_src), float(r_det))
+                           float(r_src), float(r_det), threads=int(threads))
 
 
 def _weighted_filtered(sino, theta, rows, *, r_src, r_det, center, center_row, filter):

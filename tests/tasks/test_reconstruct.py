@@ -131,6 +131,51 @@ def test_fan_beam_disc_is_round_with_the_right_diameter(arc):
     assert np.median(img[inside]) == pytest.approx(1.0, abs=0.02)
 
 
+def _fan_stack(n, n_slices, r_src, r_det, theta):
+    """Fan sinograms of ``n_slices`` different ellipse phantoms (each slice its own scale and offset)."""
+    pixel = r_src / (r_src + r_det)
+    slices = []
+    for s in range(n_slices):
+        ell = [(mu, x0 + 2.0 * s * pixel, y0 - s * pixel, a, b, phi)
+               for mu, x0, y0, a, b, phi in scaled(ELLIPSES, (0.6 + 0.04 * s) * n / 2 * pixel)]
+        slices.append(fan_sinogram(theta, n, ell, r_src=r_src, r_det=r_det))
+    return np.stack(slices, axis=1).astype(np.float32), pixel
+
+
+@pytest.mark.parametrize("arc", ["full", "short"])
+def test_fan_row_path_equals_the_block_path(arc):
+    from ctflow.tasks.kernels.backproject import FAN_FUSED_BELOW
+
+    n, r_src, r_det = 80, 220.0, 180.0
+    half_fan = np.arctan((n / 2) / (r_src + r_det))
+    theta = (np.linspace(0, 2 * np.pi, 200, endpoint=False) if arc == "full"
+             else np.linspace(0, np.pi + 2 * half_fan, 150, endpoint=False))
+    stack, pixel = _fan_stack(n, FAN_FUSED_BELOW, r_src, r_det, theta)
+    kw = dict(r_src=r_src, r_det=r_det, pixel=pixel, shape=(n, n + 6))  # not square: rows and columns apart
+    block = fbp_fan(stack, theta, **kw)  # the block kernel, geometry shared by the slices
+    alone = np.concatenate([fbp_fan(stack[:, s:s + 1], theta, **kw) for s in range(stack.shape[1])])
+    few = fbp_fan(stack[:, :3], theta, **kw)  # the row kernel on a few slices at once
+    assert block.shape == alone.shape == (FAN_FUSED_BELOW, n, n + 6)
+    assert float(np.abs(block).max()) > 0.5
+    # the same operations in the same order: the same bits, so that a volume
+    # does not depend on how its slices are blocked
+    assert float(np.abs(alone - block).max()) == 0.0
+    assert float(np.abs(few - block[:3]).max()) == 0.0
+    assert float(np.abs(block[1] - block[0]).max()) > 0.1  # the slices differ: none was swapped
+
+
+def test_fan_row_path_threads_give_the_same_image():
+    n, r_src, r_det = 64, 200.0, 150.0
+    theta = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    stack, pixel = _fan_stack(n, 2, r_src, r_det, theta)
+    kw = dict(r_src=r_src, r_det=r_det, pixel=pixel)
+    one = fbp_fan(stack, theta, **kw)
+    for threads in (2, 3):  # bands of rows; 3 does not divide the 64 rows
+        np.testing.assert_array_equal(fbp_fan(stack, theta, threads=threads, **kw), one)
+    with pytest.raises(ValueError, match="threads = 0"):
+        fbp_fan(stack, theta, threads=0, **kw)
+
+
 @pytest.mark.parametrize("arc", ["full", "short"])
 def test_fan_gridrec_within_1_1_of_the_direct_fan_fbp(arc):
     from ctflow.tasks.kernels.filters import FilterSpec
