@@ -6,8 +6,12 @@ Sections (``--sections``, all by default):
   integrals of an ellipse phantom): ASTRA's CPU FBP, algotom's numba FBP (1
   and 2 threads), ctflow ``fbp`` and ``gridrec`` (1 and 2 finufft threads),
   and the Fourier floor (one finufft type-1 transform of 720 x 1024 points
-  onto 512^2, double precision, eps 1e-6). Median time, RMSE inside the
-  reconstruction circle against the pixel-averaged phantom, ratios to ASTRA.
+  onto 512^2, double precision, eps 1e-6); and one 512^2 fan-beam slice of
+  the same phantom (720 views over 360 deg, a 10 deg half fan, as in
+  ``blocks``) through ctflow's direct fan ``fbp`` on 1 and 2 threads. Median
+  time, RMSE inside the reconstruction circle against the pixel-averaged
+  phantom, ratios to ASTRA; then the fan slice against algotom's parallel
+  slice, thread count for thread count.
 * ``blocks``: the time per slice in a block of 32 slices (the stage's unit of
   work): algotom (1 thread) on 32 parallel sinograms, ctflow ``fbp`` parallel
   and fan, ``gridrec`` parallel and fan; and the fan slice's RMSE (720 views
@@ -85,13 +89,24 @@ def _rmse(img, truth, mask) -> float:
 # ---------------------------------------------------------------- peers
 
 def algotom_fbp(sino: np.ndarray, theta: np.ndarray, *, ncore: int) -> np.ndarray:
-    """algotom's CPU FBP (ramp, no smoothing window), mapped onto ctflow's axes."""
+    """algotom's CPU FBP (ramp, no smoothing window) on ``ncore`` threads.
+
+    ``ncore`` alone sets only the threads of algotom's filtering of a stack; its
+    back-projection is a numba ``prange`` over the angles on numba's threads,
+    so those are set to ``ncore`` too (and restored).
+    """
+    import numba
     from algotom.rec.reconstruction import fbp_reconstruction
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        out = fbp_reconstruction(np.array(sino, dtype=np.float32), (sino.shape[-1] - 1) / 2.0, angles=theta,
-                                 apply_log=False, gpu=False, ncore=ncore, filter_name=None, ratio=None)
+    before = numba.get_num_threads()
+    numba.set_num_threads(min(ncore, numba.config.NUMBA_NUM_THREADS))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            out = fbp_reconstruction(np.array(sino, dtype=np.float32), (sino.shape[-1] - 1) / 2.0, angles=theta,
+                                     apply_log=False, gpu=False, ncore=ncore, filter_name=None, ratio=None)
+    finally:
+        numba.set_num_threads(before)
     return out
 
 
@@ -103,6 +118,22 @@ def _orient(img: np.ndarray, truth: np.ndarray, mask: np.ndarray):
              "T-rot180": lambda m: np.swapaxes(m, -1, -2)[..., ::-1, ::-1]}
     name = min(cands, key=lambda k: _rmse(cands[k](img if img.ndim == 2 else img[0]), truth, mask))
     return cands[name]
+
+
+def _fan_case(n: int, k: int):
+    """An n^2 fan slice: k views over 360 deg, a 10 deg half fan over the phantom's circle, as hand.toml's.
+
+    Returns the views, the sinogram (k, n_det) float32, its column count and
+    the keywords of :func:`fbp_fan` (lengths in detector pixels).
+    """
+    half_fan = np.radians(10.0)
+    r_src = (n / 2) / np.sin(half_fan) / 2  # source to axis, detector pixels (magnification 2)
+    r_det = r_src
+    pixel = r_src / (r_src + r_det)
+    theta = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    n_det = 2 * int(np.ceil((r_src + r_det) * np.tan(np.arcsin(0.5 * n * pixel / r_src)) + 1))
+    fan = fan_sinogram(theta, n_det, scaled(ELLIPSES, n / 2 * 0.9 * pixel), r_src=r_src, r_det=r_det)
+    return theta, fan.astype(np.float32), n_det, dict(r_src=r_src, r_det=r_det, pixel=pixel, shape=(n, n))
 
 
 # ---------------------------------------------------------------- sections
@@ -119,6 +150,8 @@ def slices(repeat: int, n: int = 512, k: int = 720) -> dict:
     pts = rng.uniform(-np.pi, np.pi, (2, k * 2 * n))
     strengths = rng.standard_normal(k * 2 * n) + 0j
     orient = _orient(algotom_fbp(sino, theta, ncore=1), truth, mask)
+    theta_fan, fan, _, fan_kw = _fan_case(n, k)
+    fan_one = fan[:, None]
     runs = {
         "astra cpu fbp": lambda: astra_fbp(sino, theta),
         "algotom fbp 1 thread": lambda: orient(algotom_fbp(sino, theta, ncore=1)),
@@ -126,6 +159,8 @@ def slices(repeat: int, n: int = 512, k: int = 720) -> dict:
         "ctflow fbp": lambda: fbp_parallel(one, theta)[0],
         "ctflow gridrec 1 thread": lambda: gridrec(one, theta, threads=1)[0],
         "ctflow gridrec 2 threads": lambda: gridrec(one, theta, threads=2)[0],
+        "ctflow fbp, fan slice, 1 thread": lambda: fbp_fan(fan_one, theta_fan, threads=1, **fan_kw)[0],
+        "ctflow fbp, fan slice, 2 threads": lambda: fbp_fan(fan_one, theta_fan, threads=2, **fan_kw)[0],
         "finufft type-1 (floor)": lambda: finufft.nufft2d1(pts[0], pts[1], strengths, (n, n), eps=1e-6, nthreads=1),
     }
     res = timed(runs, repeat)
@@ -139,6 +174,12 @@ def slices(repeat: int, n: int = 512, k: int = 720) -> dict:
         r = "" if floor else f"{_rmse(img, truth, mask):.5f}"
         rr = "" if floor else f"{_rmse(img, truth, mask) / ref_r:.3f}"
         print(f"| {name} | {t:.3f} | {t / ref_t:.3f} | {r} | {rr} |")
+    print(f"\none {n}^2 fan slice (ctflow's direct fan fbp) against algotom's {n}^2 parallel slice:")
+    for threads in ("1 thread", "2 threads"):
+        fan_t = res[f"ctflow fbp, fan slice, {threads}"][0]
+        peer = res.get(f"algotom fbp {threads}")
+        print(f"- {threads}: {fan_t:.3f} s against {peer[0]:.3f} s, ratio {fan_t / peer[0]:.3f}" if peer
+              else f"- {threads}: {fan_t:.3f} s (algotom skipped)")
     return {name: t for name, (t, _) in res.items()}
 
 
@@ -147,18 +188,9 @@ def blocks(repeat: int, n: int = 512, k: int = 720, slices_per_block: int = 32) 
     ell = scaled(ELLIPSES, n / 2 * 0.9)
     sino = parallel_sinogram(theta, n, ell).astype(np.float32)
     stack = np.repeat(sino[:, None], slices_per_block, axis=1)
-    # fan: a 10 degree half fan over the phantom's circle, as hand.toml's
-    half_fan = np.radians(10.0)
-    r_src = (n / 2) / np.sin(half_fan) / 2  # source to axis, detector pixels (magnification 2)
-    r_det = r_src
-    pixel = r_src / (r_src + r_det)
-    theta_fan = np.linspace(0, 2 * np.pi, k, endpoint=False)
-    n_det = 2 * int(np.ceil((r_src + r_det) * np.tan(np.arcsin(0.5 * n * pixel / r_src)) + 1))
-    fan = fan_sinogram(theta_fan, n_det, scaled(ELLIPSES, n / 2 * 0.9 * pixel), r_src=r_src, r_det=r_det)
-    fan = fan.astype(np.float32)
+    theta_fan, fan, n_det, kw = _fan_case(n, k)
     fan_stack = np.repeat(fan[:, None], slices_per_block, axis=1)
     truth, mask = ellipse_image(n, ell), _disc_mask(n)
-    kw = dict(r_src=r_src, r_det=r_det, pixel=pixel, shape=(n, n))
     runs = {
         "algotom fbp, parallel (1 thread)": lambda: algotom_fbp(stack, theta, ncore=1),
         "ctflow fbp, parallel": lambda: fbp_parallel(stack, theta),
@@ -180,7 +212,7 @@ def blocks(repeat: int, n: int = 512, k: int = 720, slices_per_block: int = 32) 
     direct = _rmse(res["ctflow fbp, fan"][1][0], truth, mask)
     fourier = _rmse(res["ctflow gridrec, fan (1 thread)"][1][0], truth, mask)
     print(f"\nfan slice RMSE ({n_det} columns, {k} views over 360 deg, half fan "
-          f"{np.degrees(np.arctan(n_det / 2 / (r_src + r_det))):.1f} deg): direct fan FBP {direct:.5f}, "
+          f"{np.degrees(np.arctan(n_det / 2 / (kw['r_src'] + kw['r_det']))):.1f} deg): direct fan FBP {direct:.5f}, "
           f"gridrec (rebinned) {fourier:.5f}, ratio {fourier / direct:.3f}")
     return per_slice
 

@@ -27,7 +27,7 @@ import numpy as np
 TILE_BYTES = 1 << 18
 
 
-#: blocks of fewer slices are back-projected slice by slice (the geometry per
+#: parallel-beam blocks of fewer slices are back-projected slice by slice (the geometry per
 #: slice costs less than the slice loop's overhead there)
 STACK_MIN = 2
 
