@@ -12,7 +12,7 @@
     min_size = 100              # voxels
     fill_holes = true
     phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
-    markers = "study"           # 3d: "study" (in-plane domes linked along z) | "distance" | "auto" (3D distance peaks)
+    markers = "auto"            # 3d: "auto" (3D distance peaks, an elongated object's bulges joined) | "distance" | "study"
     marker_h = 0.5              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
     neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
     in_memory_mib = 32          # a volume up to this size is one task (the in-memory pipeline); 0: always chunked
@@ -97,7 +97,7 @@ class SegmentParams(Params):
     marker_erosion: int = Field(1, ge=0, le=8, description="voxels: erosion of the objects' mask for markers")
     marker_min_size: int = Field(8, ge=1, description="voxels: smaller markers are dropped")
     markers: Literal["auto", "distance", "study"] = Field(
-        "study", description="3d watershed markers: 'distance' (peaks of the 3D distance transform, flooded on "
+        "auto", description="3d watershed markers: 'distance' (peaks of the 3D distance transform, flooded on "
         "the distance: touching blobs), 'auto' (the same, with the bulges of one elongated object joined: "
         "blobs and tubes along any axis) or 'study' (in-plane distance domes linked along z, gradient watershed)")
     marker_h: float = Field(0.5, gt=0, le=16, description="voxels ('distance', 'auto'): a distance peak must "

@@ -21,7 +21,7 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
 4. markers, one per object even where two objects touch (a blurred 1.5-voxel
    gap leaves no dip in ``v``, only a neck in ``O``), chosen by ``markers``:
 
-   * ``"auto"`` and ``"distance"``: the peaks of ``O``'s 3D
+   * ``"auto"`` (the default) and ``"distance"``: the peaks of ``O``'s 3D
      distance transform that stand ``marker_h`` voxels and ``relative_h`` of
      their height above their saddles,
      flooded on ``-distance`` inside ``O`` (:mod:`.distance`): touching blobs
@@ -31,7 +31,7 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
      and peaks further apart than ``bulge_separation`` times their sum, where
      two convex objects in contact have them about their sum apart
      (:func:`.distance.merge_lut`). Steps 5 and 6 are then not needed;
-   * ``"study"`` (the default): in each slice, the
+   * ``"study"``: in each slice, the
      in-plane distance to the background has one dome per object, and a dome
      standing ``neck_depth`` voxels above its neck seeds an in-plane watershed of
      the distance (:func:`.slicelinks.slice_regions`); regions of nearby slices are linked
@@ -106,7 +106,7 @@ class SegmentOptions:
     fragment_fraction: float = 0.2
     extent_threshold: str | float | None = "multi-otsu"
     peel_level: str = "objects"
-    markers: str = "study"
+    markers: str = "auto"
     marker_h: float = 0.5
     relative_h: float = 0.1
     distance_halo: float = 16.0

@@ -245,7 +245,9 @@ def _score(wf):
 
 
 def test_hand_64_3d_real_chain_separates_the_resolved_bones(hand_chain):
-    s = _score(_run_seg(hand_chain))
+    """The study's in-plane markers at 64^3, where the bones are 2.5 voxels thick: the distance transform
+    has no resolution left there (the default markers fuse them; see the xfail below)."""
+    s = _score(_run_seg(hand_chain, {"seg.markers": "study"}))
     assert s["scored"] and s["truth_objects"] == 5 and s["split"] == 0
     # bones 4 and 5 (truth 5, 6) lie more than 3 voxels from their neighbours: their own labels
     assert s["best_match"]["5"] != s["best_match"]["6"] and min(s["best_match"][k] for k in ("5", "6")) >= 2
@@ -255,7 +257,7 @@ def test_hand_64_3d_real_chain_separates_the_resolved_bones(hand_chain):
 
 
 def test_hand_64_2d_real_chain_reports_the_studys_merge(hand_chain):
-    s3 = _score(_run_seg(hand_chain))
+    s3 = _score(_run_seg(hand_chain, {"seg.markers": "study"}))
     s2 = _score(_run_seg(hand_chain, {"seg.mode": "2d"}))
     print(f"\nhand 64^3: 3d {s3['dice']} merged {s3['merged']}; 2d {s2['dice']} merged {s2['merged']}")
     assert s2["scored"] and s2["merged"] >= s3["merged"] and s2["merged"] >= 2

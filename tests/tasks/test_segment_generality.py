@@ -28,7 +28,7 @@ def test_sphere_packings_auto_matches_95_percent_and_no_fewer_than_snow(seed):
     from segment_families import sphere_packing
 
     volume, truth, info = sphere_packing(80, radii=(6, 10), count=30, seed=seed)
-    ours = _score(truth, segment_volume(volume, markers="auto"))
+    ours = _score(truth, segment_volume(volume))  # the default parameters (markers = "auto")
     snow = _score(truth, _snow(volume), first=1)
     assert ours["matched_fraction"] >= 0.95, (info, ours)
     assert ours["matched_fraction"] >= snow["matched_fraction"], (ours, snow)
@@ -44,31 +44,27 @@ def test_study_markers_merge_grains_stacked_along_z(seed):
     assert s["merges"] >= 3 and s["matched_fraction"] < 0.5, s
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_tilted_tube_pairs_with_a_1_5_voxel_gap_are_separated(seed):
+@pytest.mark.parametrize(("seed", "tilt"), [(0, 0), (1, 0), (3, 0), (0, 40), (1, 40)])
+def test_tube_pairs_with_a_1_5_voxel_gap_are_separated(seed, tilt):
+    """Along z and tilted, with the default parameters. Seeds 0, 1 and 3 along z are the ones whose faint
+    or noisy tubes put the lower Otsu boundary inside the tissue's peak (the extent then took the sleeve)."""
     from segment_families import textured_tubes
 
-    volume, truth, info = textured_tubes(96, count=2, gap=1.5, tilt_deg=40, seed=seed)
-    s = _score(truth, segment_volume(volume, markers="auto"))
+    volume, truth, info = textured_tubes(96, count=2, gap=1.5, tilt_deg=tilt, seed=seed)
+    s = _score(truth, segment_volume(volume))
     assert s["matched_fraction"] == 1.0 and s["merges"] == 0, (info, s)
     assert min(s["dice"].values()) >= 0.95, s
 
 
-@pytest.mark.xfail(strict=True, reason="the objects' extent (the lower of three Otsu classes of the closed volume) "
-                   "takes in part of the thin tissue sleeve: one tube of the pair is lost")
-def test_tube_pairs_along_z_are_separated():
+@pytest.mark.parametrize("seed", [0, 1, 2, 4, pytest.param(3, marks=pytest.mark.xfail(
+    strict=True, reason="the tissue lifted between the three tubes joins one tube, and its necks towards the other "
+    "two (0.71-0.74 of their peaks) then read as a shaft joining them"))])
+def test_a_bundle_of_three_tubes_is_three_objects(seed):
+    """The closing lifts the tissue between three tubes; its distance peak joins one tube, not all three."""
     from segment_families import textured_tubes
 
-    volume, truth, _ = textured_tubes(96, count=2, gap=1.5, seed=1)
-    s = _score(truth, segment_volume(volume, markers="auto"))
-    assert s["matched_fraction"] == 1.0 and min(s["dice"].values()) >= 0.95, s
-
-
-def test_a_bundle_of_three_tubes_is_three_objects():
-    from segment_families import textured_tubes
-
-    volume, truth, info = textured_tubes(96, count=3, gap=1.5, seed=0)
-    s = _score(truth, segment_volume(volume, markers="auto"))
+    volume, truth, info = textured_tubes(96, count=3, gap=1.5, seed=seed)
+    s = _score(truth, segment_volume(volume))
     assert s["matched_fraction"] == 1.0 and s["merges"] == 0, (info, s)
 
 
@@ -77,7 +73,7 @@ def test_grains_in_air_are_two_phases_and_keep_their_surfaces():
     from segment_families import sphere_packing
 
     volume, truth, _ = sphere_packing(64, radii=(6, 9), count=16, seed=3)
-    labels = segment_volume(volume, markers="auto")
+    labels = segment_volume(volume)
     assert (labels == 1).mean() < 0.01  # no envelope material: at most stray voxels between the grains
     s = _score(truth, labels)
     assert s["matched_fraction"] == 1.0 and min(s["dice"].values()) >= 0.9, s
