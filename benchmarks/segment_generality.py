@@ -69,11 +69,15 @@ def volumes(n: int, families: tuple[str, ...], seeds: int):
             for seed in range(seeds):
                 yield (f"spheres r{radii[0]}-{radii[1]}", seed, *sphere_packing(n, radii=radii, seed=seed))
     if "tubes" in families:
-        for tilt, gap, seed in ((0, 1.0, 0), (0, 1.5, 1), (0, 2.0, 2), (30, 1.5, 3), (45, 1.5, 4)):
+        for tilt in (0, 40):  # the case: pairs whose gap narrows to 1.5 voxels, along z and tilted
+            for seed in range(seeds):
+                yield (f"tubes tilt {tilt} gap 1.5", seed, *textured_tubes(n, gap=1.5, tilt_deg=tilt, seed=seed))
+        for tilt, gap, seed in ((0, 1.0, 0), (0, 2.0, 2), (30, 1.5, 3), (45, 1.5, 4)):
             yield (f"tubes tilt {tilt} gap {gap}", seed, *textured_tubes(n, gap=gap, tilt_deg=tilt, seed=seed))
     if "bundle" in families:
-        for count, seed in ((3, 0), (4, 1)):
-            yield (f"bundle of {count} gap 1.5", seed, *textured_tubes(n, count=count, gap=1.5, seed=seed))
+        for seed in range(seeds):
+            yield ("bundle of 3 gap 1.5", seed, *textured_tubes(n, count=3, gap=1.5, seed=seed))
+        yield ("bundle of 4 gap 1.5", 1, *textured_tubes(n, count=4, gap=1.5, seed=1))
     if "industrial" in families:
         for seed in range(2):
             yield ("industrial part", seed, *industrial_part(n, seed=seed))
@@ -228,13 +232,17 @@ def main(argv=None) -> None:
         sys.stdout.flush()
 
     print()
-    print("summary per family: mean matched fraction, total merges and splits, median seconds")
-    print(f"{'family':24s} {'method':16s} {'volumes':>7s} {'matched':>7s} {'merges':>6s} {'splits':>6s} {'s':>6s}")
+    print("summary per family: mean matched fraction, total merges and splits, the smallest Dice of a matched "
+          "object, median seconds")
+    print(f"{'family':24s} {'method':16s} {'volumes':>7s} {'matched':>7s} {'merges':>6s} {'splits':>6s} "
+          f"{'min Dice':>8s} {'s':>6s}")
     for (family, name), rows in summary.items():
         fails = sum(r.get("failed", False) for r in rows)
         note = f"  ({fails} failed)" if fails else ""
+        dice = [r["min_dice"] for r in rows if r.get("min_dice") is not None]
+        md = f"{min(dice):8.3f}" if dice else f"{'-':>8s}"
         print(f"{family:24s} {name:16s} {len(rows):7d} {statistics.mean(r['matched_fraction'] for r in rows):7.3f} "
-              f"{sum(r['merges'] for r in rows):6d} {sum(r['splits'] for r in rows):6d} "
+              f"{sum(r['merges'] for r in rows):6d} {sum(r['splits'] for r in rows):6d} {md} "
               f"{statistics.median(r['s'] for r in rows):6.2f}{note}")
 
 
