@@ -16,6 +16,8 @@
 
 from __future__ import annotations
 
+import uuid
+
 import dask
 import dask.array as da
 import numpy as np
@@ -62,6 +64,8 @@ def _table_task(region, *, regions, dist, markers, n, shape):
 
 #: voxels of component boxes that one flooding task holds (a larger component gets a task of its own)
 FLOOD_BATCH = 1 << 23
+#: voxels: a box this large is written as a 3D array of its own, so that each chunk reads only its part
+OWN_ARRAY = 1 << 18
 
 
 def _boxes_summary(block, lab):
@@ -82,19 +86,24 @@ def component_boxes(lab, lut: np.ndarray, k: int, chunks) -> np.ndarray:
     return box
 
 
-def _flood_batch(batch, *, dist: str, markers: str, comp: str, out: str) -> int:
-    """:func:`.kernels.distance.flood` in each component's box, written one after another to ``out`` (1-D)."""
+def _flood_batch(batch, *, dist: str, markers: str, comp: str) -> int:
+    """:func:`.kernels.distance.flood` in each component's box, written where ``batch`` says.
+
+    ``batch``: (c, lo, hi, path, at): a 3D array of the box's shape at ``path``
+    (``at`` None), or the flattened box at ``path[at:]`` (a 1-D array shared by the batch's small boxes).
+    """
     import zarr
 
     arrays = {k: zarr.open_array(v, mode="r") for k, v in (("d", dist), ("m", markers), ("c", comp))}
-    dest = zarr.open_array(out, mode="r+")
-    at = 0
-    for c, lo, hi in batch:
+    for c, lo, hi, path, at in batch:
         box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
         inside = arrays["c"][box] == c
         regions = kd.flood(arrays["d"][box], np.where(inside, arrays["m"][box], 0), inside)
-        dest[at: at + regions.size] = regions.ravel()
-        at += regions.size
+        dest = zarr.open_array(path, mode="r+")
+        if at is None:
+            dest[...] = regions
+        else:
+            dest[at: at + regions.size] = regions.ravel()
     return 1
 
 
@@ -109,12 +118,16 @@ def _assemble_block(comp_block, *, pieces, block_info=None):
         a, b = np.maximum(lo, start), np.minimum(hi, stop)
         if np.any(a >= b):
             continue
-        shape = tuple(int(x) for x in hi - lo)
-        src = zarr.open_array(path, mode="r")[at: at + int(np.prod(shape))].reshape(shape)
         mine = tuple(slice(int(x - s), int(y - s)) for x, y, s in zip(a, b, start, strict=True))
         theirs = tuple(slice(int(x - s), int(y - s)) for x, y, s in zip(a, b, lo, strict=True))
+        src = zarr.open_array(path, mode="r")
+        if at is None:
+            part = src[theirs]
+        else:
+            shape = tuple(int(x) for x in hi - lo)
+            part = src[at: at + int(np.prod(shape))].reshape(shape)[theirs]
         take = comp_block[mine] == c
-        out[mine][take] = src[theirs][take]
+        out[mine][take] = part[take]
     return out
 
 
@@ -133,23 +146,31 @@ def flood(dist: da.Array, markers: da.Array, mask: da.Array, ex: Executor) -> da
     comp = ex.persist("flood-components", lab.lookup(lut))
     box = component_boxes(lab, lut, k, mask.chunks)
     paths = {"dist": ex.path_of(dist), "markers": ex.path_of(markers), "comp": ex.path_of(comp)}
-    batches, pieces, tasks = [[]], [], []
+    batches: list[list[tuple]] = [[]]
     held = 0
     for c in range(1, k + 1):
         size = int(np.prod(box[c, 1] - box[c, 0]))
         if batches[-1] and held + size > FLOOD_BATCH:
             batches.append([])
             held = 0
-        batches[-1].append((c, box[c, 0], box[c, 1]))
+        batches[-1].append((c, box[c, 0], box[c, 1], size))
         held += size
+    pieces, tasks = [], []
     for i, batch in enumerate(b for b in batches if b):
-        total = sum(int(np.prod(hi - lo)) for _, lo, hi in batch)
-        out = ex.create(f"flood-{i}", (total,), (min(total, 1 << 20),), np.int64)
+        small = sum(size for *_, size in batch if size < OWN_ARRAY)
+        shared = ex.create(f"flood-{i}", (small,), (min(small, 1 << 20),), np.int64) if small else None
         at = 0
-        for c, lo, hi in batch:
-            pieces.append((c, lo, hi, out, at))
-            at += int(np.prod(hi - lo))
-        tasks.append(dask.delayed(_flood_batch)(batch, **paths, out=out, dask_key_name=f"distance-flood-{i}-{out[-13:-5]}"))
+        mine = []
+        for c, lo, hi, size in batch:
+            if size >= OWN_ARRAY:
+                shape = tuple(int(x) for x in hi - lo)
+                mine.append((c, lo, hi, ex.create(f"flood-{i}-{c}", shape, tuple(min(x, 64) for x in shape),
+                                                  np.int64), None))
+            else:
+                mine.append((c, lo, hi, shared, at))
+                at += size
+        pieces += mine
+        tasks.append(dask.delayed(_flood_batch)(mine, **paths, dask_key_name=f"distance-flood-{i}-{uuid.uuid4().hex[:8]}"))
     ex.compute(tasks)
     regions = comp.map_blocks(_assemble_block, pieces=pieces, dtype=np.int64)
     return ex.persist("distance-flood", regions)

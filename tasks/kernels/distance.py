@@ -244,7 +244,7 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
 
     1. A region that is no peak of its own goes to **one** neighbour: the
        higher one across its highest saddle (ties: the higher peak, then the
-       lower number), as a flooding from that pass would take it. It is no
+       marker's centroid in (z, y, x) order), as a flooding from that pass would take it. It is no
        peak of its own beside a higher neighbour when its marker's centroid
        lies within that neighbour's inscribed ball (two summits of one blob),
        or when it stands less than ``relative_h`` of its height above the
@@ -278,11 +278,14 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
     # 1. each region that is no peak of its own points to one higher neighbour
     up = np.arange(n + 1)
     best: dict[int, tuple] = {}
+    def rank(i):  # the higher peak; between equal peaks, the marker further along z, y, x (not the numbering,
+        return (peaks[i, 0], *centre[i])  # which differs between chunkings)
+
     for a, b, saddle in pairs:
-        lo, hi = (a, b) if (peaks[a, 0], -a) < (peaks[b, 0], -b) else (b, a)
+        lo, hi = (a, b) if rank(a) < rank(b) else (b, a)
         inside = np.linalg.norm(centre[a] - centre[b]) < peaks[hi, 0]
         if inside or saddle >= (1.0 - relative_h) * peaks[lo, 0]:
-            key = (saddle, peaks[hi, 0], -hi)
+            key = (saddle, *rank(hi))
             if lo not in best or key > best[lo]:
                 best[lo], up[lo] = key, hi
     top = np.arange(n + 1)
