@@ -95,11 +95,14 @@ def _flood_batch(batch, *, dist: str, markers: str, comp: str) -> int:
     import zarr
 
     arrays = {k: zarr.open_array(v, mode="r") for k, v in (("d", dist), ("m", markers), ("c", comp))}
+    opened: dict[str, object] = {}
     for c, lo, hi, path, at in batch:
         box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
         inside = arrays["c"][box] == c
         regions = kd.flood(arrays["d"][box], np.where(inside, arrays["m"][box], 0), inside)
-        dest = zarr.open_array(path, mode="r+")
+        if path not in opened:  # the batch's small boxes share one array
+            opened[path] = zarr.open_array(path, mode="r+")
+        dest = opened[path]
         if at is None:
             dest[...] = regions
         else:
@@ -114,13 +117,16 @@ def _assemble_block(comp_block, *, pieces, block_info=None):
     loc = block_info[0]["array-location"]
     start, stop = np.array([a for a, _ in loc]), np.array([b for _, b in loc])
     out = np.zeros(comp_block.shape, dtype=np.int64)
+    opened: dict[str, object] = {}
     for c, lo, hi, path, at in pieces:
         a, b = np.maximum(lo, start), np.minimum(hi, stop)
         if np.any(a >= b):
             continue
         mine = tuple(slice(int(x - s), int(y - s)) for x, y, s in zip(a, b, start, strict=True))
         theirs = tuple(slice(int(x - s), int(y - s)) for x, y, s in zip(a, b, lo, strict=True))
-        src = zarr.open_array(path, mode="r")
+        if path not in opened:
+            opened[path] = zarr.open_array(path, mode="r")
+        src = opened[path]
         if at is None:
             part = src[theirs]
         else:
