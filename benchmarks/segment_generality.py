@@ -79,7 +79,7 @@ def volumes(n: int, families: tuple[str, ...], seeds: int):
             yield ("bundle of 3 gap 1.5", seed, *textured_tubes(n, count=3, gap=1.5, seed=seed))
         yield ("bundle of 4 gap 1.5", 1, *textured_tubes(n, count=4, gap=1.5, seed=1))
     if "industrial" in families:
-        for seed in range(2):
+        for seed in range(seeds):
             yield ("industrial part", seed, *industrial_part(n, seed=seed))
 
 

@@ -82,10 +82,12 @@ class SegmentParams(Params):
         "the objects' extent, cavities filled by the reconstruction included; within 2 voxels of the envelope, "
         "voxels below 'threshold' are then peeled off: 'multi-otsu' (the lower of three classes), 'otsu', "
         "'valley', a number in 1/mm, or 'none' (the extent is the objects' threshold)")
-    peel_level: Literal["objects", "local"] = Field(
-        "objects", description="3d watershed: the level under which surface voxels are peeled: 'objects' (the "
-        "objects' threshold, the half height between tissue and bone) or 'local' (per object, half way between "
-        "its plateau and the envelope's material: for dense, thick objects such as a metal insert)")
+    peel_level: Literal["auto", "objects", "local"] = Field(
+        "auto", description="3d watershed: the level under which surface voxels are peeled: 'objects' (the "
+        "objects' threshold, the half height between tissue and bone), 'local' (per object, half way between "
+        "its plateau and the envelope's material: for dense, thick objects such as a metal insert) or 'auto' "
+        "(per object: 'local' for a solid object, whose median is near its plateau, 'objects' for a shell "
+        "round a darker core, such as a bone's cortex round its marrow)")
     phases: Literal["auto", 2, 3] = Field(
         "auto", description="materials in the volume: 3 (air, an envelope such as tissue or a part, the dense "
         "objects), 2 (grains in air: no envelope; 'multi-otsu' thresholds become the objects' Otsu threshold) "

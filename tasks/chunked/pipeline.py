@@ -57,14 +57,22 @@ def _label_hist_block(regions, volume, *, edges, n):
 
 
 def local_levels(regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
-                 ex: Executor) -> np.ndarray:
-    """Chunked :func:`.watershed.local_levels`: per-label histograms and the envelope's outside the objects."""
+                 ex: Executor, *, kind: str = "local", t_obj: float = 0.0) -> np.ndarray:
+    """Chunked :func:`.watershed.peel_levels` (``kind``): per-label histograms and the envelope's outside the
+    objects."""
     nb = len(edges) - 1
     parts = da.map_blocks(_label_hist_block, regions, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
                           chunks=(1, 1, 1, n + 1, nb))
-    (hist,) = ex.compute([parts.sum(axis=(0, 1, 2))])
+    inner = da.map_overlap(_interior_block, regions, env, depth=ws.PEEL_DEPTH, boundary="none", dtype=np.int64)
+    inside = da.map_blocks(_label_hist_block, inner, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
+                           chunks=(1, 1, 1, n + 1, nb))
+    hist, inside = ex.compute([parts.sum(axis=(0, 1, 2)), inside.sum(axis=(0, 1, 2))])
     outside = histogram(volume, edges, ex, where=env & (regions == 0))
-    return ws.local_levels(np.asarray(hist), outside, edges)
+    return ws.peel_levels(kind, np.asarray(hist), np.asarray(inside), outside, edges, t_obj)
+
+
+def _interior_block(regions, envelope):
+    return ws.interior(regions, envelope)
 
 
 def _peel_block(regions, volume, envelope, *, level):
@@ -169,8 +177,8 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         if ws.method_uses_watershed(opts):
             if t_ext is not None:
                 level = t_obj
-                if opts.peel_level == "local":
-                    level = local_levels(regions, volume, env, edges, k, ex)
+                if opts.peel_level != "objects":
+                    level = local_levels(regions, volume, env, edges, k, ex, kind=opts.peel_level, t_obj=t_obj)
                     info.extra["peel_levels"] = level[1:].tolist()
                 peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=ws.PEEL_DEPTH,
                                                              boundary="none", dtype=np.int64, level=level))

@@ -52,7 +52,14 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    way between its plateau (the upper quartile of its voxels) and the
    envelope's material (the median outside the objects)
    (:func:`local_levels`): for dense, thick objects, such as a steel insert
-   whose beam-hardened plateau spans far more than the three classes' split;
+   whose beam-hardened plateau spans far more than the three classes' split.
+   ``peel_level="auto"`` (the default) decides per object: a **solid**
+   object, whose median voxel lies at least ``SOLID_FRACTION`` of the way
+   from the envelope's material to its upper decile, holds its plateau
+   inside, so its surface is a step edge and its level the half height to
+   that plateau; a shell round a darker core (a cortex round marrow) never
+   shows its plateau through the blur, and keeps ``t_obj``
+   (:func:`auto_levels`);
 8. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
@@ -105,7 +112,7 @@ class SegmentOptions:
     neck_depth: float = 1.0
     fragment_fraction: float = 0.2
     extent_threshold: str | float | None = "multi-otsu"
-    peel_level: str = "objects"
+    peel_level: str = "auto"
     markers: str = "auto"
     marker_h: float = 0.5
     relative_h: float = 0.1
@@ -353,10 +360,11 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
             regions = watershed(grad, markers, obj, mode=mode)
         if t_ext is not None:
             level = t_obj
-            if opts.peel_level == "local":
+            if opts.peel_level != "objects":
                 n = int(regions.max())
-                level = local_levels(label_histograms(regions, v, edges, n=n),
-                                     thresholds.histogram(v, edges, where=env & (regions == 0)), edges)
+                level = peel_levels(opts.peel_level, label_histograms(regions, v, edges, n=n),
+                                    label_histograms(interior(regions, env), v, edges, n=n),
+                                    thresholds.histogram(v, edges, where=env & (regions == 0)), edges, t_obj)
                 info.extra["peel_levels"] = level[1:].tolist()
             regions = drop_fragments(peel(regions, v, env, level=level), min_size=opts.min_size)
         if mode == "2d":
@@ -452,6 +460,57 @@ def local_levels(label_hist: np.ndarray, outside_hist: np.ndarray, edges: np.nda
     return out
 
 
+#: an object is solid when its inside's median lies this far from the envelope's material towards its upper decile
+SOLID_FRACTION = 0.8
+#: ... and this fraction of its voxels lie beyond the peel's reach (it is thicker than its blurred rim)
+SOLID_INSIDE = 1 / 3
+
+
+def solid_objects(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray,
+                  edges: np.ndarray) -> np.ndarray:
+    """(n + 1,) bool: the objects thicker than their blurred rim whose inside is their plateau.
+
+    ``inside_hist`` holds each object's voxels beyond the peel's reach
+    (:func:`interior`), ``label_hist`` all of them. An object is solid when
+    at least ``SOLID_INSIDE`` of its voxels are inside (an object not much
+    thicker than the blur never shows its plateau), and the inside's median
+    lies at least ``SOLID_FRACTION`` of the way from the envelope's median
+    (outside the objects) to the inside's upper decile. A metal insert or a
+    pin is its plateau there; a shell round a darker core (a cortex round
+    marrow) has its median far below its upper decile. Row 0 and empty
+    labels are False.
+    """
+    low = _quantile(outside_hist, edges, 0.5)
+    out = np.zeros(len(inside_hist), dtype=bool)
+    for lab in range(1, len(inside_hist)):
+        if inside_hist[lab].sum() >= SOLID_INSIDE * label_hist[lab].sum() > 0 and np.isfinite(low):
+            q50, q90 = _quantile(inside_hist[lab], edges, 0.5), _quantile(inside_hist[lab], edges, 0.9)
+            out[lab] = q90 > low and q50 - low >= SOLID_FRACTION * (q90 - low)
+    return out
+
+
+def auto_levels(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray,
+                t_obj: float) -> np.ndarray:
+    """Each object's surface level for ``peel_level = "auto"``: :func:`local_levels` for the
+    :func:`solid_objects`, ``t_obj`` for the others (row 0 and empty labels: ``-inf``)."""
+    solid = solid_objects(label_hist, inside_hist, outside_hist, edges)
+    out = np.where(solid, local_levels(label_hist, outside_hist, edges), t_obj)
+    out[0] = -np.inf
+    out[np.asarray(label_hist).sum(axis=1) == 0] = -np.inf
+    return out
+
+
+def peel_levels(kind: str, label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray,
+                edges: np.ndarray, t_obj: float) -> np.ndarray:
+    """The per-object levels of ``peel_level = kind`` (``"local"`` or ``"auto"``); ``inside_hist``: the
+    :func:`label_histograms` of :func:`interior`."""
+    if kind == "local":
+        return local_levels(label_hist, outside_hist, edges)
+    if kind == "auto":
+        return auto_levels(label_hist, inside_hist, outside_hist, edges, t_obj)
+    raise ValueError(f"peel_level {kind!r}: must be 'objects', 'local' or 'auto'")
+
+
 def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level,
          depth: int = PEEL_DEPTH) -> np.ndarray:
     """Drop the objects' voxels within ``depth`` voxels (6-connected) of the envelope where ``volume < level``.
@@ -472,10 +531,19 @@ def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level
     level : a float, or an array indexed by label (:func:`local_levels`)
     """
     obj = regions > 0
-    near = ndi.binary_dilation(envelope & ~obj, structure=ndi.generate_binary_structure(3, 1), iterations=depth)
+    near = _near_envelope(obj, envelope, depth)
     if not np.isscalar(level):
         level = np.asarray(level)[regions]
     return np.where(obj & near & (volume < level), 0, regions)
+
+
+def _near_envelope(obj: np.ndarray, envelope: np.ndarray, depth: int) -> np.ndarray:
+    return ndi.binary_dilation(envelope & ~obj, structure=ndi.generate_binary_structure(3, 1), iterations=depth)
+
+
+def interior(regions: np.ndarray, envelope: np.ndarray, *, depth: int = PEEL_DEPTH) -> np.ndarray:
+    """``regions`` beyond the reach of :func:`peel` (more than ``depth`` voxels from the envelope), 0 elsewhere."""
+    return np.where(_near_envelope(regions > 0, envelope, depth), 0, regions)
 
 
 def drop_fragments(regions: np.ndarray, *, min_size: int) -> np.ndarray:

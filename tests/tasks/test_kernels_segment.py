@@ -134,9 +134,10 @@ def test_chunked_pipeline_matches_one_chunk(ex, name, mode):
 RING_MARKERS = "study"
 
 
-def test_chunked_local_peel_levels_match_one_chunk(ex):
+@pytest.mark.parametrize("peel_level", ["local", "auto"])
+def test_chunked_local_peel_levels_match_one_chunk(ex, peel_level):
     v, truth = part_like(48)
-    opts = ws.SegmentOptions(peel_level="local", markers=RING_MARKERS)
+    opts = ws.SegmentOptions(peel_level=peel_level, markers=RING_MARKERS)
     ref, info = ws.segment_array(v, opts)
     lab, cinfo = chunked.segment(da.from_array(v, chunks=24), ex, opts)
     assert cinfo.extra["peel_levels"] == info.extra["peel_levels"]
@@ -161,6 +162,30 @@ def test_local_levels_are_half_way_to_each_plateau():
     assert levels[0] == -np.inf
     out = ws.peel(regions, volume, np.ones(regions.shape, bool), level=levels)
     assert (out[:, 6, :2] == 0).all() and (out[:, 6, 2:] == 2).all() and (out[:, :3] == 1).all()
+
+
+def test_auto_peel_levels_are_local_for_solid_objects_only():
+    """A solid block gets its own half height; a shell round a darker core and an object no thicker than its
+    rim keep the objects' threshold."""
+    edges = np.linspace(0.0, 1.0, 101)
+    regions = np.zeros((24, 24, 40), np.int64)
+    volume = np.full(regions.shape, 0.1)  # the envelope's material
+    regions[4:20, 4:20, 2:18] = 1  # solid: its plateau 0.9 inside
+    volume[4:20, 4:20, 2:18] = 0.9
+    regions[4:20, 4:20, 20:36] = 2  # a shell (0.9) round a core as dark as the envelope
+    volume[4:20, 4:20, 20:36] = 0.9
+    volume[7:17, 7:17, 23:33] = 0.15
+    regions[10:13, 10:13, 37:40] = 3  # 3 voxels thick: nothing lies beyond the peel's reach
+    volume[10:13, 10:13, 37:40] = 0.9
+    env = np.ones(regions.shape, bool)
+    hist = ws.label_histograms(regions, volume, edges, n=3)
+    inside = ws.label_histograms(ws.interior(regions, env), volume, edges, n=3)
+    outside = thresholds.histogram(volume, edges, where=regions == 0)
+    assert ws.solid_objects(hist, inside, outside, edges).tolist() == [False, True, False, False]
+    levels = ws.peel_levels("auto", hist, inside, outside, edges, 0.7)
+    np.testing.assert_allclose(levels[1:], [0.505, 0.7, 0.7], atol=1e-9)
+    assert levels[0] == -np.inf
+    assert (ws.interior(regions, env)[4:6, 4:20, 2:18] == 0).all()  # the peel's two voxels
 
 
 def test_thin_slabs_give_the_same_markers(ex, monkeypatch):

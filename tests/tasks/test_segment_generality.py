@@ -77,3 +77,15 @@ def test_grains_in_air_are_two_phases_and_keep_their_surfaces():
     assert (labels == 1).mean() < 0.01  # no envelope material: at most stray voxels between the grains
     s = _score(truth, labels)
     assert s["matched_fraction"] == 1.0 and min(s["dice"].values()) >= 0.9, s
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_industrial_parts_keep_their_pins_with_the_defaults(seed):
+    """The pins are solid (their inside is their plateau), so peel_level = "auto" sets each one's surface at half
+    its own height: Dice 0.977-0.991 over these seeds, where the objects' threshold gave 0.87."""
+    from segment_families import industrial_part
+
+    volume, truth, info = industrial_part(96, seed=seed)
+    s = _score(truth, segment_volume(volume))
+    assert s["matched_fraction"] == 1.0 and s["merges"] == 0 and s["splits"] == 0, (info, s)
+    assert min(s["dice"].values()) >= 0.97, (info, s)
