@@ -40,6 +40,7 @@ def phantom(n: int) -> np.ndarray:
 
 
 def skimage_pipeline(v: np.ndarray) -> np.ndarray:
+    from ctflow.tasks.kernels import peel as pl
     from ctflow.tasks.kernels import thresholds
     from ctflow.tasks.kernels import watershed as ws
     from scipy import ndimage as ndi
@@ -60,7 +61,7 @@ def skimage_pipeline(v: np.ndarray) -> np.ndarray:
     markers = ws.markers_3d(obj, ws.SegmentOptions())  # in-plane distance ridges linked along z (scipy, skimage)
     grad = ndi.maximum_filter(v, size=3) - ndi.minimum_filter(v, size=3)
     regions = watershed(grad, markers, mask=obj)
-    regions = ws.peel(regions, v, env, level=t_obj)  # surfaces at the half height
+    regions = pl.peel(regions, v, env, level=t_obj)  # surfaces at the half height
     return np.where(regions > 0, regions + 1, env).astype(np.uint32)
 
 

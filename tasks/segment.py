@@ -319,7 +319,7 @@ def run(ctx: StageContext):
         "method": p.method,
         "corrected": p.corrections.any(),
     }
-    for key, name in (("t_extent", "threshold_extent"), ("peel_levels", "peel_levels")):
+    for key, name in (("t_extent", "threshold_extent"), ("t_core", "threshold_core"), ("peel_levels", "peel_levels")):
         if info.extra.get(key) is not None:
             metrics[name] = info.extra[key]
     metrics["score"] = _scores(ctx, written, int(max(r["label"] for r in rows)))

@@ -183,16 +183,19 @@ def flood(dist: da.Array, markers: da.Array, mask: da.Array, ex: Executor) -> da
 
 
 def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge: bool, neck_ratio: float,
-                     separation: float, relative_h: float = 0.1, spacing=None) -> tuple[da.Array, int, int]:
-    """Chunked :func:`.kernels.distance.distance_regions` on the persisted objects' mask ``obj``.
+                     separation: float, relative_h: float = 0.1, spacing=None,
+                     core: da.Array | None = None) -> tuple[da.Array, int, int]:
+    """Chunked :func:`.kernels.distance.distance_regions` on the persisted objects' mask ``obj`` (the distance
+    map taken on ``core & obj`` where a core is given).
 
     Returns
     -------
     (regions, n_markers, k): int64 regions 1..k (persisted, in ``obj``'s chunks), the markers, k
     """
     depth = kd.halo(cap, spacing)
-    dist = ex.persist("distance", da.map_overlap(_distance_block, obj, depth=depth, boundary="none",
-                                                  dtype=np.float32, cap=float(cap), spacing=spacing))
+    dist = ex.persist("distance", da.map_overlap(_distance_block, obj if core is None else core & obj, depth=depth,
+                                                  boundary="none", dtype=np.float32, cap=float(cap),
+                                                  spacing=spacing))
     negative = ex.persist("neg-distance", -dist)
     low, _ = reconstruct_by_erosion((np.float32(h) - dist).astype(np.float32), negative, ex, mode="3d")
     # read from the reconstruction's buffers as they are (each read twice: a copy would cost a pass)

@@ -12,6 +12,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from ..kernels import morphology, thresholds
+from ..kernels import peel as pl
 from ..kernels import watershed as ws
 from .distance import distance_regions
 from .executor import Executor
@@ -53,7 +54,7 @@ def _recon_2d(volume, *, radius):
 
 
 def _label_hist_block(regions, volume, *, edges, n):
-    return ws.label_histograms(regions, volume, edges, n=n)[None, None, None]
+    return pl.label_histograms(regions, volume, edges, n=n)[None, None, None]
 
 
 def local_levels(regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
@@ -63,20 +64,20 @@ def local_levels(regions: da.Array, volume: da.Array, env: da.Array, edges: np.n
     nb = len(edges) - 1
     parts = da.map_blocks(_label_hist_block, regions, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
                           chunks=(1, 1, 1, n + 1, nb))
-    inner = da.map_overlap(_interior_block, regions, env, depth=ws.PEEL_DEPTH, boundary="none", dtype=np.int64)
+    inner = da.map_overlap(_interior_block, regions, env, depth=pl.PEEL_DEPTH, boundary="none", dtype=np.int64)
     inside = da.map_blocks(_label_hist_block, inner, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
                            chunks=(1, 1, 1, n + 1, nb))
     hist, inside = ex.compute([parts.sum(axis=(0, 1, 2)), inside.sum(axis=(0, 1, 2))])
     outside = histogram(volume, edges, ex, where=env & (regions == 0))
-    return ws.peel_levels(kind, np.asarray(hist), np.asarray(inside), outside, edges, t_obj)
+    return pl.peel_levels(kind, np.asarray(hist), np.asarray(inside), outside, edges, t_obj)
 
 
 def _interior_block(regions, envelope):
-    return ws.interior(regions, envelope)
+    return pl.interior(regions, envelope)
 
 
 def _peel_block(regions, volume, envelope, *, level):
-    return ws.peel(regions, volume, envelope, level=level)
+    return pl.peel(regions, volume, envelope, level=level)
 
 
 def _final_block(regions, env, *, lut):
@@ -167,10 +168,15 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts) and opts.markers != "study":
+            core = None
+            if n_phases == 2:  # the grains' core (:func:`.watershed.core_level`)
+                info.extra["t_core"] = t_core = ws.core_level(before, edges, t_obj)
+                core = obj & (volume > t_core)
+                core = ex.persist("core", fill_holes(core, ex, mode=mode) if opts.fill_holes else core)
             regions, info.n_markers, k = distance_regions(
                 obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
-                spacing=opts.spacing)
+                spacing=opts.spacing, core=core)
         elif ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
@@ -180,7 +186,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 if opts.peel_level != "objects":
                     level = local_levels(regions, volume, env, edges, k, ex, kind=opts.peel_level, t_obj=t_obj)
                     info.extra["peel_levels"] = level[1:].tolist()
-                peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=ws.PEEL_DEPTH,
+                peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=pl.PEEL_DEPTH,
                                                              boundary="none", dtype=np.int64, level=level))
                 regions, region_sizes = drop_fragments(peeled, ex, min_size=opts.min_size)
                 region_sizes = np.pad(region_sizes, (0, max(0, k + 1 - len(region_sizes))))[: k + 1]

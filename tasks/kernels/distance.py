@@ -325,8 +325,8 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
 
 
 def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, neck_ratio: float,
-                     separation: float, relative_h: float = 0.1,
-                     spacing: Sequence[float] | None = None) -> tuple[np.ndarray, int, int]:
+                     separation: float, relative_h: float = 0.1, spacing: Sequence[float] | None = None,
+                     core: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
     """Steps 1–4 on one array: (regions int64 1..k, the number of markers, k).
 
     Parameters
@@ -334,9 +334,11 @@ def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, 
     objects : (Z, Y, X) bool ndarray, the objects' mask
     h, cap : voxels (see the module docstring)
     merge : join the bulges of one object too (``markers = "auto"``)
+    core : (Z, Y, X) bool ndarray within ``objects``: the distance map is taken on it instead (the flood
+        still fills ``objects``), where the blur has filled the necks between touching objects
     """
     obj = np.asarray(objects, dtype=bool)
-    dist = distance_map(obj, cap=cap, spacing=spacing)
+    dist = distance_map(obj if core is None else np.asarray(core, dtype=bool) & obj, cap=cap, spacing=spacing)
     markers, n = peak_markers(dist, h=h)
     regions = flood(dist, markers, obj)
     if n < 2:

@@ -30,7 +30,15 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
      (a flared bone end): a saddle at least ``neck_ratio`` of the lower peak,
      and peaks further apart than ``bulge_separation`` times their sum, where
      two convex objects in contact have them about their sum apart
-     (:func:`.distance.merge_lut`). Steps 5 and 6 are then not needed;
+     (:func:`.distance.merge_lut`). Steps 5 and 6 are then not needed.
+     In two phases (grains in air) the distance transform is taken on the
+     grains' *core* instead, ``O & (v > t_core)`` with holes filled, where
+     ``t_core`` lies ``CORE_FRACTION`` of the way from the air's level to the
+     grains' (:func:`core_level`): the blur fills the neck between two
+     touching grains up to about half height, and a small grain beside a
+     larger one then has no distance peak of its own in ``O``. The flood
+     still fills ``O``. In three phases ``O`` is an extent whose inside (the
+     marrow that step 1 lifted) is no plateau, and its own transform stands;
    * ``"study"``: in each slice, the
      in-plane distance to the background has one dome per object, and a dome
      standing ``neck_depth`` voxels above its neck seeds an in-plane watershed of
@@ -51,7 +59,7 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    With ``peel_level="local"`` each object has its own level instead, half
    way between its plateau (the upper quartile of its voxels) and the
    envelope's material (the median outside the objects)
-   (:func:`local_levels`): for dense, thick objects, such as a steel insert
+   (:func:`.peel.local_levels`): for dense, thick objects, such as a steel insert
    whose beam-hardened plateau spans far more than the three classes' split.
    ``peel_level="auto"`` (the default) decides per object: a **solid**
    object, whose median voxel lies at least ``SOLID_FRACTION`` of the way
@@ -59,7 +67,7 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    inside, so its surface is a step edge and its level the half height to
    that plateau; a shell round a darker core (a cortex round marrow) never
    shows its plateau through the blur, and keeps ``t_obj``
-   (:func:`auto_levels`);
+   (:func:`.peel.auto_levels`);
 8. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
@@ -81,6 +89,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from . import distance, morphology, thresholds
+from .peel import drop_fragments, histogram_quantile, interior, label_histograms, peel, peel_levels
 from .slicelinks import (
     FULL_2D,
     absorb_lut,
@@ -345,10 +354,14 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     info.extra["objects_voxels"] = int((obj & (grey > t_obj)).sum())
     if method_uses_watershed(opts):
         if mode == "3d" and opts.markers != "study":
+            core = None
+            if n_phases == 2:  # the grains' core: their necks open again
+                info.extra["t_core"] = t_core = core_level(before, edges, t_obj)
+                core = morphology.fill_holes(obj & (v > t_core), mode=mode) if opts.fill_holes else obj & (v > t_core)
             regions, info.n_markers, _ = distance.distance_regions(
                 obj, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
-                spacing=opts.spacing)
+                spacing=opts.spacing, core=core)
         else:
             if mode == "2d":
                 markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
@@ -375,6 +388,29 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     labels = lut[regions]
     labels = np.where(labels > 0, labels, np.where(env, 1, 0)).astype(np.uint32)
     return labels, info
+
+
+#: two phases: a grain's core reaches this fraction of the way from the air's level to the grains'
+CORE_FRACTION = 0.8
+
+
+def core_level(hist: np.ndarray, edges: np.ndarray, t: float) -> float:
+    """The grains' core level in a two-phase volume: ``a + CORE_FRACTION (b - a)``, where ``a`` and ``b``
+    are the medians of the volume's histogram ``hist`` under and over the threshold ``t``.
+
+    The blur fills the neck between two touching grains up to about half
+    height, so the distance transform of the thresholded mask has no saddle
+    there, and a small grain beside a larger one no peak of its own. Inside
+    the grains the volume is their plateau; their cores, the voxels near it,
+    hold the necks open.
+    """
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    counts = np.asarray(hist)
+    a = histogram_quantile(np.where(centres <= t, counts, 0), edges, 0.5)
+    b = histogram_quantile(np.where(centres > t, counts, 0), edges, 0.5)
+    if not (np.isfinite(a) and np.isfinite(b)) or b <= t:
+        return float(t)
+    return float(a + CORE_FRACTION * (b - a))
 
 
 def extent_level(opts: SegmentOptions, after: np.ndarray, edges: np.ndarray, t_obj: float) -> float | None:
@@ -413,153 +449,6 @@ def fill_slices(extent: np.ndarray, envelope: np.ndarray) -> np.ndarray:
     lab, _ = components(holes, mode="2d")
     airy = np.unique(lab[holes & ~envelope])
     return extent | (holes & ~np.isin(lab, airy[airy > 0]))
-
-
-#: voxels: how deep :func:`peel` reaches into the objects from the envelope
-PEEL_DEPTH = 2
-
-
-def label_histograms(regions: np.ndarray, volume: np.ndarray, edges: np.ndarray, *, n: int) -> np.ndarray:
-    """(n + 1, B) counts of ``volume`` in the bins ``edges`` for each label 0..n of ``regions``."""
-    nb = len(edges) - 1
-    b = np.clip(np.searchsorted(edges, np.asarray(volume).ravel(), side="right") - 1, 0, nb - 1)
-    r = np.asarray(regions).ravel().astype(np.int64)
-    return np.bincount(r * nb + b, minlength=(n + 1) * nb).reshape(n + 1, nb)
-
-
-def _quantile(counts: np.ndarray, edges: np.ndarray, q: float) -> float:
-    c = np.cumsum(counts)
-    if c[-1] == 0:
-        return float("nan")
-    i = int(np.searchsorted(c, q * c[-1]))
-    return float(0.5 * (edges[i] + edges[i + 1]))
-
-
-PEEL_QUANTILE = 0.75
-
-
-def local_levels(label_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray, *,
-                 quantile: float = PEEL_QUANTILE) -> np.ndarray:
-    """Each object's surface level: half way between its plateau and the envelope's material.
-
-    Parameters
-    ----------
-    label_hist : (n + 1, B) :func:`label_histograms` of the objects (row 0 is ignored)
-    outside_hist : (B,) the volume's histogram inside the envelope and outside the objects
-    edges : (B + 1,) the bins
-
-    Returns
-    -------
-    (n + 1,) float: ``level[label]``; row 0 and empty labels get ``-inf`` (nothing peeled)
-    """
-    low = _quantile(outside_hist, edges, 0.5)
-    out = np.full(len(label_hist), -np.inf)
-    for lab in range(1, len(label_hist)):
-        if label_hist[lab].sum() and np.isfinite(low):
-            out[lab] = 0.5 * (_quantile(label_hist[lab], edges, quantile) + low)
-    return out
-
-
-#: an object is solid when its inside's median lies this far from the envelope's material towards its upper decile
-SOLID_FRACTION = 0.8
-#: ... and this fraction of its voxels lie beyond the peel's reach (it is thicker than its blurred rim)
-SOLID_INSIDE = 1 / 3
-
-
-def solid_objects(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray,
-                  edges: np.ndarray) -> np.ndarray:
-    """(n + 1,) bool: the objects thicker than their blurred rim whose inside is their plateau.
-
-    ``inside_hist`` holds each object's voxels beyond the peel's reach
-    (:func:`interior`), ``label_hist`` all of them. An object is solid when
-    at least ``SOLID_INSIDE`` of its voxels are inside (an object not much
-    thicker than the blur never shows its plateau), and the inside's median
-    lies at least ``SOLID_FRACTION`` of the way from the envelope's median
-    (outside the objects) to the inside's upper decile. A metal insert or a
-    pin is its plateau there; a shell round a darker core (a cortex round
-    marrow) has its median far below its upper decile. Row 0 and empty
-    labels are False.
-    """
-    low = _quantile(outside_hist, edges, 0.5)
-    out = np.zeros(len(inside_hist), dtype=bool)
-    for lab in range(1, len(inside_hist)):
-        if inside_hist[lab].sum() >= SOLID_INSIDE * label_hist[lab].sum() > 0 and np.isfinite(low):
-            q50, q90 = _quantile(inside_hist[lab], edges, 0.5), _quantile(inside_hist[lab], edges, 0.9)
-            out[lab] = q90 > low and q50 - low >= SOLID_FRACTION * (q90 - low)
-    return out
-
-
-def auto_levels(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray,
-                t_obj: float) -> np.ndarray:
-    """Each object's surface level for ``peel_level = "auto"``: :func:`local_levels` for the
-    :func:`solid_objects`, ``t_obj`` for the others (row 0 and empty labels: ``-inf``)."""
-    solid = solid_objects(label_hist, inside_hist, outside_hist, edges)
-    out = np.where(solid, local_levels(label_hist, outside_hist, edges), t_obj)
-    out[0] = -np.inf
-    out[np.asarray(label_hist).sum(axis=1) == 0] = -np.inf
-    return out
-
-
-def peel_levels(kind: str, label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray,
-                edges: np.ndarray, t_obj: float) -> np.ndarray:
-    """The per-object levels of ``peel_level = kind`` (``"local"`` or ``"auto"``); ``inside_hist``: the
-    :func:`label_histograms` of :func:`interior`."""
-    if kind == "local":
-        return local_levels(label_hist, outside_hist, edges)
-    if kind == "auto":
-        return auto_levels(label_hist, inside_hist, outside_hist, edges, t_obj)
-    raise ValueError(f"peel_level {kind!r}: must be 'objects', 'local' or 'auto'")
-
-
-def peel(regions: np.ndarray, volume: np.ndarray, envelope: np.ndarray, *, level,
-         depth: int = PEEL_DEPTH) -> np.ndarray:
-    """Drop the objects' voxels within ``depth`` voxels (6-connected) of the envelope where ``volume < level``.
-
-    The objects' extent comes from the lower threshold, which takes in the
-    cavities that the reconstruction filled, but at a blurred surface it
-    also takes the partial-volume voxels outside it. Near the envelope
-    (tissue around a bone, metal around an insert) a voxel belongs to the
-    object when it reaches the objects' threshold ``level``, the half height
-    between the two classes. Surfaces towards air, where the half height is
-    lower, and between two objects are kept; deeper voxels (marrow) too.
-
-    Parameters
-    ----------
-    regions : (Z, Y, X) int labels, 0 outside the objects
-    volume : (Z, Y, X) float, the attenuation
-    envelope : (Z, Y, X) bool
-    level : a float, or an array indexed by label (:func:`local_levels`)
-    """
-    obj = regions > 0
-    near = _near_envelope(obj, envelope, depth)
-    if not np.isscalar(level):
-        level = np.asarray(level)[regions]
-    return np.where(obj & near & (volume < level), 0, regions)
-
-
-def _near_envelope(obj: np.ndarray, envelope: np.ndarray, depth: int) -> np.ndarray:
-    return ndi.binary_dilation(envelope & ~obj, structure=ndi.generate_binary_structure(3, 1), iterations=depth)
-
-
-def interior(regions: np.ndarray, envelope: np.ndarray, *, depth: int = PEEL_DEPTH) -> np.ndarray:
-    """``regions`` beyond the reach of :func:`peel` (more than ``depth`` voxels from the envelope), 0 elsewhere."""
-    return np.where(_near_envelope(regions > 0, envelope, depth), 0, regions)
-
-
-def drop_fragments(regions: np.ndarray, *, min_size: int) -> np.ndarray:
-    """Set to 0 the pieces of each object (face-connected voxels of one label) under ``min_size`` voxels.
-
-    What the peel cuts loose, or leaves hanging by an edge or a corner, would
-    be a floating part in a hexahedral mesh of that object, whose elements
-    connect through faces.
-    """
-    from skimage.measure import label
-
-    pieces = label(regions, background=0, connectivity=1)
-    sizes = np.bincount(pieces.ravel())
-    keep = sizes >= min_size
-    keep[0] = False
-    return np.where(keep[pieces], regions, 0)
 
 
 def markers_3d(objects: np.ndarray, opts: SegmentOptions) -> np.ndarray:

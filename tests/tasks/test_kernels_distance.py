@@ -122,6 +122,7 @@ def test_chunked_distance_pipeline_equals_the_single_array(ex, markers):
     labels, info = chunked.segment(da.from_array(vol, chunks=(32, 32, 32)), ex, opts)
     labels = labels.compute()
     assert info.extra["phases"] == 2 and info.n_markers >= 10
+    assert info.extra["t_core"] > info.t_objects  # the distance map is the grains' core's
     np.testing.assert_array_equal(labels, ref)
     m = matching.match_objects(truth, labels, truth_ids=2, label_ids=2)
     assert m["matched_fraction"] >= 0.95, m
@@ -151,3 +152,12 @@ def test_chunked_distance_flood_reaches_chunks_without_a_marker(ex):
     np.testing.assert_array_equal(labels, ref)
     m = matching.match_objects(truth, labels, truth_ids=2, label_ids=2)
     assert m["matched_fraction"] == 1.0 and m["merges"] == 0, m
+
+
+def test_core_level_is_80_percent_of_the_way_to_the_grains_plateau():
+    edges = np.linspace(0.0, 1.0, 101)
+    hist = np.zeros(100, np.int64)
+    hist[10], hist[60] = 500, 100  # air at 0.105, grains at 0.605
+    hist[30:40] = 5  # the blurred rims between
+    assert ws.core_level(hist, edges, 0.35) == pytest.approx(0.105 + ws.CORE_FRACTION * 0.5)
+    assert ws.core_level(np.where(np.arange(100) < 35, hist, 0), edges, 0.35) == 0.35  # nothing above: t

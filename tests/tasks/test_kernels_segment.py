@@ -8,6 +8,7 @@ import pytest
 from ctflow.tasks import chunked
 from ctflow.tasks.kernels import labels as labelling
 from ctflow.tasks.kernels import morphology, thresholds
+from ctflow.tasks.kernels import peel as pl
 from ctflow.tasks.kernels import watershed as ws
 from scipy import ndimage as ndi
 from segment_phantoms import bone_tube, hand_like, part_like
@@ -155,12 +156,12 @@ def test_local_levels_are_half_way_to_each_plateau():
     regions[:, 6:] = 2
     volume[:, 6:] = 0.9
     volume[:, 6, :2] = 0.3  # a few blurred surface voxels do not move the upper quartile
-    hist = ws.label_histograms(regions, volume, edges, n=2)
+    hist = pl.label_histograms(regions, volume, edges, n=2)
     outside = thresholds.histogram(volume, edges, where=regions == 0)
-    levels = ws.local_levels(hist, outside, edges)
+    levels = pl.local_levels(hist, outside, edges)
     np.testing.assert_allclose(levels[1:], [0.305, 0.505], atol=1e-9)
     assert levels[0] == -np.inf
-    out = ws.peel(regions, volume, np.ones(regions.shape, bool), level=levels)
+    out = pl.peel(regions, volume, np.ones(regions.shape, bool), level=levels)
     assert (out[:, 6, :2] == 0).all() and (out[:, 6, 2:] == 2).all() and (out[:, :3] == 1).all()
 
 
@@ -178,14 +179,14 @@ def test_auto_peel_levels_are_local_for_solid_objects_only():
     regions[10:13, 10:13, 37:40] = 3  # 3 voxels thick: nothing lies beyond the peel's reach
     volume[10:13, 10:13, 37:40] = 0.9
     env = np.ones(regions.shape, bool)
-    hist = ws.label_histograms(regions, volume, edges, n=3)
-    inside = ws.label_histograms(ws.interior(regions, env), volume, edges, n=3)
+    hist = pl.label_histograms(regions, volume, edges, n=3)
+    inside = pl.label_histograms(pl.interior(regions, env), volume, edges, n=3)
     outside = thresholds.histogram(volume, edges, where=regions == 0)
-    assert ws.solid_objects(hist, inside, outside, edges).tolist() == [False, True, False, False]
-    levels = ws.peel_levels("auto", hist, inside, outside, edges, 0.7)
+    assert pl.solid_objects(hist, inside, outside, edges).tolist() == [False, True, False, False]
+    levels = pl.peel_levels("auto", hist, inside, outside, edges, 0.7)
     np.testing.assert_allclose(levels[1:], [0.505, 0.7, 0.7], atol=1e-9)
     assert levels[0] == -np.inf
-    assert (ws.interior(regions, env)[4:6, 4:20, 2:18] == 0).all()  # the peel's two voxels
+    assert (pl.interior(regions, env)[4:6, 4:20, 2:18] == 0).all()  # the peel's two voxels
 
 
 def test_thin_slabs_give_the_same_markers(ex, monkeypatch):
@@ -319,7 +320,7 @@ def test_peel_keeps_faces_towards_air_and_between_objects():
     volume = np.full(regions.shape, 0.05, dtype=np.float32)
     envelope = np.zeros(regions.shape, dtype=bool)
     envelope[0, 0, 7] = True  # tissue on the right only; air on the left
-    out = ws.peel(regions, volume, envelope, level=0.1, depth=2)
+    out = pl.peel(regions, volume, envelope, level=0.1, depth=2)
     # two voxels go on the tissue side, none on the air side, none between the objects
     np.testing.assert_array_equal(out[0, 0], [0, 2, 2, 2, 3, 0, 0, 0])
 
@@ -348,12 +349,12 @@ def test_drop_fragments_per_label_face_connected_and_chunked(ex):
     regions[1:5, 6:11, 1:6] = 3         # its neighbour, face to face
     regions[2, 7, 7] = 2                # a voxel of 2 inside 3: no face with the rest of 2
     regions[0, 0, 0] = 2                # one hanging by a corner only
-    out = ws.drop_fragments(regions, min_size=8)
+    out = pl.drop_fragments(regions, min_size=8)
     assert out[2, 7, 7] == 0 and out[0, 0, 0] == 0
     assert (out[1:5, 1:6, 1:6] == 2).all() and (out == 3).sum() == (regions == 3).sum() - 0
     rng = np.random.default_rng(5)
     noisy = np.where(rng.random((20, 24, 22)) < 0.7, rng.integers(1, 4, (20, 24, 22)), 0)
-    ref = ws.drop_fragments(noisy, min_size=5)
+    ref = pl.drop_fragments(noisy, min_size=5)
     got, sizes = chunked.drop_fragments(da.from_array(noisy, chunks=(7, 8, 9)), ex, min_size=5)
     np.testing.assert_array_equal(got.compute(), ref)
     np.testing.assert_array_equal(sizes, np.bincount(ref.ravel(), minlength=len(sizes)))

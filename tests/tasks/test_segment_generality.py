@@ -34,6 +34,18 @@ def test_sphere_packings_auto_matches_95_percent_and_no_fewer_than_snow(seed):
     assert ours["matched_fraction"] >= snow["matched_fraction"], (ours, snow)
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_small_grains_beside_larger_ones_keep_their_own_labels(seed):
+    """Radii 4-7: the blur fills the necks, and a grain of radius 4.2-4.7 had no distance peak of its own on
+    the thresholded mask (7 of 200 merged). On the grains' core 1 of 200 is (seed 4). SNOW matches all 200 on
+    its Otsu mask, whose noise leaves holes; on the same mask with its holes filled it matches 197."""
+    from segment_families import sphere_packing
+
+    volume, truth, info = sphere_packing(96, radii=(4, 7), seed=seed)
+    ours = _score(truth, segment_volume(volume))
+    assert ours["matched_fraction"] >= 0.975 and ours["splits"] == 0, (info, ours)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_study_markers_merge_grains_stacked_along_z(seed):
     """Why the distance markers exist: the study's slice-linked markers merge blobs that touch along z."""
