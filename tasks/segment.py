@@ -86,8 +86,9 @@ class SegmentParams(Params):
         "auto", description="3d watershed: the level under which surface voxels are peeled: 'objects' (the "
         "objects' threshold, the half height between tissue and bone), 'local' (per object, half way between "
         "its plateau and the envelope's material: for dense, thick objects such as a metal insert) or 'auto' "
-        "(per object: 'local' for a solid object, whose median is near its plateau, 'objects' for a shell "
-        "round a darker core, such as a bone's cortex round its marrow)")
+        "(per object: 'local' for a solid object, at least a third of whose voxels lie beyond the peel's reach "
+        "with their median near their plateau, 'objects' for the rest, such as a bone's cortex round its "
+        "marrow)")
     phases: Literal["auto", 2, 3] = Field(
         "auto", description="materials in the volume: 3 (air, an envelope such as tissue or a part, the dense "
         "objects), 2 (grains in air: no envelope; 'multi-otsu' thresholds become the objects' Otsu threshold) "

@@ -53,13 +53,13 @@ from .labelling import (
 )
 from .local import erosion, gradient, grey_dilation
 from .markers import markers_3d
-from .pipeline import local_levels, segment
+from .pipeline import peel_levels, segment
 from .reconstruction import closing_by_reconstruction, recon_factors, reconstruct_by_erosion
 from .reductions import histogram, histograms, sizes
 
 __all__ = [
     "CROSS_3D", "Executor", "Labelled", "chunk_pairs", "closing_by_reconstruction", "components",
     "distinct_pairs", "drop_fragments", "erosion", "fill_holes", "fill_slices", "gradient", "grey_dilation",
-    "histogram", "histograms", "label_chunks", "local_levels", "markers_3d", "recon_factors",
+    "histogram", "histograms", "label_chunks", "markers_3d", "peel_levels", "recon_factors",
     "reconstruct_by_erosion", "segment", "sizes", "slabs_of", "union_lut", "watershed",
 ]

@@ -240,7 +240,7 @@ def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
 
 
 def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[da.Array, np.ndarray]:
-    """Chunked :func:`.kernels.watershed.drop_fragments`: exact.
+    """Chunked :func:`.kernels.peel.drop_fragments`: exact.
 
     Each chunk's pieces (face-connected voxels of one label) are numbered over
     the array, pieces of the same label that face each other across chunk

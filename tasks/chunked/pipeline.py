@@ -57,19 +57,36 @@ def _label_hist_block(regions, volume, *, edges, n):
     return pl.label_histograms(regions, volume, edges, n=n)[None, None, None]
 
 
-def local_levels(regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
-                 ex: Executor, *, kind: str = "local", t_obj: float = 0.0) -> np.ndarray:
-    """Chunked :func:`.watershed.peel_levels` (``kind``): per-label histograms and the envelope's outside the
-    objects."""
+def peel_levels(kind: str, regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
+                ex: Executor, *, t_obj: float) -> np.ndarray:
+    """Chunked :func:`.kernels.peel.peel_levels` (``kind``): the per-label histograms, of the objects'
+    insides (:func:`.kernels.peel.interior`, for ``"auto"``) and of the envelope outside the objects."""
     nb = len(edges) - 1
-    parts = da.map_blocks(_label_hist_block, regions, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
-                          chunks=(1, 1, 1, n + 1, nb))
-    inner = da.map_overlap(_interior_block, regions, env, depth=pl.PEEL_DEPTH, boundary="none", dtype=np.int64)
-    inside = da.map_blocks(_label_hist_block, inner, volume, edges=edges, n=n, dtype=np.int64, new_axis=(3, 4),
-                           chunks=(1, 1, 1, n + 1, nb))
-    hist, inside = ex.compute([parts.sum(axis=(0, 1, 2)), inside.sum(axis=(0, 1, 2))])
+    hists = [regions] if kind != "auto" else [regions, da.map_overlap(
+        _interior_block, regions, env, depth=pl.PEEL_DEPTH, boundary="none", dtype=np.int64)]
+    hists = ex.compute([da.map_blocks(_label_hist_block, r, volume, edges=edges, n=n, dtype=np.int64,
+                                      new_axis=(3, 4), chunks=(1, 1, 1, n + 1, nb)).sum(axis=(0, 1, 2))
+                        for r in hists])
     outside = histogram(volume, edges, ex, where=env & (regions == 0))
-    return pl.peel_levels(kind, np.asarray(hist), np.asarray(inside), outside, edges, t_obj)
+    hist = np.asarray(hists[0])
+    return pl.peel_levels(kind, hist, np.asarray(hists[-1]), outside, edges, t_obj)
+
+
+def _cored_block(parts, core, *, n):
+    has = np.zeros(n + 1, dtype=bool)
+    has[parts[core]] = True
+    return has[None, None, None]
+
+
+def _with_no_core(obj: da.Array, core: da.Array, ex: Executor) -> da.Array:
+    """Chunked :func:`.watershed.with_no_core` over the components of ``obj``."""
+    lab, lut, k = components(obj, ex, name="core-parts")
+    parts = lab.lookup(lut)
+    cored = da.map_blocks(_cored_block, parts, core, n=k, dtype=bool, new_axis=3, chunks=(1, 1, 1, k + 1))
+    (has,) = ex.compute([cored.any(axis=(0, 1, 2))])
+    has = np.asarray(has)
+    has[0] = True
+    return parts.map_blocks(lambda b: ~has[b], dtype=bool)
 
 
 def _interior_block(regions, envelope):
@@ -173,6 +190,11 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 info.extra["t_core"] = t_core = ws.core_level(before, edges, t_obj)
                 core = obj & (volume > t_core)
                 core = ex.persist("core", fill_holes(core, ex, mode=mode) if opts.fill_holes else core)
+                parts, lut, kc = components(core, ex, name="core-specks")  # the noise's specks are no core
+                keep = np.bincount(lut, weights=parts.sizes, minlength=kc + 1) >= opts.marker_min_size
+                keep[0] = False
+                core = ex.persist("core-kept", parts.lookup(keep[lut]))
+                core = ex.persist("core-all", core | _with_no_core(obj, core, ex))
             regions, info.n_markers, k = distance_regions(
                 obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
@@ -184,7 +206,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             if t_ext is not None:
                 level = t_obj
                 if opts.peel_level != "objects":
-                    level = local_levels(regions, volume, env, edges, k, ex, kind=opts.peel_level, t_obj=t_obj)
+                    level = peel_levels(opts.peel_level, regions, volume, env, edges, k, ex, t_obj=t_obj)
                     info.extra["peel_levels"] = level[1:].tolist()
                 peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=pl.PEEL_DEPTH,
                                                              boundary="none", dtype=np.int64, level=level))

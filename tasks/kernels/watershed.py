@@ -36,8 +36,10 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
      ``t_core`` lies ``CORE_FRACTION`` of the way from the air's level to the
      grains' (:func:`core_level`): the blur fills the neck between two
      touching grains up to about half height, and a small grain beside a
-     larger one then has no distance peak of its own in ``O``. The flood
-     still fills ``O``. In three phases ``O`` is an extent whose inside (the
+     larger one then has no distance peak of its own in ``O``. The core's
+     specks under ``marker_min_size`` voxels (noise) are dropped, and a
+     component of ``O`` with no core left is its own core
+     (:func:`with_no_core`). The flood still fills ``O``. In three phases ``O`` is an extent whose inside (the
      marrow that step 1 lifted) is no plateau, and its own transform stands;
    * ``"study"``: in each slice, the
      in-plane distance to the background has one dome per object, and a dome
@@ -54,20 +56,21 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    plateaus hide the edges);
 6. (``"study"``) a marker-controlled watershed of ``G`` inside ``O`` (6-connected; 4 in 2D):
    lines on the gradient's crests between the markers;
-7. the surface (:func:`peel`): within two voxels of the envelope, object
-   voxels under ``t_obj``, the half height between tissue and bone, go.
-   With ``peel_level="local"`` each object has its own level instead, half
-   way between its plateau (the upper quartile of its voxels) and the
+7. the surface (:func:`.peel.peel`): within two voxels of the envelope, object
+   voxels under a level go. ``peel_level="objects"``: ``t_obj``, the half
+   height between tissue and bone. ``"local"``: per object, half way
+   between its plateau (the upper quartile of its voxels) and the
    envelope's material (the median outside the objects)
-   (:func:`.peel.local_levels`): for dense, thick objects, such as a steel insert
-   whose beam-hardened plateau spans far more than the three classes' split.
-   ``peel_level="auto"`` (the default) decides per object: a **solid**
-   object, whose median voxel lies at least ``SOLID_FRACTION`` of the way
-   from the envelope's material to its upper decile, holds its plateau
-   inside, so its surface is a step edge and its level the half height to
-   that plateau; a shell round a darker core (a cortex round marrow) never
-   shows its plateau through the blur, and keeps ``t_obj``
-   (:func:`.peel.auto_levels`);
+   (:func:`.peel.local_levels`), for dense, thick objects such as a steel
+   insert whose beam-hardened plateau spans far more than the three
+   classes' split. ``"auto"`` (the default) decides per object
+   (:func:`.peel.auto_levels`): a **solid** object gets its local level, a
+   shell round a darker core (a cortex round marrow), which never shows its
+   plateau through the blur, keeps ``t_obj``. An object is solid when at
+   least ``.peel.SOLID_INSIDE`` of its voxels lie beyond the peel's reach
+   (its inside), and the inside's median lies at least
+   ``.peel.SOLID_FRACTION`` of the way from the envelope's material to the
+   inside's upper decile (:func:`.peel.solid_objects`);
 8. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
@@ -358,6 +361,10 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
             if n_phases == 2:  # the grains' core: their necks open again
                 info.extra["t_core"] = t_core = core_level(before, edges, t_obj)
                 core = morphology.fill_holes(obj & (v > t_core), mode=mode) if opts.fill_holes else obj & (v > t_core)
+                lab, n = components(core, mode="3d")  # the noise's specks above the level are no core
+                core = drop_small(lab, n, opts.marker_min_size) > 0
+                lab, n = components(obj, mode="3d")
+                core |= with_no_core(lab, n, core)
             regions, info.n_markers, _ = distance.distance_regions(
                 obj, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
@@ -411,6 +418,18 @@ def core_level(hist: np.ndarray, edges: np.ndarray, t: float) -> float:
     if not (np.isfinite(a) and np.isfinite(b)) or b <= t:
         return float(t)
     return float(a + CORE_FRACTION * (b - a))
+
+
+def with_no_core(parts: np.ndarray, n: int, core: np.ndarray) -> np.ndarray:
+    """The voxels of the components 1..n of ``parts`` that hold no ``core`` voxel (bool).
+
+    A grain too small or too dim to reach the core level is its own core, as
+    without one: it still seeds its own object.
+    """
+    has = np.zeros(n + 1, dtype=bool)
+    has[np.asarray(parts)[np.asarray(core, dtype=bool)]] = True
+    has[0] = True
+    return ~has[parts]
 
 
 def extent_level(opts: SegmentOptions, after: np.ndarray, edges: np.ndarray, t_obj: float) -> float | None:

@@ -161,3 +161,26 @@ def test_core_level_is_80_percent_of_the_way_to_the_grains_plateau():
     hist[30:40] = 5  # the blurred rims between
     assert ws.core_level(hist, edges, 0.35) == pytest.approx(0.105 + ws.CORE_FRACTION * 0.5)
     assert ws.core_level(np.where(np.arange(100) < 35, hist, 0), edges, 0.35) == 0.35  # nothing above: t
+
+
+@pytest.mark.parametrize("chunks", [None, 32])
+def test_a_grain_too_dim_for_the_core_is_its_own_core(ex, chunks):
+    """Two phases forced on grains of two densities: an isolated dim grain never reaches the core level, and
+    still gets its own label (a dim grain touching a bright one joins it; the README says so)."""
+    from scipy import ndimage as ndi
+
+    z, y, x = np.mgrid[:64, :64, :64]
+    truth = np.zeros((64,) * 3, np.uint32)
+    dens = np.zeros((64,) * 3, np.float32)
+    for i, (c, r, d) in enumerate([((32, 32, 18), 10, 0.05), ((32, 32, 36), 8, 0.05), ((12, 12, 50), 7, 0.03)]):
+        m = (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 <= r * r
+        truth[m], dens[m] = i + 2, d
+    v = ndi.gaussian_filter(dens, 1.0) + np.random.default_rng(1).normal(0, 0.001, dens.shape).astype(np.float32)
+    opts = ws.SegmentOptions(phases=2)
+    ref, info = ws.segment_array(v, opts)
+    assert info.extra["t_core"] > 0.035  # above the dim grain's plateau
+    if chunks:
+        labels, _ = chunked.segment(da.from_array(v, chunks=chunks), ex, opts)
+        np.testing.assert_array_equal(labels.compute(), ref)
+    m = matching.match_objects(truth, ref, truth_ids=2, label_ids=2)
+    assert m["matched_fraction"] == 1.0 and m["merges"] == 0 and m["splits"] == 0, m

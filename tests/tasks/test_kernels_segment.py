@@ -147,6 +147,17 @@ def test_chunked_local_peel_levels_match_one_chunk(ex, peel_level):
     assert s["dice"]["1"] >= 0.98 and s["dice"]["2"] >= 0.98, s
 
 
+def test_chunked_auto_peel_levels_equal_the_single_array_on_a_solid_pin(ex):
+    from segment_families import industrial_part
+
+    v, truth, _ = industrial_part(96, seed=0)
+    ref, info = ws.segment_array(v, ws.SegmentOptions())
+    lab, cinfo = chunked.segment(da.from_array(v, chunks=48), ex, ws.SegmentOptions())
+    np.testing.assert_array_equal(lab.compute(), ref)
+    assert cinfo.extra["peel_levels"] == info.extra["peel_levels"]
+    assert info.extra["peel_levels"][0] < 0.9 * info.t_objects  # the pin is solid: its own half height
+
+
 def test_local_levels_are_half_way_to_each_plateau():
     edges = np.linspace(0.0, 1.0, 101)
     regions = np.zeros((4, 10, 10), np.int64)
@@ -179,6 +190,7 @@ def test_auto_peel_levels_are_local_for_solid_objects_only():
     regions[10:13, 10:13, 37:40] = 3  # 3 voxels thick: nothing lies beyond the peel's reach
     volume[10:13, 10:13, 37:40] = 0.9
     env = np.ones(regions.shape, bool)
+    env[:, :, :2] = False  # air beside the solid block: no envelope there, so no peel's reach from it
     hist = pl.label_histograms(regions, volume, edges, n=3)
     inside = pl.label_histograms(pl.interior(regions, env), volume, edges, n=3)
     outside = thresholds.histogram(volume, edges, where=regions == 0)
@@ -186,7 +198,15 @@ def test_auto_peel_levels_are_local_for_solid_objects_only():
     levels = pl.peel_levels("auto", hist, inside, outside, edges, 0.7)
     np.testing.assert_allclose(levels[1:], [0.505, 0.7, 0.7], atol=1e-9)
     assert levels[0] == -np.inf
-    assert (pl.interior(regions, env)[4:6, 4:20, 2:18] == 0).all()  # the peel's two voxels
+    inner = pl.interior(regions, env)
+    assert (inner[4:6, 4:20, 2:18] == 0).all()  # the peel's two voxels
+    assert (inner[6:18, 6:18, 2] == 1).all()  # towards air the surface is no rim
+    half = regions.copy()  # a third of the block beyond the reach: solid; less: not
+    assert pl.solid_objects(hist, inside, outside, edges)[1]
+    half[6:18, 6:18, 4:16] = 0  # the block hollowed to a 2-voxel shell of 0.9 round the envelope's 0.1
+    hist_h = pl.label_histograms(half, volume, edges, n=3)
+    inside_h = pl.label_histograms(pl.interior(half, env), volume, edges, n=3)
+    assert not pl.solid_objects(hist_h, inside_h, outside, edges)[1]
 
 
 def test_thin_slabs_give_the_same_markers(ex, monkeypatch):
