@@ -160,6 +160,18 @@ class Task:
     def code_version(self) -> str:
         return code_version(self.version, self.module)
 
+    def check_code_version(self, planned: str) -> None:
+        """Raise :class:`CodeChanged` when the code on disk is not the ``planned`` version (a key's)."""
+        now = self.code_version()
+        if now != planned:
+            raise CodeChanged(f"the code of task {self.name!r} changed on disk during the run, or this worker "
+                              f"runs other code (planned {planned}, here {now}); nothing was stored under the "
+                              f"planned key: run again")
+
+
+class CodeChanged(RuntimeError):
+    """A task's code on disk is not the code its key was planned with."""
+
 
 @cache
 def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:

@@ -58,18 +58,6 @@ def library_versions(task_libraries: tuple[str, ...] = ()) -> dict[str, str]:
 # ---------------------------------------------------------------- on a worker
 
 
-class CodeChanged(RuntimeError):
-    """The task's code on disk is not the code its key was planned with."""
-
-
-def _same_code(task, job: Mapping[str, Any]) -> None:
-    planned, now = job["parts"]["code_version"], task.code_version()
-    if now != planned:
-        raise CodeChanged(f"the code of task {task.name!r} changed on disk during the run, or this worker runs "
-                          f"other code (planned {planned}, here {now}); nothing was stored under the planned key: "
-                          f"run again")
-
-
 def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[str, Any]:
     """Compute one stage into the store, unless it is (or becomes) cached.
 
@@ -112,9 +100,9 @@ def execute_stage(job: Mapping[str, Any], *upstream: Mapping[str, Any]) -> dict[
                                chunks=tuple(job["chunks"]), scheduler=job["scheduler"],
                                workflow_dir=Path(job["workflow_dir"]), run_id=job["run_id"], _store=store,
                                workflow_file=job.get("workflow_file", ""))
-            _same_code(task, job)
+            task.check_code_version(job["parts"]["code_version"])
             returned = task.run(ctx)
-            _same_code(task, job)  # an edit while it ran: the result is no longer the key's
+            task.check_code_version(job["parts"]["code_version"])  # edited while it ran: not the key's
             metrics = {**ctx.metrics, **dict(returned or {})}
             seconds = time.perf_counter() - t0
             meta = {
