@@ -94,7 +94,8 @@ def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], n
     """
     if arr.ndim != 3:
         raise ValueError("label_chunks: needs a (Z, Y, X) array")
-    stored = tuple(math.gcd(*c) for c in arr.chunks)
+    # zarr chunks on every block boundary (a ragged last block is a partial zarr chunk, not a divisor)
+    stored = tuple(math.gcd(*c[:-1]) if len(c) > 1 else c[0] for c in arr.chunks)
     path = ex.create(name, arr.shape, stored, np.int32)
     plane_paths = None
     if planes:

@@ -62,8 +62,9 @@ def peel_levels(kind: str, regions: da.Array, volume: da.Array, env: da.Array, e
     """Chunked :func:`.kernels.peel.peel_levels` (``kind``): the per-label histograms, of the objects'
     insides (:func:`.kernels.peel.interior`, for ``"auto"``) and of the envelope outside the objects."""
     nb = len(edges) - 1
-    hists = [regions] if kind != "auto" else [regions, da.map_overlap(
-        _interior_block, regions, env, depth=pl.PEEL_DEPTH, boundary="none", dtype=np.int64)]
+    hists = [regions] if kind != "auto" else [regions, da.map_overlap(  # (a chunk thinner than the depth
+        _interior_block, regions, env, depth=pl.PEEL_DEPTH, boundary="none", dtype=np.int64,  # is merged)
+    ).rechunk(regions.chunks)]
     hists = ex.compute([da.map_blocks(_label_hist_block, r, volume, edges=edges, n=n, dtype=np.int64,
                                       new_axis=(3, 4), chunks=(1, 1, 1, n + 1, nb)).sum(axis=(0, 1, 2))
                         for r in hists])
@@ -208,8 +209,9 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 if opts.peel_level != "objects":
                     level = peel_levels(opts.peel_level, regions, volume, env, edges, k, ex, t_obj=t_obj)
                     info.extra["peel_levels"] = level[1:].tolist()
-                peeled = ex.persist("peeled", da.map_overlap(_peel_block, regions, volume, env, depth=pl.PEEL_DEPTH,
-                                                             boundary="none", dtype=np.int64, level=level))
+                peeled = ex.persist("peeled", da.map_overlap(  # back in the regions' chunks (a chunk thinner
+                    _peel_block, regions, volume, env, depth=pl.PEEL_DEPTH, boundary="none",  # than the depth
+                    dtype=np.int64, level=level).rechunk(regions.chunks))  # is merged by map_overlap)
                 regions, region_sizes = drop_fragments(peeled, ex, min_size=opts.min_size)
                 region_sizes = np.pad(region_sizes, (0, max(0, k + 1 - len(region_sizes))))[: k + 1]
         else:

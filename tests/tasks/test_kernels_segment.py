@@ -158,6 +158,23 @@ def test_chunked_auto_peel_levels_equal_the_single_array_on_a_solid_pin(ex):
     assert info.extra["peel_levels"][0] < 0.9 * info.t_objects  # the pin is solid: its own half height
 
 
+def test_a_last_chunk_thinner_than_the_peel_equals_the_single_array(ex):
+    """x in chunks of 21 over 64 voxels: the last is 1 voxel thick. The labels' zarr chunks follow the blocks'
+    boundaries (they were the gcd, 1 voxel, before), and the peel's overlap, which merges a block thinner than
+    its depth, is brought back to the regions' chunks."""
+    from segment_families import industrial_part
+
+    v, truth, _ = industrial_part(64, seed=0)
+    ref, _ = ws.segment_array(v, ws.SegmentOptions())
+    lab, _ = chunked.segment(da.from_array(v, chunks=(32, 32, 21)), ex, ws.SegmentOptions())
+    np.testing.assert_array_equal(lab.compute(), ref)
+    labelled = chunked.label_chunks(da.from_array(v > 0.1, chunks=(32, 32, 21)), ex, label=lambda b: b.astype(int),
+                                    name="ragged")
+    import zarr
+
+    assert zarr.open_array(ex.path_of(labelled.local), mode="r").chunks == (32, 32, 21)
+
+
 def test_local_levels_are_half_way_to_each_plateau():
     edges = np.linspace(0.0, 1.0, 101)
     regions = np.zeros((4, 10, 10), np.int64)
