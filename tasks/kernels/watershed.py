@@ -415,7 +415,7 @@ def core_level(hist: np.ndarray, edges: np.ndarray, t: float) -> float:
     counts = np.asarray(hist)
     a = histogram_quantile(np.where(centres <= t, counts, 0), edges, 0.5)
     b = histogram_quantile(np.where(centres > t, counts, 0), edges, 0.5)
-    if not (np.isfinite(a) and np.isfinite(b)) or b <= t:
+    if not (np.isfinite(a) and np.isfinite(b)):
         return float(t)
     return float(a + CORE_FRACTION * (b - a))
 

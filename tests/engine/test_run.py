@@ -241,61 +241,6 @@ def test_code_version_change_invalidates(tmp_path, cli):
     assert {s["status"] for s in doc["stages"].values()} == {"computed"}
 
 
-def test_code_edited_while_a_stage_runs_is_not_stored_under_the_planned_key(tmp_path, cli):
-    import os
-    import subprocess
-    import sys
-    import time
-
-    plugin = tmp_path / "plugin"
-    shutil.copytree(Path(__file__).parents[1] / "toyplugin", plugin)
-    env = {"PYTHONPATH": str(plugin)}
-    marker = tmp_path / "started"
-    path = tmp_path / "wf.toml"
-    path.write_text(f"""
-[workflow]
-name = "edit"
-store = "{tmp_path / 'store'}"
-chunks = [2, 8, 8]
-
-[stages.a]
-task = "make"
-shape = [4, 8, 8]
-
-[stages.slow]
-task = "sleepy"
-input = "a"
-seconds = 60
-marker = "{marker}"
-
-[stages.after]
-task = "scale"
-input = "slow"
-""")
-    proc = subprocess.Popen([sys.executable, "-m", "ctflow.cli", "run", str(path), "--json", "--scheduler", "sync"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, **env))
-    t0 = time.monotonic()
-    while not marker.exists():
-        assert proc.poll() is None and time.monotonic() - t0 < 60, proc.communicate()
-        time.sleep(0.05)
-    helpers = plugin / "toytasks" / "helpers.py"  # every toy task imports it
-    helpers.write_text(helpers.read_text().replace("return 0.0", "return 1.0"))
-    st = helpers.stat()
-    os.utime(helpers, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))
-    Path(str(marker) + ".fast").touch()
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode != 0, err
-    doc = json.loads(out)
-    slow = doc["stages"]["slow"]
-    assert slow["status"] == "failed" and "changed on disk during the run" in slow["error"], slow
-    assert doc["stages"]["after"]["status"] == "skipped"
-    wf = Workflow.load(path)
-    assert not any((wf.store.root / "sleepy").glob("*/meta.json")), "stored under the planned key"
-    again = json.loads(cli("run", path, "--scheduler", "sync", "--json", env=env).stdout)
-    assert {n: s["status"] for n, s in again["stages"].items()} == {"a": "computed", "slow": "computed",
-                                                                     "after": "computed"}
-
-
 def test_artifact_api_and_export(write_workflow, tmp_path):
     import meshio  # noqa: F401  (the mesh kind is covered by the stages' tests)
     import zarr

@@ -47,9 +47,36 @@ def _wait_for(path: Path, timeout: float = 60) -> None:
         time.sleep(0.05)
 
 
-def _popen_run(path: Path, *args: str) -> subprocess.Popen:
+def _popen_run(path: Path, *args: str, env: dict | None = None) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "ctflow.cli", "run", str(path), "--json", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, **(env or {})))
+
+
+def test_code_edited_while_a_stage_runs_is_not_stored_under_the_planned_key(write_workflow, tmp_path, cli):
+    plugin = tmp_path / "plugin"
+    shutil.copytree(Path(__file__).parents[1] / "toyplugin", plugin)
+    env = {"PYTHONPATH": str(plugin)}
+    marker = tmp_path / "started"
+    path = write_workflow(KILL.format(seconds=60, marker=marker))
+    proc = _popen_run(path, "--scheduler", "sync", env=env)
+    _wait_for(marker)
+    helpers = plugin / "toytasks" / "helpers.py"  # every toy task imports it
+    helpers.write_text(helpers.read_text().replace("return 0.0", "return 1.0"))
+    st = helpers.stat()
+    os.utime(helpers, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))
+    Path(str(marker) + ".fast").touch()
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0, err
+    doc = json.loads(out)
+    slow = doc["stages"]["slow"]
+    assert slow["status"] == "failed" and "changed on disk during the run" in slow["error"], slow
+    assert doc["stages"]["after"]["status"] == "skipped"
+    wf = Workflow.load(path)
+    assert not any((wf.store.root / "sleepy").glob("*/meta.json")), "stored under the planned key"
+    again = json.loads(cli("run", path, "--scheduler", "sync", "--json", env=env).stdout)
+    assert {n: s["status"] for n, s in again["stages"].items()} == {"a": "computed", "slow": "computed",
+                                                                     "after": "computed"}
 
 
 def test_sigkill_mid_stage_leaves_no_entry_and_next_run_recomputes_only_that(write_workflow, tmp_path):
