@@ -13,7 +13,7 @@
     fill_holes = true
     phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
     markers = "auto"            # 3d: "auto" (3D distance peaks, an elongated object's bulges joined) | "distance" | "study"
-    marker_h = 0.5              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
+    marker_h = 0.1              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
     neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
     in_memory_mib = 32          # a volume up to this size is one task (the in-memory pipeline); 0: always chunked
 
@@ -103,7 +103,7 @@ class SegmentParams(Params):
         "auto", description="3d watershed markers: 'distance' (peaks of the 3D distance transform, flooded on "
         "the distance: touching blobs), 'auto' (the same, with the bulges of one elongated object joined: "
         "blobs and tubes along any axis) or 'study' (in-plane distance domes linked along z, gradient watershed)")
-    marker_h: float = Field(0.5, gt=0, le=16, description="voxels ('distance', 'auto'): a distance peak must "
+    marker_h: float = Field(0.1, ge=0.01, le=16, description="voxels ('distance', 'auto'): a distance peak must "
                             "stand this high above its saddle to seed its own object")
     relative_h: float = Field(0.1, ge=0, lt=1, description="('distance', 'auto'): ... and this fraction of its "
                               "own height (a bump on a thick object is no peak)")

@@ -15,17 +15,23 @@ same functions per chunk (:mod:`ctflow.tasks.chunked.distance`):
 2. :func:`peak_markers`: the h-maxima of the map (Soille 2003, §6.3.4). A peak
    seeds an object when it stands at least ``h`` voxels above the saddle
    towards any higher peak; each marker is the peak's dome above
-   ``peak - h``. This is what separates touching grains (porespy's SNOW
-   trims peaks to the same end; ImageJ's distance watershed uses the same
-   dynamic).
+   ``peak - h``. ``h`` is a floor, not the test of an object: a small
+   grain pressed against a larger one can stand as little as 0.2 voxel
+   above its saddle (at ``h`` = 0.5, 6 of 1,200 grains of radius 4-7 found
+   no peak and were merged into a neighbour), while 0.02 finds hardly more peaks than 0.5 (75 against 57
+   along a pair of textured tubes). Step 4 decides which peaks are objects.
 3. :func:`flood`: the marker-controlled watershed of ``-distance`` inside ``O``;
    boundaries fall on the necks.
 4. :func:`merge_lut`: a peak region is not always an object. Two summits of
    one blob (a rough surface gives several) lie within each other's
    inscribed ball, or stand less than ``relative_h`` of their height above
-   their saddle: the lower goes to the one higher neighbour across its
-   highest saddle (SNOW trims such "nearby peaks" to the same end), so that a
-   low region touching several objects joins one, not all of them. With
+   their saddle (SNOW trims such "nearby peaks" to the same end). The
+   regions are joined from the highest saddle down, as a merge tree (the
+   persistence of the peaks, relative to their height): at each saddle the
+   group whose top is no peak of its own beside the other's joins it, so a
+   low region touching several objects joins the one across its highest
+   saddle, not all of them, and a summit stands against the group it meets,
+   not only against its direct neighbours. With
    ``markers = "auto"``: A bone whose ends flare has a distance peak in each end and a
    saddle along its shaft; two grains in contact have a peak each and a
    saddle at their contact. What tells them apart is where the peaks lie: two
@@ -242,15 +248,19 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
 
     In two steps:
 
-    1. A region that is no peak of its own goes to **one** neighbour: the
-       higher one across its highest saddle (ties: the higher peak, then the
-       marker's centroid in (z, y, x) order), as a flooding from that pass would take it. It is no
-       peak of its own beside a higher neighbour when its marker's centroid
-       lies within that neighbour's inscribed ball (two summits of one blob),
-       or when it stands less than ``relative_h`` of its height above the
-       saddle (a rough surface's bump). A region between several objects (the
-       tissue that a closing lifts between three tubes in a bundle) thus joins
-       one of them instead of chaining them all.
+    1. The saddles are taken from the highest down (ties: the higher peaks,
+       then the markers' centroids in (z, y, x) order, never the numbering,
+       which differs between chunkings). At each, of the two groups it
+       joins (a group's top is its highest peak), the one with the lower top
+       joins the other when its top is no peak of its own there: the top's
+       marker lies within the inscribed ball of a peak at least as high
+       across the saddle (the region there or the other group's top: two
+       summits of one blob), or it stands less than ``relative_h`` of its
+       height above the saddle (a rough surface's bump, a shaft's ripple). A
+       region between several objects (the tissue that a closing lifts
+       between three tubes in a bundle) thus joins the one across its highest
+       saddle instead of chaining them all, and a summit between two higher
+       ones along a shaft no longer leaves them apart.
     2. With ``merge_bulges``, the groups are joined where they are the bulges
        of one elongated object: the highest saddle between their members is
        at least ``neck_ratio`` of the lower of their peaks, and their peaks'
@@ -275,25 +285,32 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
     centre = peaks[:, 2:5] / count[:, None] * s
     pairs = [(int(a), int(b), float(sd)) for a, b, sd in np.asarray(saddles).reshape(-1, 3)
              if peaks[int(a), 1] > 0 and peaks[int(b), 1] > 0]
-    # 1. each region that is no peak of its own points to one higher neighbour
-    up = np.arange(n + 1)
-    best: dict[int, tuple] = {}
+    # 1. from the highest saddle down, a group whose top is no peak of its own beside the other joins it
+
     def rank(i):  # the higher peak; between equal peaks, the marker further along z, y, x (not the numbering,
         return (peaks[i, 0], *centre[i])  # which differs between chunkings)
 
-    for a, b, saddle in pairs:
-        lo, hi = (a, b) if rank(a) < rank(b) else (b, a)
-        inside = np.linalg.norm(centre[a] - centre[b]) < peaks[hi, 0]
-        if inside or saddle >= (1.0 - relative_h) * peaks[lo, 0]:
-            key = (saddle, *rank(hi))
-            if lo not in best or key > best[lo]:
-                best[lo], up[lo] = key, hi
+    group = np.arange(n + 1)
     top = np.arange(n + 1)
-    for i in range(n + 1):
-        j = i
-        while up[j] != j:
-            j = up[j]
-        top[i] = j
+
+    def root(i):
+        while group[i] != i:
+            group[i] = group[group[i]]
+            i = group[i]
+        return i
+
+    for a, b, saddle in sorted(pairs, key=lambda p: (p[2], *max(rank(p[0]), rank(p[1])),
+                                                     *min(rank(p[0]), rank(p[1]))), reverse=True):
+        ga, gb = root(a), root(b)
+        if ga == gb:
+            continue
+        (lo, across), hi = ((ga, b), gb) if rank(top[ga]) < rank(top[gb]) else ((gb, a), ga)
+        p_lo = top[lo]  # the lower top, within the ball of a higher peak across the saddle, or low above it:
+        inside = any(np.linalg.norm(centre[p_lo] - centre[c]) < peaks[c, 0]
+                     for c in (across, top[hi]) if peaks[c, 0] >= peaks[p_lo, 0])
+        if inside or saddle >= (1.0 - relative_h) * peaks[p_lo, 0]:
+            group[lo] = hi
+    top = np.array([top[root(i)] for i in range(n + 1)])
     parent = top.copy()
 
     def find(i):

@@ -126,7 +126,7 @@ class SegmentOptions:
     extent_threshold: str | float | None = "multi-otsu"
     peel_level: str = "auto"
     markers: str = "auto"
-    marker_h: float = 0.5
+    marker_h: float = 0.1
     relative_h: float = 0.1
     distance_halo: float = 16.0
     neck_ratio: float = 0.7

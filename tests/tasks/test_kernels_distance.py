@@ -85,6 +85,36 @@ def test_peak_markers_ignore_bumps_lower_than_h():
     assert n == 1 and markers[15, 15, 15] == 1
 
 
+def _table(*peaks):
+    """A combined peak table from (peak, (z, y, x) of the marker) per region 1..n (markers of one voxel)."""
+    out = np.zeros((len(peaks) + 1, 5))
+    for i, (p, c) in enumerate(peaks, start=1):
+        out[i] = (p, 1, *c)
+    return out
+
+
+def test_a_shaft_of_three_summits_is_one_object_whichever_summit_is_lowest():
+    """Three summits along one shaft, the middle one lowest: the two ends are not neighbours, and their peaks
+    are too close to be bulges. From the highest saddle down, the middle joins an end, and the other end
+    stands less than ``relative_h`` of its height above the group it meets: one object."""
+    peaks = _table((12.5, (20, 60, 47)), (12.0, (55, 60, 47)), (12.5, (71, 60, 47)))
+    saddles = np.array([[1, 2, 11.7], [2, 3, 11.7]])
+    for merge in (False, True):
+        lut = kd.merge_lut(peaks, saddles, neck_ratio=0.7, separation=2.0, merge_bulges=merge)
+        assert lut[1:].tolist() == [1, 1, 1], (merge, lut)
+
+
+def test_a_tube_does_not_join_the_tissue_between_tubes_for_lying_within_its_ball():
+    """The tissue that the closing lifts between tubes has a peak of its own, lower than the tubes'. It
+    joins the tube across its highest saddle. The next tube's peak lies within the tissue's inscribed ball,
+    but a ball counts only where it is at least as high as the peak it takes in: that tube stays apart."""
+    a, tissue, b = (11.4, (20, 46, 34)), (9.9, (34, 47, 48)), (11.2, (34, 40, 54))
+    assert np.linalg.norm(np.subtract(b[1], tissue[1])) < tissue[0]
+    lut = kd.merge_lut(_table(a, tissue, b), np.array([[1, 2, 9.5], [2, 3, 8.0]]), neck_ratio=0.7,
+                       separation=2.0)
+    assert lut[1] == lut[2] != lut[3], lut
+
+
 def test_saddle_and_peak_tables_combine_over_chunks():
     mask = _balls((32, 32, 48), [(16, 16, 14), (16, 16, 30)], [8, 8])
     dist = kd.distance_map(mask, cap=16)

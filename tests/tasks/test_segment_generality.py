@@ -37,13 +37,16 @@ def test_sphere_packings_auto_matches_95_percent_and_no_fewer_than_snow(seed):
 @pytest.mark.parametrize("seed", range(5))
 def test_small_grains_beside_larger_ones_keep_their_own_labels(seed):
     """Radii 4-7: the blur fills the necks, and a grain of radius 4.2-4.7 had no distance peak of its own on
-    the thresholded mask (7 of 200 merged). On the grains' core 1 of 200 is (seed 4). SNOW matches all 200 on
-    its Otsu mask, whose noise leaves holes; on the same mask with its holes filled it matches 197."""
+    the thresholded mask (7 of 200 merged). On the grains' core such a peak can stand as little as 0.49 voxel
+    above its saddle (seed 4; about 0.2 at seed 14 of 30): the merge tells it from a bump by its height
+    relative to the peak (``relative_h``), not by an absolute ``marker_h``."""
     from segment_families import sphere_packing
 
     volume, truth, info = sphere_packing(96, radii=(4, 7), seed=seed)
     ours = _score(truth, segment_volume(volume))
-    assert ours["matched_fraction"] >= 0.975 and ours["splits"] == 0, (info, ours)
+    snow = _score(truth, _snow(volume), first=1)
+    assert ours["matched_fraction"] == 1.0 and ours["splits"] == 0, (info, ours)
+    assert ours["matched_fraction"] >= snow["matched_fraction"], (ours, snow)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
