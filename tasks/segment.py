@@ -231,21 +231,25 @@ def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
     return tables.scores(da.from_zarr(truth_arr), labels_da, n_labels=n_labels, compute=ctx.compute)
 
 
-def _segment_whole(volume: np.ndarray, opts: ws.SegmentOptions):
+def _segment_whole(volume: np.ndarray, opts: ws.SegmentOptions, corrected: bool):
     from .kernels import watershed as ws
 
     labels, info = ws.segment_array(volume, opts)
     info.extra["n_labels"] = max(int(labels.max()), 1)
+    if not corrected:  # only corrections read the reconstructed volume: it need not come back
+        info.extra.pop("grey")
     return labels, info
 
 
-def _in_one_task(volume, opts: ws.SegmentOptions, ctx: StageContext):
-    """The in-memory pipeline as one task on a worker: ``(labels, info)`` as :func:`chunked.segment` gives them."""
+def _in_one_task(volume, opts: ws.SegmentOptions, ctx: StageContext, *, corrected: bool):
+    """The in-memory pipeline as one task on a worker: ``(labels, info)`` as :func:`chunked.segment` gives them.
+    Without corrections no ``grey`` comes back (only they read it)."""
     import dask
     import dask.array as da
 
-    (labels, info), = ctx.compute([dask.delayed(_segment_whole)(volume, opts)], label="segment")
-    info.extra["grey"] = da.from_array(info.extra["grey"], chunks=volume.chunks)
+    (labels, info), = ctx.compute([dask.delayed(_segment_whole)(volume, opts, corrected)], label="segment")
+    if corrected:
+        info.extra["grey"] = da.from_array(info.extra["grey"], chunks=volume.chunks)
     info.extra["pipeline"] = "one task"
     return da.from_array(labels, chunks=volume.chunks), info
 
@@ -269,7 +273,7 @@ def run(ctx: StageContext):
     opts = dataclasses.replace(p.options(), spacing=tuple(spacing))
     try:
         if volume.nbytes <= p.in_memory_mib * 2**20:
-            auto, info = _in_one_task(volume, opts, ctx)
+            auto, info = _in_one_task(volume, opts, ctx, corrected=p.corrections.any())
         else:
             auto, info = chunked.segment(volume, ex, opts, watershed_halo=p.watershed_halo)
         n_auto = int(info.extra["n_labels"])

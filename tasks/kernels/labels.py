@@ -31,16 +31,24 @@ def block_stats(labels: np.ndarray, volume: np.ndarray, *, n: int, origin: Seque
     ``intensity`` (n+1,), ``lo`` and ``hi`` (n+1, 3) bounding-box corners
     (inclusive; ``lo`` is large and ``hi`` -1 where a label is absent)
     """
-    lab = np.asarray(labels).astype(np.int64).ravel()
-    idx = np.indices(labels.shape).reshape(3, -1) + np.asarray(origin, dtype=np.int64)[:, None]
-    count = np.bincount(lab, minlength=n + 1)[: n + 1]
-    sums = np.stack([np.bincount(lab, weights=idx[a], minlength=n + 1)[: n + 1] for a in range(3)], axis=1)
-    intensity = np.bincount(lab, weights=np.asarray(volume, dtype=np.float64).ravel(), minlength=n + 1)[: n + 1]
-    lo = np.full((n + 1, 3), np.iinfo(np.int64).max, dtype=np.int64)
-    hi = np.full((n + 1, 3), -1, dtype=np.int64)
-    for a in range(3):
-        np.minimum.at(lo[:, a], lab, idx[a])
-        np.maximum.at(hi[:, a], lab, idx[a])
+    lab = np.asarray(labels).astype(np.int64)
+    m = n + 1
+    sums = np.zeros((m, 3), dtype=np.float64)
+    lo = np.full((m, 3), np.iinfo(np.int64).max, dtype=np.int64)
+    hi = np.full((m, 3), -1, dtype=np.int64)
+    for a in range(3):  # voxels per (coordinate along a, label): one bincount, no (3, N) coordinate array
+        shape = [1, 1, 1]
+        shape[a] = lab.shape[a]
+        key = lab + (np.arange(lab.shape[a], dtype=np.int64) * m).reshape(shape)
+        per = np.bincount(key.ravel(), minlength=lab.shape[a] * m)[: lab.shape[a] * m].reshape(lab.shape[a], m)
+        coord = np.arange(lab.shape[a], dtype=np.int64) + int(origin[a])
+        sums[:, a] = coord.astype(np.float64) @ per
+        seen = per > 0
+        present = seen.any(axis=0)
+        lo[present, a] = coord[np.argmax(seen, axis=0)[present]]
+        hi[present, a] = coord[lab.shape[a] - 1 - np.argmax(seen[::-1], axis=0)[present]]
+    count = per.sum(axis=0)
+    intensity = np.bincount(lab.ravel(), weights=np.asarray(volume, dtype=np.float64).ravel(), minlength=m)[:m]
     return {"count": count, "sum": sums, "intensity": intensity, "lo": lo, "hi": hi}
 
 
