@@ -19,7 +19,8 @@ Times are wall-clock seconds of one call, after a warm-up call (numba's
 compilation excluded), on one process.
 
     python benchmarks/segment_generality.py [--n 96] [--families spheres,tubes,...]
-                                            [--seeds 5] [--no-ctflow] [--no-snow]
+                                            [--seeds 5] [--markers auto,study,distance]
+                                            [--no-ctflow] [--no-snow]
     python benchmarks/segment_generality.py --stage 128 [--chunk 64] [--repeat 3]
 
 ``--stage`` times the chunked stage (``markers = "auto"``) on a 2-worker
@@ -101,7 +102,7 @@ def methods(args) -> list[tuple[str, object]]:
         snow(warm)
         out.append(("porespy SNOW", snow))
     if not args.no_ctflow:
-        for strategy in CTFLOW_STRATEGIES:
+        for strategy in args.markers.split(","):
             run_ctflow(warm, strategy)
             out.append((f"ctflow {strategy}", lambda v, s=strategy: run_ctflow(v, s)))
     return out
@@ -184,6 +185,8 @@ def main(argv=None) -> None:
     ap.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated, of {', '.join(FAMILIES)}")
     ap.add_argument("--seeds", type=int, default=5, help="seeds per sphere radius range (default 5)")
     ap.add_argument("--no-ctflow", action="store_true", help="porespy only")
+    ap.add_argument("--markers", default=",".join(CTFLOW_STRATEGIES),
+                    help=f"ctflow's marker strategies to run, comma-separated (default {','.join(CTFLOW_STRATEGIES)})")
     ap.add_argument("--no-snow", action="store_true", help="ctflow only")
     ap.add_argument("--stage", type=int, default=0, metavar="N",
                     help="instead: time the chunked stage on 2 workers at N^3 against SNOW (the issue's 128)")
@@ -197,6 +200,9 @@ def main(argv=None) -> None:
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         ap.error(f"--families: unknown family {unknown[0]!r}; pick from {', '.join(FAMILIES)}")
+    bad = [m for m in args.markers.split(",") if m not in CTFLOW_STRATEGIES]
+    if bad:
+        ap.error(f"--markers: unknown strategy {bad[0]!r}; pick from {', '.join(CTFLOW_STRATEGIES)}")
 
     from ctflow.tasks.kernels.matching import match_objects
 
@@ -232,19 +238,23 @@ def main(argv=None) -> None:
         sys.stdout.flush()
 
     print()
-    print("summary per family: mean matched fraction, total merges and splits, the smallest Dice of a matched "
-          "object, median seconds")
-    print(f"{'family':24s} {'method':16s} {'volumes':>7s} {'matched':>7s} {'merges':>6s} {'splits':>6s} "
-          f"{'min Dice':>8s} {'s':>6s}")
+    print("summary per family: mean matched fraction, objects matched of all, total merges and splits, the "
+          "smallest Dice of a matched object, median seconds, volumes where the method matched fewer than SNOW")
+    print(f"{'family':24s} {'method':16s} {'volumes':>7s} {'matched':>7s} {'objects':>9s} {'merges':>6s} "
+          f"{'splits':>6s} {'min Dice':>8s} {'s':>6s} {'< SNOW':>6s}")
     for (family, name), rows in summary.items():
         fails = sum(r.get("failed", False) for r in rows)
         note = f"  ({fails} failed)" if fails else ""
         dice = [r["min_dice"] for r in rows if r.get("min_dice") is not None]
         md = f"{min(dice):8.3f}" if dice else f"{'-':>8s}"
+        found = sum(len(r.get("matched", ())) for r in rows)
+        total = sum(r.get("n_truth", 0) for r in rows)
+        snow = summary.get((family, "porespy SNOW"))
+        fewer = "-" if snow is None or name == "porespy SNOW" else str(sum(
+            len(r.get("matched", ())) < len(s.get("matched", ())) for r, s in zip(rows, snow, strict=True)))
         print(f"{family:24s} {name:16s} {len(rows):7d} {statistics.mean(r['matched_fraction'] for r in rows):7.3f} "
-              f"{sum(r['merges'] for r in rows):6d} {sum(r['splits'] for r in rows):6d} {md} "
-              f"{statistics.median(r['s'] for r in rows):6.2f}{note}")
-
+              f"{f'{found}/{total}':>9s} {sum(r['merges'] for r in rows):6d} {sum(r['splits'] for r in rows):6d} "
+              f"{md} {statistics.median(r['s'] for r in rows):6.2f} {fewer:>6s}{note}")
 
 if __name__ == "__main__":
     main()
