@@ -44,6 +44,19 @@ def test_chunked_distance_map_equals_the_single_array_exactly(spacing):
     np.testing.assert_allclose(ref, np.minimum(full, 6), rtol=1e-6)
 
 
+@pytest.mark.parametrize("shape, spacing", [((1, 9, 40), None), ((25, 1, 30), (1.5, 1.0, 0.5)),
+                                            ((12, 30, 7), (1.0, 3.0, 1.0))])
+def test_distance_map_equals_scipys_on_thin_boxes_and_lines_without_background(shape, spacing):
+    """The lower envelope's passes against scipy's feature transform: boxes one voxel thick, and lines along
+    every axis that hold no background voxel (their distance comes from the other axes' passes)."""
+    rng = np.random.default_rng(1)
+    field = ndi.gaussian_filter(rng.standard_normal(shape), 2)
+    mask = field > np.quantile(field, 0.1)
+    assert (mask.all(axis=0)).any() and not mask.all()
+    ref = ndi.distance_transform_edt(mask, sampling=kd.sampling(spacing))
+    np.testing.assert_allclose(kd.distance_map(mask, cap=64, spacing=spacing), ref, rtol=1e-6)
+
+
 def test_two_touching_balls_give_two_markers_and_a_cut_at_the_neck():
     shape = (40, 40, 60)
     mask = _balls(shape, [(20, 20, 20), (20, 20, 35)], [9, 8])
