@@ -97,19 +97,66 @@ def valley(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5) -> fl
 
 #: a third class is a material of its own when its histogram's peak stands this much above the counts
 #: at both of its thresholds. A two-phase volume's middle class is partial volume, U-shaped, with its
-#: maximum at an end: measured at most 1.02 on 15 grain packings (of the closed volume); tissue or a
+#: maximum at an end: measured at most 1.05 on 30 grain packings (of the closed volume); tissue or a
 #: part's matrix gave 1.18-64 on 20 volumes of bones, tubes, bundles and parts
 MODE_RATIO = 1.1
 
+#: ... or when two peaks above the background hold at least this fraction of the voxels above it each
+#: (a peak's mass: :func:`peak_masses`). Grains in air show one: the partial-volume voxels between air
+#: and grains are a U with bumps of noise, whose second peak held at most 0.009 on 40 packings of three
+#: radius ranges and two noise levels; the second peak held 0.022-0.40 on 70 volumes of tube pairs,
+#: bundles, parts and hands, but 0.016 on hand.toml's reconstruction, which the middle class's mode reads
+PEAK_MASS = 0.02
 
-def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio: float = MODE_RATIO) -> int:
-    """How many materials the histogram shows: 3 when its middle Otsu class has a mode of its own, else 2.
+
+def peak_masses(counts: np.ndarray, *, smooth_bins: int = 5) -> list[tuple[int, float]]:
+    """Every local maximum of the smoothed histogram, with its mass: ``[(bin, counts), ...]`` in bin order.
+
+    A peak's mountain runs from it to each side as far as the counts stay
+    at or below its own (to a higher peak, or the histogram's end); the
+    lowest count on each side is a col, and the mass is what the mountain
+    holds above the higher col (a side that runs off the histogram has a col
+    of 0). A bump of noise on a slope has the slope itself for a col and
+    holds little; a material's peak holds its voxels down to the valley.
+
+    >>> h = np.r_[np.full(5, 50.0), np.full(5, 2.0), np.full(5, 20.0), np.full(5, 2.0), np.full(5, 30.0)]
+    >>> [(i, round(m)) for i, m in peak_masses(h, smooth_bins=1)]
+    [(4, 520), (14, 90), (24, 230)]
+    """
+    sm = np.convolve(np.asarray(counts, dtype=np.float64), np.ones(smooth_bins) / smooth_bins, mode="same")
+    n = len(sm)
+    out = []
+    for i in range(n):
+        if sm[i] <= 0 or (i > 0 and sm[i] < sm[i - 1]) or (i < n - 1 and sm[i] <= sm[i + 1]):
+            continue
+        lo = i
+        while lo > 0 and sm[lo - 1] <= sm[i]:
+            lo -= 1
+        hi = i
+        while hi < n - 1 and sm[hi + 1] <= sm[i]:
+            hi += 1
+        col = max(sm[lo: i + 1].min() if lo > 0 else 0.0, sm[i: hi + 1].min() if hi < n - 1 else 0.0)
+        out.append((i, float(np.clip(sm[lo: hi + 1] - col, 0, None).sum())))
+    return out
+
+
+def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio: float = MODE_RATIO,
+           mass: float = PEAK_MASS) -> int:
+    """How many materials the histogram shows: 3 when its middle Otsu class has a mode of its own, or when
+    two peaks above the background hold at least ``mass`` of the voxels above it each; else 2.
 
     Grains in air (a powder, a sand) have two phases, and the voxels between
     their modes are partial volume: the middle class is U-shaped, its
-    maximum at an end. Bones in soft tissue, or a metal insert in a part,
-    have three: the middle class (tissue, the part) has a peak inside it.
-    Call it on the closed volume (after the reconstruction), where a
+    maximum at an end, and above the air one peak holds the voxels. Bones in
+    soft tissue, or a metal insert in a part, have three: the middle class
+    (tissue, the part) has a peak inside it. Where the tissue's peak is
+    narrow (a low-noise scan), the upper Otsu threshold can fall on it and
+    leave the middle class without a mode of its own; the tissue's peak
+    still holds its voxels, which the second test counts (:func:`peak_masses`;
+    the background is the peak of most mass under the Otsu threshold, and
+    "above it" starts where its flank ends). A small insert holds too few
+    voxels for the second test, but the part round it is the middle class's
+    mode. Call it on the closed volume (after the reconstruction), where a
     tissue sleeve's partial volume no longer hides the tissue's peak.
 
     >>> two = np.r_[np.full(10, 100), np.full(20, 3), np.full(10, 100)]
@@ -118,13 +165,32 @@ def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio
     (2, 3)
     """
     counts = np.asarray(counts, dtype=np.float64)
+    return 3 if _middle_mode(counts, edges, smooth_bins, ratio) or _two_heavy_peaks(
+        counts, edges, smooth_bins, mass) else 2
+
+
+def _middle_mode(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, ratio: float) -> bool:
     t1, t2 = multi_otsu(counts, edges)
     h = np.convolve(counts, np.ones(smooth_bins) / smooth_bins, mode="same")
     i1, i2 = (int(np.clip(np.searchsorted(edges, t, side="left"), 0, len(h) - 1)) for t in (t1, t2))
     if i2 - i1 < 3:
-        return 2
-    mid = h[i1 + 1: i2 - 1]
-    return 3 if mid.max() > ratio * max(h[i1], h[i2 - 1], 1.0) else 2
+        return False
+    return bool(h[i1 + 1: i2 - 1].max() > ratio * max(h[i1], h[i2 - 1], 1.0))
+
+
+def _two_heavy_peaks(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, mass: float) -> bool:
+    peaks = peak_masses(counts, smooth_bins=smooth_bins)
+    cut = np.searchsorted(edges, otsu(counts, edges), side="left")
+    under = [p for p in peaks if p[0] < cut] or peaks[:1]
+    if not under:
+        return False
+    air = max(under, key=lambda p: p[1])[0]
+    sm = np.convolve(counts, np.ones(smooth_bins) / smooth_bins, mode="same")
+    end = air
+    while end < len(sm) - 1 and sm[end + 1] <= sm[end]:
+        end += 1
+    total = sm[end:].sum()
+    return total > 0 and sum(m >= mass * total for i, m in peaks if i > air) >= 2
 
 
 #: a threshold must stand this many standard deviations of a class's noise above the class's peak

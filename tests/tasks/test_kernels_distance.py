@@ -227,3 +227,10 @@ def test_a_grain_too_dim_for_the_core_is_its_own_core(ex, chunks):
         np.testing.assert_array_equal(labels.compute(), ref)
     m = matching.match_objects(truth, ref, truth_ids=2, label_ids=2)
     assert m["matched_fraction"] == 1.0 and m["merges"] == 0 and m["splits"] == 0, m
+
+
+def test_the_examples_in_the_distance_and_threshold_kernels_hold():
+    import doctest
+
+    for module in (kd, thresholds):
+        assert doctest.testmod(module).failed == 0, module.__name__

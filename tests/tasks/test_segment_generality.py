@@ -8,7 +8,7 @@ contrast. Scores come from one metric module (:mod:`ctflow.tasks.kernels.matchin
 from __future__ import annotations
 
 import pytest
-from ctflow.tasks.kernels import matching
+from ctflow.tasks.kernels import matching, morphology, thresholds
 from ctflow.tasks.segment import segment_volume
 
 
@@ -69,6 +69,22 @@ def test_tube_pairs_with_a_1_5_voxel_gap_are_separated(seed, tilt):
     s = _score(truth, segment_volume(volume))
     assert s["matched_fraction"] == 1.0 and s["merges"] == 0, (info, s)
     assert min(s["dice"].values()) >= 0.95, s
+
+
+@pytest.mark.parametrize(("seed", "tilt"), [(8, 0), (5, 40)])
+def test_low_noise_tube_pairs_read_as_three_phases(seed, tilt):
+    """Noise 0.001-0.002 1/mm: the tissue's peak is so narrow that the upper three-class Otsu threshold falls
+    on it, and the middle class shows no mode of its own; the tissue's peak still holds its voxels (4.7 % and
+    more of those above the air, where a packing's second peak holds under 1 %). Read as two phases, the
+    tissue joined the tubes (no tube matched)."""
+    from segment_families import textured_tubes
+
+    volume, truth, info = textured_tubes(96, count=2, gap=1.5, tilt_deg=tilt, seed=seed)
+    closed = morphology.reconstruct_by_erosion(morphology.grey_dilation(volume, radius=3), volume)
+    edges = thresholds.histogram_edges(float(volume.min()), float(volume.max()))
+    assert thresholds.phases(thresholds.histogram(closed, edges), edges) == 3
+    s = _score(truth, segment_volume(volume))
+    assert s["matched_fraction"] == 1.0 and s["merges"] == 0, (info, s)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 4, pytest.param(3, marks=pytest.mark.xfail(
