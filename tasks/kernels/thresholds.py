@@ -149,9 +149,9 @@ def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio
     their modes are partial volume: the middle class is U-shaped, its
     maximum at an end, and above the air one peak holds the voxels. Bones in
     soft tissue, or a metal insert in a part, have three: the middle class
-    (tissue, the part) has a peak inside it. Where the tissue's peak is
-    narrow (a low-noise scan), the upper Otsu threshold can fall on it and
-    leave the middle class without a mode of its own; the tissue's peak
+    (tissue, the part) has a peak inside it. Where the upper Otsu threshold
+    falls on the tissue's peak, or on the bones' rising flank above it, the
+    middle class has no mode standing above both its ends; the tissue's peak
     still holds its voxels, which the second test counts (:func:`peak_masses`;
     the background is the peak of most mass under the Otsu threshold, and
     "above it" starts where its flank ends). A small insert holds too few

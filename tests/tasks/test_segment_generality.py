@@ -72,11 +72,11 @@ def test_tube_pairs_with_a_1_5_voxel_gap_are_separated(seed, tilt):
 
 
 @pytest.mark.parametrize(("seed", "tilt"), [(8, 0), (5, 40)])
-def test_low_noise_tube_pairs_read_as_three_phases(seed, tilt):
-    """Noise 0.001-0.002 1/mm: the tissue's peak is so narrow that the upper three-class Otsu threshold falls
-    on it, and the middle class shows no mode of its own; the tissue's peak still holds its voxels (4.7 % and
-    more of those above the air, where a packing's second peak holds under 1 %). Read as two phases, the
-    tissue joined the tubes (no tube matched)."""
+def test_tube_pairs_whose_middle_otsu_class_shows_no_mode_read_as_three_phases(seed, tilt):
+    """The upper three-class Otsu threshold falls on the tissue's peak, or on the bones' rising flank above
+    it, and the middle class has no mode standing above both its ends; the tissue's peak still holds its
+    voxels (11 % and 7.5 % of those above the air, where a packing's second peak holds under 1 %). Read as
+    two phases, the tissue joined the tubes (no tube matched)."""
     from segment_families import textured_tubes
 
     volume, truth, info = textured_tubes(96, count=2, gap=1.5, tilt_deg=tilt, seed=seed)
