@@ -33,21 +33,31 @@ def block_stats(labels: np.ndarray, volume: np.ndarray, *, n: int, origin: Seque
     """
     lab = np.asarray(labels).astype(np.int64)
     m = n + 1
+    if lab.size and (lab.min() < 0 or lab.max() > n):
+        raise ValueError(f"labels {int(lab.min())}..{int(lab.max())}: block_stats counts labels 0..{n}")
     sums = np.zeros((m, 3), dtype=np.float64)
     lo = np.full((m, 3), np.iinfo(np.int64).max, dtype=np.int64)
     hi = np.full((m, 3), -1, dtype=np.int64)
-    for a in range(3):  # voxels per (coordinate along a, label): one bincount, no (3, N) coordinate array
-        shape = [1, 1, 1]
-        shape[a] = lab.shape[a]
-        key = lab + (np.arange(lab.shape[a], dtype=np.int64) * m).reshape(shape)
-        per = np.bincount(key.ravel(), minlength=lab.shape[a] * m)[: lab.shape[a] * m].reshape(lab.shape[a], m)
-        coord = np.arange(lab.shape[a], dtype=np.int64) + int(origin[a])
-        sums[:, a] = coord.astype(np.float64) @ per
-        seen = per > 0
-        present = seen.any(axis=0)
-        lo[present, a] = coord[np.argmax(seen, axis=0)[present]]
-        hi[present, a] = coord[lab.shape[a] - 1 - np.argmax(seen[::-1], axis=0)[present]]
-    count = per.sum(axis=0)
+    count = np.bincount(lab.ravel(), minlength=m)[:m]
+    if lab.size and max(lab.shape) * m <= lab.size:  # voxels per (coordinate along a, label): one bincount
+        for a in range(3):
+            shape = [1, 1, 1]
+            shape[a] = lab.shape[a]
+            key = lab + (np.arange(lab.shape[a], dtype=np.int64) * m).reshape(shape)
+            per = np.bincount(key.ravel(), minlength=lab.shape[a] * m)[: lab.shape[a] * m].reshape(lab.shape[a], m)
+            coord = np.arange(lab.shape[a], dtype=np.int64) + int(origin[a])
+            sums[:, a] = coord.astype(np.float64) @ per
+            seen = per > 0
+            present = seen.any(axis=0)
+            lo[present, a] = coord[np.argmax(seen, axis=0)[present]]
+            hi[present, a] = coord[lab.shape[a] - 1 - np.argmax(seen[::-1], axis=0)[present]]
+    elif lab.size:  # more labels than that table would hold voxels: per voxel
+        flat = lab.ravel()
+        idx = np.indices(lab.shape).reshape(3, -1) + np.asarray(origin, dtype=np.int64)[:, None]
+        for a in range(3):
+            sums[:, a] = np.bincount(flat, weights=idx[a], minlength=m)[:m]
+            np.minimum.at(lo[:, a], flat, idx[a])
+            np.maximum.at(hi[:, a], flat, idx[a])
     intensity = np.bincount(lab.ravel(), weights=np.asarray(volume, dtype=np.float64).ravel(), minlength=m)[:m]
     return {"count": count, "sum": sums, "intensity": intensity, "lo": lo, "hi": hi}
 

@@ -317,6 +317,30 @@ def test_table_from_blocks_equals_whole():
     assert r2["mean_intensity"] == pytest.approx(vol[lab == 2].mean())
 
 
+@pytest.mark.parametrize("n", [5, 3000])  # a table smaller than the block, and one far larger
+def test_block_stats_match_each_voxel_counted_by_hand(n):
+    rng = np.random.default_rng(2)
+    lab = rng.integers(0, 6, (9, 7, 11))
+    lab[lab == 4] = 0  # an absent label
+    vol = rng.random(lab.shape)
+    got = labelling.block_stats(lab, vol, n=n, origin=(3, 0, 5))
+    coords = np.argwhere(np.ones(lab.shape, dtype=bool)) + (3, 0, 5)
+    for k in range(n + 1):
+        at = coords[(lab == k).ravel()]
+        assert got["count"][k] == len(at)
+        if len(at):
+            np.testing.assert_array_equal(got["sum"][k], at.sum(0))
+            np.testing.assert_array_equal(got["lo"][k], at.min(0))
+            np.testing.assert_array_equal(got["hi"][k], at.max(0))
+            assert got["intensity"][k] == pytest.approx(vol[lab == k].sum())
+        else:
+            assert (got["hi"][k] == -1).all() and (got["lo"][k] == np.iinfo(np.int64).max).all()
+    empty = labelling.block_stats(np.zeros((0, 3, 3), dtype=int), np.zeros((0, 3, 3)), n=2)
+    assert empty["count"].tolist() == [0, 0, 0]
+    with pytest.raises(ValueError, match="labels 0..5"):
+        labelling.block_stats(lab, vol, n=2)
+
+
 def test_scores_count_merges_and_splits():
     truth = np.zeros((1, 4, 12), dtype=int)
     truth[0, :, 0:4], truth[0, :, 4:8], truth[0, :, 8:12] = 2, 3, 4
