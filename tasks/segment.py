@@ -13,7 +13,7 @@
     fill_holes = true
     phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
     markers = "auto"            # 3d: "auto" (3D distance peaks, an elongated object's bulges joined) | "distance" | "study"
-    marker_h = 0.1              # voxels ("distance", "auto"): a peak this high above its saddle seeds an object
+    marker_h = 0.1              # voxels ("distance", "auto"): a peak this high above its saddle seeds a region
     neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
     in_memory_mib = 32          # a volume up to this size is one task (the in-memory pipeline); 0: always chunked
 
@@ -104,9 +104,10 @@ class SegmentParams(Params):
         "the distance: touching blobs), 'auto' (the same, with the bulges of one elongated object joined: "
         "blobs and tubes along any axis) or 'study' (in-plane distance domes linked along z, gradient watershed)")
     marker_h: float = Field(0.1, ge=0.01, le=16, description="voxels ('distance', 'auto'): a distance peak must "
-                            "stand this high above its saddle to seed its own object")
+                            "stand this high above its saddle to seed a region (whether the region is an "
+                            "object of its own, relative_h decides)")
     relative_h: float = Field(0.1, ge=0, lt=1, description="('distance', 'auto'): ... and this fraction of its "
-                              "own height (a bump on a thick object is no peak)")
+                              "own height (a bump on a thick object is no object of its own)")
     distance_halo: float = Field(16.0, ge=2, le=64, description="voxels ('distance', 'auto'): the distance "
                                  "transform is capped here, which is its chunk halo; objects wider than twice "
                                  "this are told apart only where their neck is below it")
@@ -237,7 +238,7 @@ def _segment_whole(volume: np.ndarray, opts: ws.SegmentOptions, corrected: bool)
     labels, info = ws.segment_array(volume, opts)
     info.extra["n_labels"] = max(int(labels.max()), 1)
     if not corrected:  # only corrections read the reconstructed volume: it need not come back
-        info.extra.pop("grey")
+        info.extra.pop("grey", None)
     return labels, info
 
 

@@ -13,13 +13,15 @@ same functions per chunk (:mod:`ctflow.tasks.chunked.distance`):
    object still gets one marker, but two such objects are only told apart
    where the neck between them is below ``cap - h``.
 2. :func:`peak_markers`: the h-maxima of the map (Soille 2003, §6.3.4). A peak
-   seeds an object when it stands at least ``h`` voxels above the saddle
+   seeds a region when it stands at least ``h`` voxels above the saddle
    towards any higher peak; each marker is the peak's dome above
    ``peak - h``. ``h`` is a floor, not the test of an object: a small
    grain pressed against a larger one can stand as little as 0.2 voxel
    above its saddle (at ``h`` = 0.5, 6 of 1,200 grains of radius 4-7 found
-   no peak and were merged into a neighbour), while 0.02 finds hardly more peaks than 0.5 (75 against 57
-   along a pair of textured tubes). Step 4 decides which peaks are objects.
+   no peak and were merged into a neighbour), and a lower floor finds more
+   peaks along a pair of textured tubes (75 at 0.02 against 57 at 0.5),
+   which step 4 joins again (the pairs come out the same from 0.05 to
+   0.5). Step 4 decides which peaks are objects.
 3. :func:`flood`: the marker-controlled watershed of ``-distance`` inside ``O``;
    boundaries fall on the necks.
 4. :func:`merge_lut`: a peak region is not always an object. Two summits of
@@ -363,8 +365,11 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
              if peaks[int(a), 1] > 0 and peaks[int(b), 1] > 0]
     # 1. from the highest saddle down, a group whose top is no peak of its own beside the other joins it
 
-    def rank(i):  # the higher peak; between equal peaks, the marker further along z, y, x (not the numbering,
-        return (peaks[i, 0], *centre[i])  # which differs between chunkings)
+    # the higher peak; between equal peaks, the marker further along z, y, x (not the numbering, which
+    # differs between chunkings): an integer rank per region
+    order = np.lexsort((centre[:, 2], centre[:, 1], centre[:, 0], peaks[:, 0]))
+    rank = np.empty(n + 1, dtype=np.int64)
+    rank[order] = np.arange(n + 1)
 
     group = np.arange(n + 1)
     top = np.arange(n + 1)
@@ -375,12 +380,12 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
             i = group[i]
         return i
 
-    for a, b, saddle in sorted(pairs, key=lambda p: (p[2], *max(rank(p[0]), rank(p[1])),
-                                                     *min(rank(p[0]), rank(p[1]))), reverse=True):
+    for a, b, saddle in sorted(pairs, key=lambda p: (p[2], max(rank[p[0]], rank[p[1]]),
+                                                     min(rank[p[0]], rank[p[1]])), reverse=True):
         ga, gb = root(a), root(b)
         if ga == gb:
             continue
-        (lo, across), hi = ((ga, b), gb) if rank(top[ga]) < rank(top[gb]) else ((gb, a), ga)
+        (lo, across), hi = ((ga, b), gb) if rank[top[ga]] < rank[top[gb]] else ((gb, a), ga)
         p_lo = top[lo]  # the lower top, within the ball of a higher peak across the saddle, or low above it:
         inside = any(np.linalg.norm(centre[p_lo] - centre[c]) < peaks[c, 0]
                      for c in (across, top[hi]) if peaks[c, 0] >= peaks[p_lo, 0])

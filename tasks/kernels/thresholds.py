@@ -153,8 +153,8 @@ def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio
     falls on the tissue's peak, or on the bones' rising flank above it, the
     middle class has no mode standing above both its ends; the tissue's peak
     still holds its voxels, which the second test counts (:func:`peak_masses`;
-    the background is the peak of most mass under the Otsu threshold, and
-    "above it" starts where its flank ends). A small insert holds too few
+    the background is the lowest peak under the Otsu threshold that holds
+    ``mass`` of all voxels, and "above it" starts where its flank ends). A small insert holds too few
     voxels for the second test, but the part round it is the middle class's
     mode. Call it on the closed volume (after the reconstruction), where a
     tissue sleeve's partial volume no longer hides the tissue's peak.
@@ -181,10 +181,10 @@ def _middle_mode(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, ratio:
 def _two_heavy_peaks(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, mass: float) -> bool:
     peaks = peak_masses(counts, smooth_bins=smooth_bins)
     cut = np.searchsorted(edges, otsu(counts, edges), side="left")
-    under = [p for p in peaks if p[0] < cut] or peaks[:1]
+    under = [i for i, m in peaks if i < cut and m >= mass * counts.sum()]  # the lowest such peak is the air
     if not under:
         return False
-    air = max(under, key=lambda p: p[1])[0]
+    air = under[0]
     sm = np.convolve(counts, np.ones(smooth_bins) / smooth_bins, mode="same")
     end = air
     while end < len(sm) - 1 and sm[end + 1] <= sm[end]:
