@@ -102,7 +102,7 @@ def methods(args) -> list[tuple[str, object]]:
         snow(warm)
         out.append(("porespy SNOW", snow))
     if not args.no_ctflow:
-        for strategy in args.markers.split(","):
+        for strategy in dict.fromkeys(args.markers.split(",")):  # each once, in the order given
             run_ctflow(warm, strategy)
             out.append((f"ctflow {strategy}", lambda v, s=strategy: run_ctflow(v, s)))
     return out
@@ -228,8 +228,9 @@ def main(argv=None) -> None:
             first = False
             if m is None:
                 print(f"{lead}  {name:16s} failed: {err}")
-                summary.setdefault((family, name), []).append({"matched_fraction": 0.0, "merges": 0, "splits": 0,
-                                               "min_dice": None, "s": secs, "failed": True})
+                summary.setdefault((family, name), []).append({
+                    "matched_fraction": 0.0, "merges": 0, "splits": 0, "min_dice": None, "s": secs, "failed": True,
+                    "matched": (), "n_truth": int(len(np.unique(truth[truth >= 2])))})
                 continue
             md = f"{m['min_dice']:8.3f}" if m["min_dice"] is not None else f"{'-':>8s}"
             print(f"{lead}  {name:16s} {m['n_found']:5d} {m['matched_fraction']:7.3f} {m['merges']:6d} "
