@@ -216,6 +216,7 @@ def main(argv=None) -> None:
     summary: dict[tuple[str, str], list[dict]] = {}
     for family, seed, vol, truth, info in volumes(args.n, families, args.seeds):
         first = True
+        n_truth = int(len(np.unique(truth[truth >= 2])))
         for name, fn in runs:
             try:
                 labels, secs = timed(fn, vol)
@@ -224,13 +225,13 @@ def main(argv=None) -> None:
                 m, secs = None, float("nan")
                 err = f"{type(e).__name__}: {str(e).splitlines()[0][:60]}"
             lead = (f"{family:24s} {seed:4d} {info['blur']:5.2f} {info['noise'] / info['contrast']:5.2f} "
-                    f"{int(len(np.unique(truth[truth >= 2]))):7d}") if first else " " * 49
+                    f"{n_truth:7d}") if first else " " * 49
             first = False
             if m is None:
                 print(f"{lead}  {name:16s} failed: {err}")
                 summary.setdefault((family, name), []).append({
                     "matched_fraction": 0.0, "merges": 0, "splits": 0, "min_dice": None, "s": secs, "failed": True,
-                    "matched": (), "n_truth": int(len(np.unique(truth[truth >= 2])))})
+                    "matched": (), "n_truth": n_truth})
                 continue
             md = f"{m['min_dice']:8.3f}" if m["min_dice"] is not None else f"{'-':>8s}"
             print(f"{lead}  {name:16s} {m['n_found']:5d} {m['matched_fraction']:7.3f} {m['merges']:6d} "

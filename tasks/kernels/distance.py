@@ -115,8 +115,10 @@ def distance_map(mask: np.ndarray, *, cap: float, spacing: Sequence[float] | Non
     if m.ndim != 3:
         d = ndi.distance_transform_edt(m, sampling=sampling(spacing))
         return np.minimum(d, cap).astype(np.float32)
-    sz, sy, sx = sampling(spacing)
-    return _capped_edt(np.ascontiguousarray(m), sz * sz, sy * sy, sx * sx, float(cap) ** 2)
+    d = np.where(m, np.inf, 0.0)
+    for axis, step in enumerate(sampling(spacing)):  # one pass of squared distances along each axis
+        _pass_along_last(np.moveaxis(d, axis, -1), step * step)
+    return np.sqrt(np.minimum(d, float(cap) ** 2)).astype(np.float32)
 
 
 @numba.njit(cache=True)
@@ -153,38 +155,20 @@ def _envelope(f, s2, out, v, z):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _capped_edt(mask, s2z, s2y, s2x, cap2):  # pragma: no cover - compiled
-    """The Euclidean distance of ``mask``'s voxels to its nearest background voxel, capped: float32."""
-    nz, ny, nx = mask.shape
-    d = np.empty((nz, ny, nx), dtype=np.float64)
-    top = max(nz, ny, nx)
-    f = np.empty(top, dtype=np.float64)
-    out = np.empty(top, dtype=np.float64)
-    v = np.empty(top, dtype=np.int64)
-    z = np.empty(top + 1, dtype=np.float64)
-    for i in range(ny):
-        for j in range(nx):
-            for k in range(nz):
-                f[k] = np.inf if mask[k, i, j] else 0.0
-            _envelope(f[:nz], s2z, out[:nz], v, z)
-            for k in range(nz):
-                d[k, i, j] = out[k]
-    for k in range(nz):
-        for j in range(nx):
-            for i in range(ny):
-                f[i] = d[k, i, j]
-            _envelope(f[:ny], s2y, out[:ny], v, z)
-            for i in range(ny):
-                d[k, i, j] = out[i]
-    res = np.empty((nz, ny, nx), dtype=np.float32)
-    for k in range(nz):
-        for i in range(ny):
-            for j in range(nx):
-                f[j] = d[k, i, j]
-            _envelope(f[:nx], s2x, out[:nx], v, z)
-            for j in range(nx):
-                res[k, i, j] = np.float32(np.sqrt(min(out[j], cap2)))
-    return res
+def _pass_along_last(d, s2):  # pragma: no cover - compiled
+    """:func:`_envelope` along the last axis of the 3-D ``d``, in place (``d`` may be a strided view)."""
+    na, nb, n = d.shape
+    f = np.empty(n, dtype=np.float64)
+    out = np.empty(n, dtype=np.float64)
+    v = np.empty(n, dtype=np.int64)
+    z = np.empty(n + 1, dtype=np.float64)
+    for a in range(na):
+        for b in range(nb):
+            for k in range(n):
+                f[k] = d[a, b, k]
+            _envelope(f, s2, out, v, z)
+            for k in range(n):
+                d[a, b, k] = out[k]
 
 
 def lowered(dist: np.ndarray, *, h: float) -> np.ndarray:
@@ -374,15 +358,9 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
     group = np.arange(n + 1)
     top = np.arange(n + 1)
 
-    def root(i):
-        while group[i] != i:
-            group[i] = group[group[i]]
-            i = group[i]
-        return i
-
     for a, b, saddle in sorted(pairs, key=lambda p: (p[2], max(rank[p[0]], rank[p[1]]),
                                                      min(rank[p[0]], rank[p[1]])), reverse=True):
-        ga, gb = root(a), root(b)
+        ga, gb = _root(group, a), _root(group, b)
         if ga == gb:
             continue
         (lo, across), hi = ((ga, b), gb) if rank[top[ga]] < rank[top[gb]] else ((gb, a), ga)
@@ -391,14 +369,8 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
                      for c in (across, top[hi]) if peaks[c, 0] >= peaks[p_lo, 0])
         if inside or saddle >= (1.0 - relative_h) * peaks[p_lo, 0]:
             group[lo] = hi
-    top = np.array([top[root(i)] for i in range(n + 1)])
+    top = np.array([top[_root(group, i)] for i in range(n + 1)])
     parent = top.copy()
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
 
     # 2. bulges of one object: between the groups' tops, across their members' highest saddle
     if merge_bulges:
@@ -412,14 +384,22 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
             pa, pb = peaks[ta, 0], peaks[tb, 0]
             gap = np.linalg.norm(centre[ta] - centre[tb])
             if saddle >= neck_ratio * min(pa, pb) and gap >= separation * (pa + pb):
-                ra, rb = find(ta), find(tb)
+                ra, rb = _root(parent, ta), _root(parent, tb)
                 parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([find(i) for i in range(n + 1)])
+    roots = np.array([_root(parent, i) for i in range(n + 1)])
     lut = np.zeros(n + 1, dtype=np.int64)
     seen: dict[int, int] = {}
     for i in range(1, n + 1):
         lut[i] = seen.setdefault(int(roots[i]), len(seen) + 1)
     return lut
+
+
+def _root(parent: np.ndarray, i: int) -> int:
+    """The root of ``i`` in the union-find forest ``parent``, halving the path on the way."""
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
 
 
 def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, neck_ratio: float,

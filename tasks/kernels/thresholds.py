@@ -123,7 +123,15 @@ def peak_masses(counts: np.ndarray, *, smooth_bins: int = 5) -> list[tuple[int, 
     >>> [(i, round(m)) for i, m in peak_masses(h, smooth_bins=1)]
     [(4, 520), (14, 90), (24, 230)]
     """
-    sm = np.convolve(np.asarray(counts, dtype=np.float64), np.ones(smooth_bins) / smooth_bins, mode="same")
+    return _mountains(smoothed(counts, smooth_bins))
+
+
+def smoothed(counts: np.ndarray, bins: int) -> np.ndarray:
+    """The histogram's running mean over ``bins`` bins (zero beyond its ends), float64."""
+    return np.convolve(np.asarray(counts, dtype=np.float64), np.ones(bins) / bins, mode="same")
+
+
+def _mountains(sm: np.ndarray) -> list[tuple[int, float]]:
     n = len(sm)
     out = []
     for i in range(n):
@@ -171,7 +179,7 @@ def phases(counts: np.ndarray, edges: np.ndarray, *, smooth_bins: int = 5, ratio
 
 def _middle_mode(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, ratio: float) -> bool:
     t1, t2 = multi_otsu(counts, edges)
-    h = np.convolve(counts, np.ones(smooth_bins) / smooth_bins, mode="same")
+    h = smoothed(counts, smooth_bins)
     i1, i2 = (int(np.clip(np.searchsorted(edges, t, side="left"), 0, len(h) - 1)) for t in (t1, t2))
     if i2 - i1 < 3:
         return False
@@ -179,13 +187,13 @@ def _middle_mode(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, ratio:
 
 
 def _two_heavy_peaks(counts: np.ndarray, edges: np.ndarray, smooth_bins: int, mass: float) -> bool:
-    peaks = peak_masses(counts, smooth_bins=smooth_bins)
+    sm = smoothed(counts, smooth_bins)
+    peaks = _mountains(sm)
     cut = np.searchsorted(edges, otsu(counts, edges), side="left")
     under = [i for i, m in peaks if i < cut and m >= mass * counts.sum()]  # the lowest such peak is the air
     if not under:
         return False
     air = under[0]
-    sm = np.convolve(counts, np.ones(smooth_bins) / smooth_bins, mode="same")
     end = air
     while end < len(sm) - 1 and sm[end + 1] <= sm[end]:
         end += 1
