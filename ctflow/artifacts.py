@@ -259,53 +259,42 @@ def _volume(arr, ext: str, out: Path) -> None:
                             "use .npy or .zarr")
 
 
-#: NRRD's and MetaImage's names of the dtypes they hold
-NRRD_TYPES = {"uint8": "uchar", "int8": "signed char", "uint16": "ushort", "int16": "short", "uint32": "uint",
-              "int32": "int", "uint64": "unsigned long long int", "int64": "long long int", "float32": "float",
-              "float64": "double"}
-MET_TYPES = {"uint8": "MET_UCHAR", "int8": "MET_CHAR", "uint16": "MET_USHORT", "int16": "MET_SHORT",
-             "uint32": "MET_UINT", "int32": "MET_INT", "uint64": "MET_ULONG_LONG", "int64": "MET_LONG_LONG",
-             "float32": "MET_FLOAT", "float64": "MET_DOUBLE"}
+def _itk_image(arr, geo: dict[str, Any]):
+    """A SimpleITK image of the 3D ``arr`` (z, y, x), spacing and origin in mm (x, y, z), filled slab by slab.
 
-
-def _raw_slabs(f, arr) -> None:
+    SimpleITK writes NRRD and MetaImage from a whole image in memory; there is no slab-wise write.
+    So the image is allocated once and each slab pasted into it in place (``image[..] = slab`` is
+    SimpleITK's in-place paste): the export holds one copy of the volume and one slab, never two copies.
+    """
     import numpy as np
+    import SimpleITK as sitk
 
+    factor = _to_mm(geo["unit"])
+    first = sitk.GetImageFromArray(np.ascontiguousarray(arr[0:1]))
+    image = sitk.Image([int(arr.shape[2]), int(arr.shape[1]), int(arr.shape[0])], first.GetPixelID())
     for box in _slabs(arr):
-        np.ascontiguousarray(arr[box]).astype(arr.dtype.newbyteorder("<"), copy=False).tofile(f)
+        z = box[0]
+        image[:, :, z.start:z.stop] = sitk.GetImageFromArray(np.ascontiguousarray(arr[box]))
+    image.SetSpacing([float(v) * factor for v in geo["scale"][::-1]])
+    image.SetOrigin([float(v) * factor for v in geo["translation"][::-1]])
+    return image
+
+
+def _write_itk(out: Path, arr, geo: dict[str, Any], ext: str) -> None:
+    import SimpleITK as sitk
+
+    _volume(arr, ext, out)
+    sitk.WriteImage(_itk_image(arr, geo), str(out), useCompression=False)
 
 
 def _write_nrrd(out: Path, arr, geo: dict[str, Any]) -> None:
-    """NRRD (raw, little-endian), x fastest: sizes, spacing and origin in (x, y, z), units from the metadata."""
-    _volume(arr, ".nrrd", out)
-    dz, dy, dx = geo["scale"]
-    oz, oy, ox = geo["translation"]
-    unit = _short_unit(geo["unit"])
-    lines = ["NRRD0004", f"type: {NRRD_TYPES[str(arr.dtype)]}", "dimension: 3", "space dimension: 3",
-             f"sizes: {arr.shape[2]} {arr.shape[1]} {arr.shape[0]}",
-             f"space directions: ({dx!r},0,0) (0,{dy!r},0) (0,0,{dz!r})", f"space origin: ({ox!r},{oy!r},{oz!r})",
-             "kinds: domain domain domain", "endian: little", "encoding: raw"]
-    if unit:
-        lines.insert(6, f'space units: "{unit}" "{unit}" "{unit}"')
-    with open(out, "wb") as f:
-        f.write(("\n".join(lines) + "\n\n").encode("ascii"))
-        _raw_slabs(f, arr)
+    """NRRD through SimpleITK (ITK's NRRD writer), spacing and origin in mm; see :func:`_itk_image`."""
+    _write_itk(out, arr, geo, ".nrrd")
 
 
 def _write_mha(out: Path, arr, geo: dict[str, Any]) -> None:
-    """MetaImage with its data in the same file (``.mha``), x fastest; ITK's unit is the millimetre."""
-    _volume(arr, ".mha", out)
-    scale, origin = geo["scale"][::-1], geo["translation"][::-1]
-    factor = _to_mm(geo["unit"])
-    lines = ["ObjectType = Image", "NDims = 3", "BinaryData = True", "BinaryDataByteOrderMSB = False",
-             "CompressedData = False", "TransformMatrix = 1 0 0 0 1 0 0 0 1",
-             "Offset = " + " ".join(repr(v * factor) for v in origin),
-             "ElementSpacing = " + " ".join(repr(v * factor) for v in scale),
-             f"DimSize = {arr.shape[2]} {arr.shape[1]} {arr.shape[0]}", f"ElementType = {MET_TYPES[str(arr.dtype)]}",
-             "ElementDataFile = LOCAL"]
-    with open(out, "wb") as f:
-        f.write(("\n".join(lines) + "\n").encode("ascii"))
-        _raw_slabs(f, arr)
+    """MetaImage with its data in the same file (``.mha``) through SimpleITK, spacing and origin in mm."""
+    _write_itk(out, arr, geo, ".mha")
 
 
 def _write_ome_tiff(out: Path, arr, geo: dict[str, Any]) -> None:
