@@ -4,9 +4,12 @@ Geometry (all lengths in detector-pixel units, so a kernel never sees mm)
 -------------------------------------------------------------------------
 * The rotation axis is the volume's z axis and passes through the image
   centre: pixel ``(i, j)`` of an ``(ny, nx)`` slice sits at
-  ``x = (j - (nx - 1) / 2) * pixel``, ``y = (i - (ny - 1) / 2) * pixel``.
+  ``x = (j - (nx - 1) / 2) * pixel``, ``y = ((ny - 1) / 2 - i) * pixel``: row 0
+  lies at the largest y, as in ASTRA, algotom and TomoPy, so that the same
+  sinogram and angles give the same slice as theirs, without a flip.
 * At projection angle ``theta`` the detector axis is ``u = (cos, sin)`` and the
-  rays run along ``d = (-sin, cos)``. In parallel beam a point projects to
+  rays run along ``d = (-sin, cos)``; increasing angles turn the object
+  counter-clockwise in that (x, y) frame (ASTRA's convention). In parallel beam a point projects to
   detector column ``x cos + y sin + center``; ``center`` is the column of the
   rotation axis, ``(n_det - 1) / 2`` when it is geometric.
 * In fan and cone beam the source sits at ``-R d`` and a flat detector at
@@ -104,7 +107,7 @@ def _parallel(q, cos, sin, weight, center, ny, nx, pixel, tile):
             sn = sin[k] * pixel
             w = weight[k]
             for i in range(i0, i1):
-                t = (0.0 - cx) * c + (i - cy) * sn + center
+                t = (0.0 - cx) * c + (cy - i) * sn + center
                 ii = i - i0
                 for j in range(nx):
                     fl = np.floor(t)
@@ -186,7 +189,7 @@ def _fan(q, cos, sin, weight, center, ny, nx, pixel, r_src, r_det, tile):
             sn = sin[k]
             w = weight[k]
             for i in range(i0, i1):
-                y = (i - cy) * pixel
+                y = (cy - i) * pixel
                 ii = i - i0
                 for j in range(nx):
                     x = (j - cx) * pixel
@@ -261,7 +264,7 @@ def _cone(filtered, row0, cos, sin, weight, center, center_row, z, ny, nx, pixel
             sn = sin[k]
             w = weight[k]
             for i in range(i0, i1):
-                y = (i - cy) * pixel
+                y = (cy - i) * pixel
                 ii = i - i0
                 for j in range(nx):
                     x = (j - cx) * pixel
@@ -310,7 +313,7 @@ def _parallel_one_by_one(filtered, cos, sin, weight, center, ny, nx, pixel):
             sn = sin[k] * pixel
             w = weight[k]
             for i in range(ny):
-                t = (0.0 - cx) * c + (i - cy) * sn + center
+                t = (0.0 - cx) * c + (cy - i) * sn + center
                 for j in range(nx):
                     fl = np.floor(t)
                     idx = int(fl)
@@ -363,7 +366,7 @@ def _fan_rows(filtered, cos, sin, weight, center, pixel, r_src, r_det, i0, i1, o
     fcol = np.empty(nx, dtype=np.float64)
     wcol = np.empty(nx, dtype=np.float64)
     for i in range(i0, i1):
-        y = (i - cy) * pixel
+        y = (cy - i) * pixel
         acc[:, :] = 0.0
         for k in range(n_angles):
             _fan_columns(icol, fcol, wcol, xs, y, cos[k], sin[k], weight[k], center, r_src, mag, n_det)
@@ -505,7 +508,7 @@ def project_parallel(image, cos, sin, center, n_det, pixel):
                 v = image[i, j]
                 if v == 0.0:
                     continue
-                t = (j - cx) * c + (i - cy) * sn + center
+                t = (j - cx) * c + (cy - i) * sn + center
                 fl = np.floor(t)
                 idx = int(fl)
                 f = t - fl

@@ -184,7 +184,8 @@ def gridrec(
             strengths[:, upper] = np.conj(strengths[:, upper])
         strengths *= factor[None, :]
         img = plans[b].execute(strengths if b > 1 else strengths[0])
-        out[s0:s0 + b] = np.real(img).reshape(b, ny, nx)
+        # finufft's mode i lies at y = i - (ny - 1) / 2: flip to row 0 at the largest y (ASTRA's)
+        out[s0:s0 + b] = np.real(img).reshape(b, ny, nx)[:, ::-1]
     return out
 
 

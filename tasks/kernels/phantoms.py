@@ -178,7 +178,7 @@ def _rasterise_bodies(bodies, z0, z1, nz, ny, nx, voxel, n_channels, ss):
     for k in range(ns):
         z = (z0 + k - cz) * voxel
         for i in range(ny):
-            y = (i - cy) * voxel
+            y = (cy - i) * voxel  # row 0 at the largest y
             for j in range(nx):
                 x = (j - cx) * voxel
                 lab = 0

@@ -5,8 +5,9 @@ Geometry (the same as :mod:`ctflow.tasks.kernels.backproject`)
 ---------------------------------------------------------------
 * World coordinates are mm. The rotation axis is the volume's z axis through
   its centre: voxel ``(k, i, j)`` of a ``(nz, ny, nx)`` volume of voxel size
-  ``v`` sits at ``x = (j - (nx - 1) / 2) v``, ``y = (i - (ny - 1) / 2) v``,
-  ``z = (k - (nz - 1) / 2) v``.
+  ``v`` sits at ``x = (j - (nx - 1) / 2) v``, ``y = ((ny - 1) / 2 - i) v``,
+  ``z = (k - (nz - 1) / 2) v``: row 0 lies at the largest y, as in ASTRA,
+  algotom and TomoPy.
 * At angle ``theta`` the detector's column axis is ``u = (cos, sin, 0)`` and
   the rays run along ``d = (-sin, cos, 0)``.
 * **parallel:** the ray of column ``c`` and row ``r`` passes through
@@ -237,6 +238,7 @@ def joseph_slices(slab, kind, cos_t, sin_t, n_cols, center_col, pitch_col, r_src
     for a in range(cos_t.shape[0]):
         for c in range(n_cols):
             ox, oy, _, wx, wy, _ = ray(kind, cos_t[a], sin_t[a], 0.0, c, 0.0, center_col, 1.0, pitch_col, r_src, r_det)
+            oy, wy = -oy, -wy  # voxel rows run along -y (row 0 at the largest y)
             # to voxel-index coordinates
             x0, y0 = ox / voxel + cx, oy / voxel + cy
             # the ray's part inside the circle of radius ``rad`` about the centre
@@ -330,6 +332,7 @@ def joseph_cone(slab, z0, nz, cos_t, sin_t, rows, n_cols, center_row, center_col
             for c in range(n_cols):
                 ox, oy, oz, wx, wy, wz = ray(CONE, cos_t[a], sin_t[a], rows[r], c, center_row, center_col,
                                              pitch_row, pitch_col, r_src, r_det)
+                oy, wy = -oy, -wy  # voxel rows run along -y (row 0 at the largest y)
                 x0, y0, zz0 = ox / voxel + cx, oy / voxel + cy, oz / voxel + cz
                 h = math.sqrt(wx * wx + wy * wy)
                 ex, ey = wx / h, wy / h  # in-plane unit direction

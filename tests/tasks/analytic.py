@@ -1,7 +1,8 @@
 """Exact line integrals of ellipses and spheres, in ctflow's reconstruction geometry.
 
 Geometry (see ``ctflow.tasks.kernels.backproject``): pixel ``(i, j)`` of an
-``(n, n)`` slice is at ``x = j - (n - 1) / 2``, ``y = i - (n - 1) / 2``; the
+``(n, n)`` slice is at ``x = j - (n - 1) / 2``, ``y = (n - 1) / 2 - i`` (row 0 at the
+largest y, as in ASTRA); the
 parallel projection at angle ``theta`` integrates along ``(-sin, cos)`` and
 lands at ``t = x cos + y sin``; a fan source sits at ``-R (-sin, cos)``.
 No projector is involved, so reconstructions compared with these have no
@@ -50,7 +51,7 @@ def ellipse_image(n, ellipses, *, supersample=4):
     off = (np.arange(s) + 0.5) / s - 0.5
     c = np.arange(n) - (n - 1) / 2
     x = (c[None, :, None, None] + off[None, None, None, :])
-    y = (c[:, None, None, None] + off[None, None, :, None])
+    y = (-c[:, None, None, None] + off[None, None, :, None])  # row 0 at the largest y
     img = np.zeros((n, n, s, s))
     for mu, x0, y0, a, b, phi in ellipses:
         ph = np.radians(phi)

@@ -18,7 +18,7 @@ def astra_fbp(sino: np.ndarray, theta: np.ndarray) -> np.ndarray:
     cfg.update(ReconstructionDataId=rid, ProjectionDataId=sid, ProjectorId=astra.create_projector("linear", pg, vg))
     alg = astra.algorithm.create(cfg)
     astra.algorithm.run(alg)
-    out = astra.data2d.get(rid)[::-1]  # ASTRA's rows run along -y
+    out = astra.data2d.get(rid)  # the same orientation as ctflow: row 0 at the largest y
     astra.algorithm.delete(alg)
     astra.data2d.delete([sid, rid])
     return out

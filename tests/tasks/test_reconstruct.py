@@ -81,6 +81,52 @@ def test_against_astra_live(require):
         assert _rmse(reconstruct_slice(sino, theta, algorithm=algorithm), truth, mask) <= 1.1 * _rmse(ref, truth, mask)
 
 
+def _letter_f(n: int) -> np.ndarray:
+    """An image with no symmetry: a capital F in the upper left, so that any flip or turn shows."""
+    img = np.zeros((n, n), np.float32)
+    a, b = n // 4, n // 16
+    img[a:3 * a, a:a + b] = 1.0          # the stem
+    img[a:a + b, a:2 * a + b] = 1.0      # the top bar
+    img[2 * a - b:2 * a, a:2 * a] = 1.0  # the middle bar
+    return img
+
+
+@pytest.mark.parametrize("beam", ["parallel", "fan"])
+def test_orientation_equals_astras(require, beam):
+    """ASTRA's forward projection of an image reconstructs to that image as it is: no flip, no turn."""
+    try:
+        import astra
+    except ImportError:
+        astra = None
+    require(astra is not None, "astra-toolbox (the bench extra, which make install installs) is missing")
+    n, r_src, r_det = 96, 400.0, 200.0
+    img = _letter_f(n)
+    vg = astra.create_vol_geom(n, n)
+    if beam == "parallel":
+        theta = np.linspace(0, np.pi, 180, endpoint=False)
+        pg = astra.create_proj_geom("parallel", 1.0, n, theta)
+        proj = astra.create_projector("linear", pg, vg)
+    else:  # ASTRA's distances are in its volume's pixels; ctflow's fan kernels take detector pixels
+        theta = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+        mag = (r_src + r_det) / r_src
+        pg = astra.create_proj_geom("fanflat", mag, n, theta, r_src, r_det)
+        proj = astra.create_projector("line_fanflat", pg, vg)
+    sid, sino = astra.create_sino(img, proj)
+    astra.data2d.delete(sid)
+    astra.projector.delete(proj)
+    if beam == "parallel":
+        rec = reconstruct_slice(sino, theta)
+    else:
+        rec = fbp_fan(sino[:, None], theta, r_src=r_src * mag, r_det=r_det * mag, pixel=1 / mag)[0]
+    inner = (np.hypot(*np.meshgrid(np.arange(n) - 47.5, np.arange(n) - 47.5)) < 40)
+
+    def corr(a):
+        return float(np.corrcoef(a[inner], img[inner])[0, 1])
+
+    assert corr(rec) > 0.9
+    assert corr(rec) > corr(rec[::-1]) + 0.3 and corr(rec) > corr(rec[:, ::-1]) + 0.3
+
+
 @pytest.mark.parametrize("algorithm", ["fbp", "gridrec"])
 def test_cutoff_removes_power_above_it(algorithm):
     theta, sino, _, _ = _phantom(128, 180)
@@ -126,7 +172,7 @@ def test_fan_beam_disc_is_round_with_the_right_diameter(arc):
     h, w, inside = _disc_extent(img, 0.5)
     assert abs(h - 40) <= 1 and abs(w - 40) <= 1
     rows, cols = np.nonzero(inside)
-    assert rows.mean() == pytest.approx((n - 1) / 2 - 5, abs=0.5)
+    assert rows.mean() == pytest.approx((n - 1) / 2 + 5, abs=0.5)  # y = -5: below the middle row (row 0 at the largest y)
     assert cols.mean() == pytest.approx((n - 1) / 2 + 3, abs=0.5)
     assert np.median(img[inside]) == pytest.approx(1.0, abs=0.02)
 
