@@ -125,6 +125,34 @@ class Workflow:
         return artifacts.export_artifact(path, self.config.stages[stage].storage, Path(out),
                                          what=f"stage {stage!r}")
 
+    def preview(self, stage: str, out: str | Path, *, name: str | None = None,
+                scheduler: str | None = None) -> list[Path]:
+        """Write one of the stage's task's quick looks (:attr:`Task.previews`) to ``out``.
+
+        The stages upstream of ``stage`` are computed first (cached ones are read); the stage
+        itself is not run and nothing of the preview enters the store.
+        """
+        self._check(stage)
+        spec = self.config.stages[stage]
+        previews = spec.task.previews
+        if not previews:
+            having = sorted(s for s, sp in self.config.stages.items() if sp.task.previews)
+            raise WorkflowError(f"stage {stage!r} ({spec.task.name}) offers no preview; stages that do: "
+                                f"{', '.join(having) or 'none in this workflow'}")
+        name = name or next(iter(previews))
+        if name not in previews:
+            raise WorkflowError(f"stage {stage!r} has no preview {name!r}; it has: {', '.join(previews)}")
+        upstream = sorted(set(spec.inputs.values()))
+        if upstream:
+            result = self.run(scheduler, only=upstream)
+            if not result.ok:
+                raise WorkflowError(f"the stages upstream of {stage!r} did not complete; "
+                                    f"see: ctflow run {self.config.path.name} --only {stage}")
+        inputs = {slot: self.artifact_path(src) for slot, src in spec.inputs.items()}
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return [Path(p) for p in previews[name](inputs, spec.params, out)]
+
     def _export_ngff(self, stage: str, out: Path) -> Path:
         """An OME-Zarr (NGFF 0.5) image with its pyramid; a labelling task's stage writes the image it
         labels (:attr:`Task.labels_of`) with its labels as the image's ``labels/``."""

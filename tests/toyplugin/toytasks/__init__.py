@@ -46,7 +46,17 @@ class ScaleParams(Params):
 def scale(ctx: StageContext):
     vol = ctx.input().array()
     ctx.write_array("volume", vol * ctx.params.factor, main=True)
-    return {"applied": ctx.params.factor}
+    loud = ctx.params.factor > 4
+    return {"applied": ctx.params.factor, **({"warnings": [f"factor {ctx.params.factor:g} is above 4"]} if loud else {})}
+
+
+def scale_preview(inputs, params, out: Path) -> list[Path]:
+    """The first slice of the input, scaled, as .npy: what the stage would write there."""
+    from ctflow.artifacts import main_array_name, open_zarr
+
+    group = open_zarr(Path(inputs["input"]))
+    np.save(out, np.asarray(group[main_array_name(group)][0]) * params.factor)
+    return [out]
 
 
 class TotalParams(Params):
@@ -103,7 +113,7 @@ def join(ctx: StageContext):
 
 make_task = Task(name="make", version="1", params=MakeParams, output="zarr/volume", run=make)
 scale_task = Task(name="scale", version="1", params=ScaleParams, inputs={"input": "zarr/volume"},
-                  output="zarr/volume", run=scale, libraries=("numpy",))
+                  output="zarr/volume", run=scale, libraries=("numpy",), previews={"slice": scale_preview})
 total_task = Task(name="total", version="1", params=TotalParams, inputs={"input": "zarr"},
                   output="table", run=total)
 sleepy_task = Task(name="sleepy", version="1", params=SleepyParams, inputs={"input": "zarr/volume"},
