@@ -104,6 +104,10 @@ class Task:
     #: ``{".inp": write(entry_dir, out_path) -> list[Path]}``: the task's own
     #: exporters, tried before the generic ones of its storage format
     exporters: Mapping[str, Callable[[Any, Any], Any]] = field(default_factory=dict)
+    #: ``describe_file(path, folder) -> {"description": str, "stages": {name: table}} | None``: the
+    #: stages of a workflow for the data file at ``path`` (``ctflow init --from FILE FOLDER``; paths in
+    #: the tables relative to ``folder``), or None where the task does not read such a file
+    describe_file: Callable[[Any, Any], Mapping[str, Any] | None] | None = None
     #: the metrics (dotted names inside the stage's metrics) that summarise it:
     #: sweeps show these first, the report leads with them and a run ends with them
     headline: tuple[str, ...] = ()

@@ -25,6 +25,39 @@ Formats (``format =``):
 ``tiff-volume``
     a reconstructed volume as TIFF slices (a folder, glob or multi-page file),
     with ``spacing_mm = [z, y, x]`` given.
+``nxtomo``
+    NeXus NXtomo HDF5: the frames picked by ``image_key`` (flats and darks
+    interleaved anywhere, alignment frames skipped), angles, pixel sizes,
+    distances, the axis' position and half acquisition from the file.
+``nikon``
+    a Nikon ``.xtekct`` file and its TIFF projections (cone beam); the flat is
+    its ``WhiteLevel``, the dark 0.
+``zeiss``
+    a Zeiss Xradia ``.txrm`` (olefile): images, angles, pixel size, distances
+    and the reference image as the flat; the dark is 0.
+``bruker``
+    a Bruker SkyScan ``.log`` and its TIFF projections; flat-corrected
+    projections get the dtype's largest value as the flat and 0 as the dark.
+``volume``
+    a reconstructed volume in NRRD/NHDR, MetaImage (MHA/MHD) or NIfTI
+    (SimpleITK), read a slab at a time, with its spacing and origin (mm); its
+    direction matrix is recorded, not applied.
+
+``dicom`` also reads one enhanced (multi-frame) CT file. For the scanners'
+formats the file gives the geometry, and what ``geometry`` gives in the
+workflow overrides it, field by field.
+
+Conventions. ctflow's projections turn counter-clockwise (``rotation =
+"ccw"``, ASTRA's and algotom's convention: a point at (x, y) projects to
+column ``x cos θ + y sin θ + center_col``, image row 0 at the largest y) on a
+detector stored unmirrored. A scan whose angles turn the other way
+(``rotation = "cw"``) or whose detector is stored mirrored (``flip_cols``,
+``flip_rows``) is normalised on load: the columns or rows of projections,
+flats and darks are reversed (``center_col`` becomes ``n_cols - 1 -
+center_col``, and so for rows), and a clockwise scan's angles θ become -θ in
+reverse order, with its projections (read lazily), so that they still
+increase. Centres are given in the file's own pixel order. The geometry
+attribute's ``as_loaded`` says what was done.
 
 Angles (projections only) come from ``angles = [a0, a1, ...]`` (one per
 projection), ``angles = [start, stop]`` (the count taken from the data, stop
@@ -48,7 +81,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ctflow import Params, StageContext, Task
 
@@ -56,36 +89,57 @@ from ._lazy import lazy_module
 
 readers = lazy_module("ctflow.tasks.kernels.readers")
 
-VERSION = "1"
-PROJECTION_FORMATS = ("tiff", "dxchange", "npy", "zarr")
-VOLUME_FORMATS = ("dicom", "tiff-volume")
+nxtomo = lazy_module("ctflow.tasks.kernels.readers_nxtomo")
+nikon = lazy_module("ctflow.tasks.kernels.readers_nikon")
+zeiss = lazy_module("ctflow.tasks.kernels.readers_zeiss")
+bruker = lazy_module("ctflow.tasks.kernels.readers_bruker")
+volumes = lazy_module("ctflow.tasks.kernels.readers_volume")
+enhanced = lazy_module("ctflow.tasks.kernels.readers_dicom")
+
+VERSION = "2"
+#: formats whose file states the scan's geometry (the workflow's ``geometry`` overrides it field by field)
+SCANNER_FORMATS = ("nxtomo", "nikon", "zeiss", "bruker")
+PROJECTION_FORMATS = ("tiff", "dxchange", "npy", "zarr", *SCANNER_FORMATS)
+VOLUME_FORMATS = ("dicom", "tiff-volume", "volume")
+Format = Literal["tiff", "dxchange", "npy", "zarr", "nxtomo", "nikon", "zeiss", "bruker", "dicom", "tiff-volume",
+                 "volume"]
 
 
 class GeometryParams(BaseModel):
-    """The scan geometry of loaded projections (lengths in mm)."""
+    """The scan geometry of loaded projections (lengths in mm).
+
+    A field left out (None) takes the scanner file's value where the format's
+    file gives one, else the default that its description names.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    type: Literal["parallel", "fan", "cone"] = "parallel"
-    pixel_pitch_mm: tuple[float, float] = Field((1.0, 1.0), description="detector [row, col] pitch")
+    type: Literal["parallel", "fan", "cone"] | None = Field(None, description="default parallel")
+    pixel_pitch_mm: tuple[float, float] | None = Field(None, description="detector [row, col] pitch; default [1, 1]")
     source_origin_mm: float | None = Field(None, gt=0)
     origin_detector_mm: float | None = Field(None, ge=0)
     center_col: float | None = Field(None, description="default (n_cols - 1) / 2")
     center_row: float | None = Field(None, description="default (n_rows - 1) / 2")
     voxel_size_mm: float | None = Field(None, gt=0, description="default: column pitch / magnification")
     volume_shape: tuple[int, int, int] | None = None
+    rotation: Literal["ccw", "cw"] | None = Field(None, description="the way increasing angles turn the sample, "
+                                                  "seen from the detector's top: ccw (ctflow's, ASTRA's; default) "
+                                                  "or cw")
+    flip_cols: bool | None = Field(None, description="the detector's columns are stored mirrored; default false")
+    flip_rows: bool | None = Field(None, description="the detector's rows are stored mirrored; default false")
+    half_acquisition: bool | None = Field(None, description="a 360-degree scan with the axis near one edge")
 
-    @model_validator(mode="after")
-    def _distances(self):
-        if self.type != "parallel" and (self.source_origin_mm is None or self.origin_detector_mm is None):
-            raise ValueError(f"a {self.type}-beam geometry needs source_origin_mm and origin_detector_mm")
-        return self
+    def missing_distances(self) -> str | None:
+        """Why a fan- or cone-beam geometry is incomplete, or None."""
+        if self.type not in (None, "parallel") and (self.source_origin_mm is None or self.origin_detector_mm is None):
+            return f"a {self.type}-beam geometry needs source_origin_mm and origin_detector_mm"
+        return None
 
 
 class LoadParams(Params):
     """Where the data are and how to read them; paths are relative to the workflow file."""
 
-    format: Literal["tiff", "dxchange", "npy", "zarr", "dicom", "tiff-volume"]
+    format: Format
     path: str = Field(min_length=1, description="a file, a folder or a glob pattern")
     flats: str | None = Field(None, description="flat fields: a file, folder or glob")
     darks: str | None = Field(None, description="dark fields: a file, folder or glob")
@@ -93,7 +147,8 @@ class LoadParams(Params):
     angles_unit: Literal["deg", "rad"] = "deg"
     angles_endpoint: bool = False
     geometry: GeometryParams = GeometryParams()
-    spacing_mm: tuple[float, float, float] | None = Field(None, description="tiff-volume: voxel [z, y, x] in mm")
+    spacing_mm: tuple[float, float, float] | None = Field(None, description="voxel [z, y, x] in mm (tiff-volume; "
+                                                          "volume: overrides the file's)")
     units: str | None = Field(None, description="the volume's units (DICOM: HU)")
     scanner: dict[str, Any] = Field(default_factory=dict, description="facts about the scanner, stored as given")
 
@@ -114,6 +169,8 @@ class LoadParams(Params):
                 raise ValueError("format 'tiff-volume' needs spacing_mm = [z, y, x] in mm")
         elif self.format in ("tiff", "npy") and (self.flats is None or self.darks is None):
             raise ValueError(f"format {self.format!r} needs flats and darks (files, folders or glob patterns)")
+        if self.format not in SCANNER_FORMATS and (why := self.geometry.missing_distances()):
+            raise ValueError(why)
         if isinstance(self.angles, list) and len(self.angles) < 2:
             raise ValueError("angles: give one angle per projection, or [start, stop]")
         return self
@@ -188,8 +245,8 @@ def _angles(params: LoadParams, base: Path, n: int, label: str, from_data: np.nd
 # ---------------------------------------------------------------- the stage
 
 
-def _geometry(params: LoadParams, n_angles: int, n_rows: int, n_cols: int, theta: np.ndarray) -> dict:
-    g = params.geometry
+def _geometry(g: GeometryParams, n_angles: int, n_rows: int, n_cols: int, theta: np.ndarray, *,
+              center_col: float, center_row: float) -> dict:
     mag = 1.0 if g.type == "parallel" else (g.source_origin_mm + g.origin_detector_mm) / g.source_origin_mm
     voxel = g.voxel_size_mm or g.pixel_pitch_mm[1] / mag
     step = float(np.median(np.diff(theta))) if n_angles > 1 else 0.0
@@ -197,15 +254,66 @@ def _geometry(params: LoadParams, n_angles: int, n_rows: int, n_cols: int, theta
     out = {"type": g.type, "n_angles": n_angles, "n_rows": n_rows, "n_cols": n_cols,
            "pixel_pitch_mm": list(g.pixel_pitch_mm), "source_origin_mm": g.source_origin_mm,
            "origin_detector_mm": g.origin_detector_mm, "magnification": mag,
-           "center_col": g.center_col if g.center_col is not None else (n_cols - 1) / 2,
-           "center_row": g.center_row if g.center_row is not None else (n_rows - 1) / 2,
-           "voxel_size_mm": voxel,
+           "center_col": center_col, "center_row": center_row, "voxel_size_mm": voxel,
            "volume_shape": list(g.volume_shape) if g.volume_shape else [n_rows, n_cols, n_cols],
            "arc_deg": 360.0 if abs(arc - 360) < 2 else (180.0 if abs(arc - 180) < 2 else arc)}
     if g.type == "cone":
         out["half_cone_deg"] = math.degrees(math.atan(0.5 * n_rows * g.pixel_pitch_mm[0] /
                                                       (g.source_origin_mm + g.origin_detector_mm)))
+    if g.half_acquisition is not None:
+        out["half_acquisition"] = g.half_acquisition
     return out
+
+
+#: what a geometry field is where neither the workflow nor the file says
+GEOMETRY_DEFAULTS = {"type": "parallel", "pixel_pitch_mm": (1.0, 1.0), "rotation": "ccw", "flip_cols": False,
+                     "flip_rows": False}
+
+
+def merged_geometry(params: LoadParams, from_file: dict, label: str) -> GeometryParams:
+    """The file's geometry with the fields that the workflow gives put over it.
+
+    Raises
+    ------
+    ValueError
+        Naming ``label`` (the file) where the result is incomplete or invalid.
+    """
+    given = params.geometry.model_dump(exclude_none=True)
+    stated = {k: v for k, v in from_file.items() if v is not None}
+    try:
+        g = GeometryParams(**{**GEOMETRY_DEFAULTS, **stated, **given})
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise ValueError(f"{label}: geometry.{'.'.join(map(str, err['loc']))}: {err['msg']}") from e
+    if why := g.missing_distances():
+        raise ValueError(f"{label}: {why}; give them in geometry (mm)")
+    return g
+
+
+def _stack(spec: str, base: Path, what: str):
+    """Flats or darks given beside a scanner's file: .npy, zarr, or TIFF (a file, folder or glob)."""
+    full = readers.resolve(spec, base, what=what)
+    fmt = "npy" if full[0].suffix.lower() == ".npy" else ("zarr" if full[0].is_dir() else "tiff")
+    return readers.open_stack(fmt, spec, base, what)
+
+
+def _scan(p: LoadParams, base: Path):
+    """The format's :class:`~ctflow.tasks.kernels.readers.Scan`, the workflow's flats and darks put over it."""
+    if p.format in SCANNER_FORMATS:
+        module = {"nxtomo": nxtomo, "nikon": nikon, "zeiss": zeiss, "bruker": bruker}[p.format]
+        path = readers.resolve(p.path, base, what=f"{p.format} file")[0]
+        scan = module.open_scan(path)
+        scan.projections.check("projections")
+        for slot in ("flats", "darks"):
+            spec = getattr(p, slot)
+            if spec is not None:
+                setattr(scan, slot, _stack(spec, base, slot))
+            elif getattr(scan, slot) is None:
+                raise ValueError(f"{path}: the file holds no {slot}; give {slot} = a .npy, TIFF or zarr path")
+            getattr(scan, slot).check(slot)
+        return scan
+    proj, flats, darks, theta, unit = _projection_sources(p, base)
+    return readers.Scan(proj, flats, darks, theta, unit)
 
 
 def _projection_sources(p: LoadParams, base: Path):
@@ -267,36 +375,109 @@ def _out_dtype(dtype: np.dtype) -> np.dtype:
     return np.dtype(np.uint16) if dtype.kind == "u" and dtype.itemsize <= 2 else np.dtype(np.float32)
 
 
+def normalise(projections, flats: np.ndarray, darks: np.ndarray, theta: np.ndarray, g: GeometryParams, *,
+              n_rows: int, n_cols: int):
+    """Projections, flats, darks and angles turned into ctflow's convention (ccw, no flip).
+
+    Parameters
+    ----------
+    projections : (n_angles, n_rows, n_cols) dask array
+        read lazily; reversed by slicing only.
+    flats, darks : (n, n_rows, n_cols) ndarray
+    theta : (n_angles,) ndarray
+        radians, increasing, in the file's sense of rotation.
+    g : GeometryParams
+        ``rotation``, ``flip_cols`` and ``flip_rows`` say what the file holds;
+        ``center_col`` and ``center_row`` are in its pixel order.
+
+    Returns
+    -------
+    projections, flats, darks, theta, center_col, center_row
+        ``theta`` increasing and counter-clockwise; the centres in the stored pixel order.
+
+    Examples
+    --------
+    >>> import dask.array as da
+    >>> p = da.arange(6).reshape(2, 1, 3)
+    >>> g = GeometryParams(rotation="cw", flip_cols=True, flip_rows=False, center_col=0.5)
+    >>> out = normalise(p, p[:1].compute(), p[:1].compute(), np.array([0.0, 1.0]), g, n_rows=1, n_cols=3)
+    >>> out[0].compute()[:, 0].tolist(), out[3].tolist(), out[4]
+    ([[5, 4, 3], [2, 1, 0]], [-1.0, -0.0], 1.5)
+    """
+    center_col = g.center_col if g.center_col is not None else (n_cols - 1) / 2
+    center_row = g.center_row if g.center_row is not None else (n_rows - 1) / 2
+    if g.flip_cols:
+        projections, flats, darks = projections[:, :, ::-1], flats[:, :, ::-1], darks[:, :, ::-1]
+        center_col = n_cols - 1 - center_col
+    if g.flip_rows:
+        projections, flats, darks = projections[:, ::-1, :], flats[:, ::-1, :], darks[:, ::-1, :]
+        center_row = n_rows - 1 - center_row
+    if g.rotation == "cw":  # -theta decreases: reverse the order so that the angles increase again
+        projections, theta = projections[::-1], -theta[::-1]
+    return projections, flats, darks, theta, float(center_col), float(center_row)
+
+
 def load_projections(ctx: StageContext) -> dict:
     p: LoadParams = ctx.params
     base = Path(ctx.workflow_dir)
-    proj, flats, darks, theta_data, data_unit = _projection_sources(p, base)
+    scan = _scan(p, base)
+    proj, flats, darks = scan.projections, scan.flats, scan.darks
     n_angles, n_rows, n_cols = proj.shape
     for s, what in ((flats, "flats"), (darks, "darks")):
         if s.shape[1:] != proj.shape[1:]:
             raise ValueError(f"{s.label}: {what} are {s.shape[1]}x{s.shape[2]} pixels but the projections "
                              f"({proj.label}) are {n_rows}x{n_cols}; {what} must match the projections' rows and columns")
-    theta = _angles(p, base, n_angles, proj.label, theta_data, data_unit)
+    g = merged_geometry(p, scan.geometry, proj.label)
+    theta = _angles(p, base, n_angles, proj.label, scan.angles, scan.angles_unit)
     row_chunk = max(1, min(ctx.chunks[0], n_rows))
     dtype = _out_dtype(proj.dtype)
     block = max(1, min(n_angles, (64 << 20) // max(1, n_rows * n_cols * proj.dtype.itemsize)))
-    ctx.write_array("flats", flats.read().astype(_out_dtype(flats.dtype)), chunks=(flats.shape[0], row_chunk, n_cols))
-    ctx.write_array("darks", darks.read().astype(_out_dtype(darks.dtype)), chunks=(darks.shape[0], row_chunk, n_cols))
+    stack, flat_images, dark_images, theta, center_col, center_row = normalise(
+        proj.dask(block), flats.read(), darks.read(), theta, g, n_rows=n_rows, n_cols=n_cols)
+    ctx.write_array("flats", flat_images.astype(_out_dtype(flats.dtype)), chunks=(flats.shape[0], row_chunk, n_cols))
+    ctx.write_array("darks", dark_images.astype(_out_dtype(darks.dtype)), chunks=(darks.shape[0], row_chunk, n_cols))
     ctx.write_array("angles", theta, chunks=(n_angles,), attrs={"units": "rad"})
-    ctx.write_array("projections", proj.dask(block), dtype=dtype, chunks=(n_angles, row_chunk, n_cols), main=True,
+    ctx.write_array("projections", stack, dtype=dtype, chunks=(n_angles, row_chunk, n_cols), main=True,
                     attrs={"units": "counts", "axes": ["angle", "row", "col"]})
     group = ctx.group()
-    group.attrs["geometry"] = _geometry(p, n_angles, n_rows, n_cols, theta)
-    group.attrs["scanner"] = {"simulated": False, "source_format": p.format, "source": proj.label, **p.scanner}
-    return {"n_angles": n_angles, "n_rows": n_rows, "n_cols": n_cols, "source_dtype": proj.dtype.name}
+    geometry = _geometry(g, n_angles, n_rows, n_cols, theta, center_col=center_col, center_row=center_row)
+    geometry["as_loaded"] = {"rotation": g.rotation, "flip_cols": g.flip_cols, "flip_rows": g.flip_rows,
+                             "center_col": g.center_col, "center_row": g.center_row}
+    group.attrs["geometry"] = geometry
+    group.attrs["scanner"] = {"simulated": False, "source_format": p.format, "source": proj.label, **scan.scanner,
+                              **p.scanner}
+    return {"n_angles": n_angles, "n_rows": n_rows, "n_cols": n_cols, "source_dtype": proj.dtype.name,
+            "as_loaded": geometry["as_loaded"]}
 
 
 # ---------------------------------------------------------------- volumes
 
 
+def _slice_spacing(pos: np.ndarray, names: list[str], where: str) -> float:
+    """The even step (mm) between sorted slice positions; a duplicate or a gap is one ValueError line."""
+    steps = np.diff(pos)
+    if np.any(steps <= 1e-6):
+        i = int(np.argmax(steps <= 1e-6))
+        raise ValueError(f"{where}{names[i + 1]}: the slice at {pos[i + 1]:g} mm duplicates {names[i]}; "
+                         "a volume has one slice per position")
+    dz = float(np.median(steps))
+    bad = np.abs(steps - dz) > 0.1 * dz
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ValueError(f"{where}{names[i + 1]}: a gap in the series: {steps[i]:g} mm after {names[i]} where "
+                         f"the slices are {dz:g} mm apart; the series must be complete and evenly spaced")
+    return dz
+
+
 def load_dicom(ctx: StageContext) -> dict:
     p: LoadParams = ctx.params
     files = readers.resolve(p.path, Path(ctx.workflow_dir), what="DICOM series")
+    first = enhanced.read_header(files[0])
+    if enhanced.is_enhanced(first):
+        if len(files) > 1:
+            raise ValueError(f"{files[0]}: an enhanced (multi-frame) DICOM file among {len(files)} files; "
+                             "point path at the one file")
+        return load_enhanced_dicom(ctx, files[0], first)
     heads = readers.dicom_headers(files)
     uids = {}
     for f, ds in zip(files, heads, strict=True):
@@ -316,17 +497,7 @@ def load_dicom(ctx: StageContext) -> dict:
     if len(shapes) > 1:
         raise ValueError(f"{files[0].parent}: the slices differ in size ({sorted(shapes)}); a series has one size")
     if len(files) > 1:
-        steps = np.diff(pos)
-        if np.any(steps <= 1e-6):
-            i = int(np.argmax(steps <= 1e-6))
-            raise ValueError(f"{files[i + 1]}: the slice at {pos[i + 1]:g} mm duplicates {files[i].name}; "
-                             "a series has one slice per position")
-        dz = float(np.median(steps))
-        bad = np.abs(steps - dz) > 0.1 * dz
-        if np.any(bad):
-            i = int(np.argmax(bad))
-            raise ValueError(f"{files[i + 1]}: a gap in the series: {steps[i]:g} mm after {files[i].name} where "
-                             f"the slices are {dz:g} mm apart; the series must be complete and evenly spaced")
+        dz = _slice_spacing(pos, [f.name for f in files], f"{files[0].parent}/")
     else:
         dz = float(getattr(heads[0], "SliceThickness", 1.0) or 1.0)
     dy, dx = (float(v) for v in heads[0].PixelSpacing)
@@ -343,6 +514,57 @@ def load_dicom(ctx: StageContext) -> dict:
                                    "series_uid": next(iter(uids)),
                                    "modality": str(getattr(heads[0], "Modality", ""))}
     return {"shape": [len(files), ny, nx], "spacing_mm": [dz, dy, dx]}
+
+
+def load_enhanced_dicom(ctx: StageContext, path: Path, header) -> dict:
+    """One enhanced CT file: frames sorted along the slice normal, rescaled to HU, a slab at a time."""
+    p: LoadParams = ctx.params
+    info = enhanced.enhanced_frames(path, header)
+    orient = info["orientation"]
+    normal = np.cross(orient[:3], orient[3:])
+    pos = info["positions"] @ normal
+    order = np.argsort(pos, kind="stable")
+    pos = pos[order]
+    n = len(order)
+    if n > 1:
+        dz = _slice_spacing(pos, [f"frame {i}" for i in order], f"{path}: ")
+    else:
+        dz = info["thickness"] or 1.0
+    dy, dx = info["pixel_spacing"]
+    ny, nx = info["shape"]
+    src = readers.Source(str(path), (n, ny, nx), np.float32, enhanced.read_frames,
+                         (str(path), tuple(int(i) for i in order), tuple(float(v) for v in info["slopes"][order]),
+                          tuple(float(v) for v in info["intercepts"][order])))
+    origin = info["positions"][order[0]]
+    ctx.write_array("volume", src.dask(max(1, ctx.chunks[0])), dtype=np.float32, main=True,
+                    image={"axes": ("z", "y", "x"), "scale": [dz, dy, dx],
+                           "translation": [float(pos[0]), float(origin[1]), float(origin[0])]},
+                    attrs={"units": p.units or "HU"})
+    ctx.group().attrs["units"] = p.units or "HU"
+    ctx.group().attrs["source"] = {"format": "dicom", "file": str(path), "enhanced": True, "n_frames": n,
+                                   "series_uid": str(getattr(header, "SeriesInstanceUID", "")),
+                                   "modality": str(getattr(header, "Modality", ""))}
+    return {"shape": [n, ny, nx], "spacing_mm": [dz, dy, dx]}
+
+
+def load_volume(ctx: StageContext) -> dict:
+    """NRRD, MetaImage or NIfTI through SimpleITK: spacing and origin into the image metadata."""
+    p: LoadParams = ctx.params
+    path = readers.resolve(p.path, Path(ctx.workflow_dir), what="volume file")[0]
+    src, geo = volumes.open_volume(path)
+    spacing = list(p.spacing_mm) if p.spacing_mm else geo["spacing_mm"]
+    ctx.write_array("volume", src.dask(max(1, ctx.chunks[0])), dtype=np.float32, main=True,
+                    image={"axes": ("z", "y", "x"), "scale": spacing, "translation": geo["origin_mm"]},
+                    attrs={"units": p.units or "", "direction": geo["direction"]})
+    group = ctx.group()
+    group.attrs["units"] = p.units or ""
+    group.attrs["source"] = {"format": "volume", "path": str(path), "dtype": src.dtype.name,
+                             "direction": geo["direction"], "direction_applied": False}
+    out = {"shape": list(src.shape), "spacing_mm": spacing, "origin_mm": geo["origin_mm"]}
+    if not geo["identity"]:
+        out["direction"] = ("not the identity: recorded in the volume's attributes, not applied (the array "
+                            "keeps the file's index order)")
+    return out
 
 
 def load_tiff_volume(ctx: StageContext) -> dict:
@@ -363,7 +585,68 @@ def run(ctx: StageContext) -> dict:
         return load_dicom(ctx)
     if fmt == "tiff-volume":
         return load_tiff_volume(ctx)
+    if fmt == "volume":
+        return load_volume(ctx)
     return load_projections(ctx)
+
+
+# ---------------------------------------------------------------- ctflow init --from FILE
+
+#: file name endings and the formats they may hold (HDF5: NXtomo or DXchange, told apart by content)
+SUFFIX_FORMATS = {".xtekct": "nikon", ".txrm": "zeiss", ".txm": "zeiss", ".log": "bruker", ".dcm": "dicom",
+                  ".nrrd": "volume", ".nhdr": "volume", ".mha": "volume", ".mhd": "volume", ".nii": "volume",
+                  ".nii.gz": "volume", ".nxs": "hdf5", ".nx5": "hdf5", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5"}
+
+
+def detect_format(path: Path) -> str | None:
+    """The load format of the file at ``path``, by its name and content; None where none fits."""
+    path = Path(path)
+    name = path.name.lower()
+    fmt = SUFFIX_FORMATS.get(".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower())
+    if fmt == "hdf5":
+        if nxtomo.is_nxtomo(path):
+            return "nxtomo"
+        import h5py
+
+        try:
+            with h5py.File(path, "r") as f:
+                return "dxchange" if "/exchange/data" in f else None
+        except OSError:
+            return None
+    if fmt == "bruker":  # a .log is a SkyScan log only when it says so
+        head = path.read_text(encoding="latin-1", errors="replace")[:20000].lower()
+        return fmt if "object to source" in head and "filename prefix" in head else None
+    return fmt
+
+
+def describe_file(path, folder) -> dict | None:
+    """A workflow's stages for the scan or volume at ``path``: the load, with the geometry the file gives,
+    then (for projections) ``preprocess`` and ``reconstruct`` with ``center = "auto"``.
+
+    Paths are written relative to ``folder``, where the workflow file goes. Returns None for a file that
+    no load format reads; raises ValueError (one line) for a file of a known format that is bad.
+    """
+    path, folder = Path(path).resolve(), Path(folder).resolve()
+    fmt = detect_format(path)
+    if fmt is None:
+        return None
+    rel = os.path.relpath(path, folder)
+    scan: dict[str, Any] = {"task": "load", "format": fmt, "path": rel}
+    if fmt in VOLUME_FORMATS:
+        if fmt == "volume":
+            volumes.open_volume(path)  # the header must read
+        return {"description": f"{path.name}: a reconstructed volume ({fmt})", "stages": {"volume": scan}}
+    geometry: dict[str, Any] = {"type": "parallel"}
+    if fmt in SCANNER_FORMATS:
+        found = {"nxtomo": nxtomo, "nikon": nikon, "zeiss": zeiss, "bruker": bruker}[fmt].open_scan(path)
+        geometry = {k: (list(v) if isinstance(v, tuple) else v) for k, v in found.geometry.items() if v is not None}
+        geometry = GeometryParams(**geometry).model_dump(exclude_none=True, mode="json")
+    scan["geometry"] = geometry
+    cone = geometry.get("type") == "cone"
+    return {"description": f"{path.name}: a {fmt} scan",
+            "stages": {"scan": scan, "prep": {"task": "preprocess", "input": "scan"},
+                       "recon": {"task": "reconstruct", "input": "prep", "algorithm": "fdk" if cone else "fbp",
+                                 "center": "auto"}}}
 
 
 task = Task(
@@ -372,7 +655,9 @@ task = Task(
     params=LoadParams,
     output=output_kind,
     run=run,
-    libraries=("numpy", "tifffile", "h5py", "pydicom"),
+    libraries=("numpy", "tifffile", "h5py", "pydicom", "SimpleITK", "olefile"),
     fingerprint=fingerprint,
-    description="projections or a reconstructed volume from TIFF, DXchange HDF5, .npy, zarr or DICOM",
+    describe_file=describe_file,
+    description="projections or a reconstructed volume from TIFF, DXchange HDF5, .npy, zarr, NXtomo, Nikon, "
+                "Zeiss, Bruker, DICOM, NRRD, MetaImage or NIfTI",
 )

@@ -6,14 +6,21 @@ Each ``open_*`` looks at a file's header only and gives a :class:`Source`: a
 dask can ship them to workers). Errors are :class:`ValueError` or
 :class:`FileNotFoundError` whose message starts with the file's name and says
 what would be accepted.
+
+The scanners' own files (NXtomo, Nikon ``.xtekct``, Zeiss ``.txrm``, Bruker
+``.log``) are read by the ``readers_*`` modules beside this one into a
+:class:`Scan`: the stacks, the angles and the geometry that the file states.
 """
 
 from __future__ import annotations
 
+import configparser
 import glob as globlib
 import os
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from dask import delayed
@@ -21,8 +28,8 @@ from dask import delayed
 ACCEPTED_DTYPES = ("uint8", "uint16", "uint32", "int16", "int32", "float32", "float64")
 TIFF_SUFFIXES = (".tif", ".tiff")
 
-__all__ = ["ACCEPTED_DTYPES", "TIFF_SUFFIXES", "Source", "dicom_headers", "has_magic", "open_h5", "open_npy", "open_stack",
-           "open_tiff", "open_zarr_array", "read_dicom", "resolve"]
+__all__ = ["ACCEPTED_DTYPES", "TIFF_SUFFIXES", "Scan", "Source", "constant", "dicom_headers", "has_magic", "ini_value",
+           "open_h5", "open_npy", "open_stack", "open_tiff", "open_zarr_array", "read_dicom", "read_ini", "resolve"]
 
 
 def has_magic(p: str) -> bool:
@@ -87,6 +94,69 @@ class Source:
 
     def read(self) -> np.ndarray:
         return np.asarray(self.reader(*self.args, 0, self.shape[0]))
+
+
+def read_constant(value: float, dtype: str, shape: tuple[int, int], a0: int, a1: int) -> np.ndarray:
+    return np.full((a1 - a0, *shape), value, dtype=np.dtype(dtype))
+
+
+def constant(label: str, value: float, dtype, shape: tuple[int, int]) -> Source:
+    """One ``(rows, cols)`` image of ``value``: a flat or dark that a scanner's file implies."""
+    return Source(label, (1, *shape), dtype, read_constant, (float(value), np.dtype(dtype).str, tuple(shape)))
+
+
+@dataclass
+class Scan:
+    """What a scanner's file says about its scan.
+
+    ``angles`` are in ``angles_unit`` (``"deg"`` or ``"rad"``), one per
+    projection in file order; ``geometry`` holds the fields of the load stage's
+    ``GeometryParams`` that the file gives (lengths in mm, centres in the
+    file's own pixel order); ``scanner`` the facts worth keeping beside them.
+    ``flats`` or ``darks`` are None where the file holds none.
+    """
+
+    projections: Source
+    flats: Source | None
+    darks: Source | None
+    angles: np.ndarray | None
+    angles_unit: str = "deg"
+    geometry: dict[str, Any] = field(default_factory=dict)
+    scanner: dict[str, Any] = field(default_factory=dict)
+
+
+#: beyond this source distance (mm) a scanner's file describes a parallel beam: the Bruker
+#: log's own rule ("Object to Source (mm)": "If the distance is > 10m" the beam is parallel)
+PARALLEL_BEYOND_MM = 10_000.0
+
+
+def read_ini(path: Path, *, what: str) -> configparser.ConfigParser:
+    """An INI-like text file (Nikon ``.xtekct``, Bruker ``.log``): keys are matched case-insensitively."""
+    cfg = configparser.ConfigParser(delimiters=("=",), comment_prefixes=(";", "#"), inline_comment_prefixes=None,
+                                    strict=False, interpolation=None, allow_no_value=True)
+    try:
+        cfg.read_string(Path(path).read_text(encoding="latin-1"), source=str(path))
+    except (configparser.Error, OSError) as e:
+        raise ValueError(f"{path}: not a readable {what} file ({type(e).__name__}: {str(e).splitlines()[0]})") from e
+    if not cfg.sections():
+        raise ValueError(f"{path}: not a {what} file: no [section] with KEY=VALUE lines")
+    return cfg
+
+
+def ini_value(cfg: configparser.ConfigParser, path: Path, key: str, kind=float, *, default: Any = ...,
+              accepted: str = "") -> Any:
+    """``key``'s value in any section of ``cfg`` as ``kind``; a missing or malformed key is one ValueError line."""
+    for section in cfg.sections():
+        raw = cfg[section].get(key)
+        if raw is None or raw.strip() == "":
+            continue
+        try:
+            return kind(raw.strip())
+        except ValueError as e:
+            raise ValueError(f"{path}: {key} = {raw.strip()!r} is not {accepted or 'a ' + kind.__name__}") from e
+    if default is ...:
+        raise ValueError(f"{path}: no {key}; the file must give {key} = {accepted or 'a ' + kind.__name__}")
+    return default
 
 
 def read_tiff(files: tuple[str, ...], a0: int, a1: int) -> np.ndarray:

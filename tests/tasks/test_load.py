@@ -251,3 +251,58 @@ def test_fingerprint_follows_the_files(workflow, tmp_path):
     assert workflow(text).key("scan") == key
     tifffile.imwrite(tmp_path / "p.tif", proj[:, :, ::-1].copy())
     assert workflow(text).key("scan") != key
+
+
+# ---------------------------------------------------------------- conventions
+
+
+def _write_npy_scan(folder: Path, proj, flats, darks, deg) -> dict:
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, arr in (("p", proj), ("f", flats), ("d", darks)):
+        np.save(folder / f"{name}.npy", arr)
+    return {"format": "npy", "path": str(folder / "p.npy"), "flats": str(folder / "f.npy"),
+            "darks": str(folder / "d.npy"), "angles": [float(a) for a in deg]}
+
+
+def test_a_clockwise_mirrored_scan_is_stored_as_the_counter_clockwise_one(run_stage, tmp_path):
+    # The same acquisition twice: once as ctflow sees it (ccw, detector as is), once as a scanner
+    # that turns clockwise and stores the detector mirrored in both axes would write it.
+    rng = np.random.default_rng(3)
+    n, rows, cols = 9, 6, 10
+    proj = rng.integers(0, 4000, (n, rows, cols)).astype(np.uint16)
+    flats = rng.integers(4000, 5000, (2, rows, cols)).astype(np.uint16)
+    darks = rng.integers(0, 50, (1, rows, cols)).astype(np.uint16)
+    ccw_deg = np.arange(n) * 20.0                      # 0 .. 160, counter-clockwise
+    cw_deg = -ccw_deg[::-1]                            # a ccw angle a is the cw angle -a: -160 .. 0, increasing
+    cw_proj = proj[::-1, ::-1, ::-1]                   # in the cw scan's order, both axes mirrored
+    ccw = _write_npy_scan(tmp_path / "ccw", proj, flats, darks, ccw_deg)
+    ccw["geometry"] = {"center_col": 4.0, "center_row": 2.0}
+    cw = _write_npy_scan(tmp_path / "cw", cw_proj, flats[:, ::-1, ::-1], darks[:, ::-1, ::-1], cw_deg)
+    cw["geometry"] = {"center_col": cols - 1 - 4.0, "center_row": rows - 1 - 2.0,  # in the file's pixel order
+                      "rotation": "cw", "flip_cols": True, "flip_rows": True}
+    _, a = run_stage("load", ccw, subdir="a", chunks=(4, 8, 8))
+    _, b = run_stage("load", cw, subdir="b", chunks=(4, 8, 8))
+    for name in ("projections", "flats", "darks"):
+        np.testing.assert_array_equal(b[name][...], a[name][...])
+    np.testing.assert_array_equal(a["projections"][...], proj)
+    np.testing.assert_allclose(b["angles"][...], a["angles"][...], atol=1e-12)
+    np.testing.assert_allclose(a["angles"][...], np.deg2rad(ccw_deg))
+    ga, gb = dict(a.attrs)["geometry"], dict(b.attrs)["geometry"]
+    assert (gb["center_col"], gb["center_row"]) == (ga["center_col"], ga["center_row"]) == (4.0, 2.0)
+    assert gb["as_loaded"] == {"rotation": "cw", "flip_cols": True, "flip_rows": True, "center_col": 5.0,
+                               "center_row": 3.0}
+    assert ga["as_loaded"]["rotation"] == "ccw" and not ga["as_loaded"]["flip_cols"]
+    assert {k: v for k, v in ga.items() if k != "as_loaded"} == {k: v for k, v in gb.items() if k != "as_loaded"}
+
+
+@pytest.mark.parametrize("flip", ["flip_cols", "flip_rows"])
+def test_one_flip_reverses_one_axis_and_maps_its_centre(run_stage, tmp_path, flip):
+    proj, flats, darks, deg = _sample_arrays()
+    params = _write_npy_scan(tmp_path, proj[:12], flats, darks, deg[:12])
+    params["geometry"] = {flip: True, "center_col": 30.0, "center_row": 10.0}
+    _, g = run_stage("load", params)
+    axis = 2 if flip == "flip_cols" else 1
+    np.testing.assert_array_equal(g["projections"][...], np.flip(proj[:12], axis))
+    np.testing.assert_array_equal(g["flats"][...], np.flip(flats, axis))
+    geom = dict(g.attrs)["geometry"]
+    assert (geom["center_col"], geom["center_row"]) == ((63 - 30.0, 10.0) if axis == 2 else (30.0, 31 - 10.0))
