@@ -26,6 +26,31 @@ def _suffix(path: Path) -> str:
     return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
 
 
+#: the fields a text header must give, by format (MetaImage "Key = value", NRRD "key: value")
+HEADER_FIELDS = {".mha": ("NDims", "DimSize", "ElementType", "ElementDataFile"),
+                 ".nrrd": ("type", "dimension", "sizes", "encoding")}
+
+
+def _check_header(path: Path) -> None:
+    """Name the field that a MetaImage or NRRD header lacks (ITK's own message says only that it failed)."""
+    kind = {".mha": ".mha", ".mhd": ".mha", ".nrrd": ".nrrd", ".nhdr": ".nrrd"}.get(_suffix(path))
+    if kind is None:
+        return
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if kind == ".nrrd":
+        if not head.startswith(b"NRRD"):
+            raise ValueError(f"{path}: not an NRRD file: it must start with the magic NRRD000x")
+        text, sep = head.split(b"\n\n")[0], ":"
+    else:
+        text, sep = head.split(b"ElementDataFile")[0] + b"ElementDataFile =", "="
+    keys = {line.split(sep)[0].strip().lower() for line in text.decode("latin-1").splitlines() if sep in line}
+    for need in HEADER_FIELDS[kind]:
+        if need.lower() not in keys:
+            raise ValueError(f"{path}: the header has no {need}; a {kind} header needs "
+                             f"{', '.join(HEADER_FIELDS[kind])}")
+
+
 def read_slabs(path: str, shape: tuple[int, int, int], a0: int, a1: int) -> np.ndarray:
     """Slices ``a0:a1`` of the volume at ``path``, ``(a1 - a0, ny, nx)``."""
     import SimpleITK as sitk
@@ -58,14 +83,16 @@ def open_volume(path: Path) -> tuple[Source, dict]:
     if _suffix(path) not in VOLUME_SUFFIXES:
         raise ValueError(f"{path}: format 'volume' reads {', '.join(VOLUME_SUFFIXES)} files; for DICOM use "
                          "format 'dicom', for TIFF slices 'tiff-volume'")
+    _check_header(path)
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(path))
     try:
         reader.ReadImageInformation()
     except RuntimeError as e:
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        why = next((ln for ln in lines if "description" in ln.lower()), lines[-1] if lines else "")
-        raise ValueError(f"{path}: not a readable {_suffix(path)} volume ({why.removeprefix('Description: ')})") from e
+        why = lines[-1].split("ERROR: ")[-1] if lines else "unreadable"
+        raise ValueError(f"{path}: not a readable {_suffix(path)} volume ({why}); accepted: "
+                         f"{', '.join(VOLUME_SUFFIXES)} files that ITK reads") from e
     if reader.GetDimension() != 3:
         raise ValueError(f"{path}: the image has {reader.GetDimension()} dimensions; a volume has 3")
     if reader.GetNumberOfComponents() != 1:
