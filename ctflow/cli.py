@@ -113,9 +113,16 @@ class _Progress:
 def init(
     folder: Annotated[Path, typer.Argument(help="where to write them (created when missing)")],
     force: Annotated[bool, typer.Option("--force", help="overwrite files that exist")] = False,
+    from_: Annotated[Path | None, typer.Option("--from", help="a scan or volume file: write a workflow for it "
+                                                "(the task that reads it says its stages)")] = None,
 ) -> None:
     """Write the example workflows (quick, hand, industrial, from-tiff, sweep-cutoff, large) and the sample data
-    into a folder, with paths that work there."""
+    into a folder, with paths that work there; or, with --from FILE, one workflow for that file."""
+    if from_ is not None:
+        target = _init_from(from_, folder, force=force)
+        print(f"wrote {target}")
+        print(f"next: ctflow run {target}")
+        return
     from .examples import init as write_examples
 
     written = write_examples(folder, force=force)
@@ -125,6 +132,58 @@ def init(
         print(f"  {p}")
     print(f"  {folder / 'data' / 'sample'}/ (the samples that from-tiff.toml loads)")
     print(f"next: ctflow run {folder / 'quick.toml'}")
+
+
+def _init_from(source: Path, folder: Path, *, force: bool) -> Path:
+    """Write ``folder/<name>.toml``: the stages that the first task whose ``describe_file`` reads ``source`` gives."""
+    import re
+
+    import tomlkit
+
+    from .errors import WorkflowError
+    from .registry import get_task, known_tasks
+
+    if not source.exists():
+        raise WorkflowError(f"init --from {source}: no such file or folder")
+    if folder.exists() and not folder.is_dir():
+        raise WorkflowError(f"init {folder}: is a file; give a folder (new or empty)")
+    answer, readers = None, []
+    for name in known_tasks():
+        task = get_task(name)
+        if task.describe_file is None:
+            continue
+        readers.append(name)
+        try:
+            answer = task.describe_file(source, folder)
+        except (ValueError, OSError) as e:
+            raise WorkflowError(f"init --from {source}: {e}") from e
+        if answer:
+            break
+    if not answer:
+        raise WorkflowError(f"init --from {source}: no task reads this file (asked: {', '.join(readers) or 'none'})")
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "-", source.name.split(".")[0]).strip("-.") or "scan"
+    target = folder / f"{name}.toml"
+    if target.exists() and not force:
+        raise WorkflowError(f"init --from {source}: {target} exists; pass --force to overwrite it, or give another "
+                            "folder")
+    doc = tomlkit.document()
+    doc.add(tomlkit.comment(f"written by ctflow init --from {source}"))
+    doc.add("workflow", tomlkit.table().add("name", name).add("store", ".ctflow")
+            .add("description", str(answer.get("description", ""))))
+    stages = tomlkit.table(is_super_table=True)
+    for stage, table in answer["stages"].items():
+        out = tomlkit.table()
+        for key, value in table.items():
+            if isinstance(value, dict):
+                inline = tomlkit.inline_table()
+                inline.update(value)
+                value = inline
+            out.add(key, value)
+        stages.add(stage, out)
+    doc.add("stages", stages)
+    folder.mkdir(parents=True, exist_ok=True)
+    target.write_text(tomlkit.dumps(doc), encoding="utf-8")
+    return target
 
 
 @app.command()

@@ -601,6 +601,8 @@ SUFFIX_FORMATS = {".xtekct": "nikon", ".txrm": "zeiss", ".txm": "zeiss", ".log":
 def detect_format(path: Path) -> str | None:
     """The load format of the file at ``path``, by its name and content; None where none fits."""
     path = Path(path)
+    if path.is_dir():  # a folder of DICOM slices
+        return "dicom" if any(f.suffix.lower() == ".dcm" for f in path.iterdir()) else None
     name = path.name.lower()
     fmt = SUFFIX_FORMATS.get(".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower())
     if fmt == "hdf5":
@@ -621,7 +623,8 @@ def detect_format(path: Path) -> str | None:
 
 def describe_file(path, folder) -> dict | None:
     """A workflow's stages for the scan or volume at ``path``: the load, with the geometry the file gives,
-    then (for projections) ``preprocess`` and ``reconstruct`` with ``center = "auto"``.
+    then (for projections) ``preprocess`` and ``reconstruct``, with ``center = "auto"`` for a parallel beam
+    (the reconstruct stage fits no other beam's centre; there the file's centre stands).
 
     Paths are written relative to ``folder``, where the workflow file goes. Returns None for a file that
     no load format reads; raises ValueError (one line) for a file of a known format that is bad.
@@ -635,6 +638,8 @@ def describe_file(path, folder) -> dict | None:
     if fmt in VOLUME_FORMATS:
         if fmt == "volume":
             volumes.open_volume(path)  # the header must read
+        elif path.is_file() and not enhanced.is_enhanced(enhanced.read_header(path)):
+            scan["path"] = os.path.relpath(path.parent, folder)  # one slice of a series: the series' folder
         return {"description": f"{path.name}: a reconstructed volume ({fmt})", "stages": {"volume": scan}}
     geometry: dict[str, Any] = {"type": "parallel"}
     if fmt in SCANNER_FORMATS:
@@ -642,11 +647,14 @@ def describe_file(path, folder) -> dict | None:
         geometry = {k: (list(v) if isinstance(v, tuple) else v) for k, v in found.geometry.items() if v is not None}
         geometry = GeometryParams(**geometry).model_dump(exclude_none=True, mode="json")
     scan["geometry"] = geometry
-    cone = geometry.get("type") == "cone"
-    return {"description": f"{path.name}: a {fmt} scan",
-            "stages": {"scan": scan, "prep": {"task": "preprocess", "input": "scan"},
-                       "recon": {"task": "reconstruct", "input": "prep", "algorithm": "fdk" if cone else "fbp",
-                                 "center": "auto"}}}
+    beam = geometry.get("type", "parallel")
+    recon: dict[str, Any] = {"task": "reconstruct", "input": "prep", "algorithm": "fdk" if beam == "cone" else "fbp"}
+    if beam == "parallel":  # the reconstruct stage fits the centre of parallel-beam scans only: others keep the file's
+        recon["center"] = "auto"
+    maker = {"nxtomo": "an NXtomo", "nikon": "a Nikon", "zeiss": "a Zeiss", "bruker": "a Bruker SkyScan",
+             "dxchange": "a DXchange"}[fmt]
+    return {"description": f"{path.name}: {maker} scan",
+            "stages": {"scan": scan, "prep": {"task": "preprocess", "input": "scan"}, "recon": recon}}
 
 
 task = Task(

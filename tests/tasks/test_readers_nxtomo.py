@@ -112,3 +112,20 @@ def test_a_dxchange_file_is_not_nxtomo(run_stage, tmp_path):
     _, result = run_stage("load", {"format": "nxtomo", "path": str(tmp_path / "dx.h5")}, expect_ok=False)
     err = result.stages["scan"].error
     assert "no NXtomo entry" in err and "instrument/detector/data" in err, err
+
+
+def test_the_bundled_real_nxtomo_scan_loads_as_its_dxchange_copy(run_stage):
+    # Diamond I13-2 scan 24737 (data/real/): the same counts in both layouts
+    from real_data import load_real_nxtomo, real_scan_path
+
+    plain = load_real_nxtomo()
+    _, nx = run_stage("load", {"format": "nxtomo", "path": str(real_scan_path("i13_24737", "nxtomo"))},
+                      subdir="nx")
+    _, dx = run_stage("load", {"format": "dxchange", "path": str(real_scan_path("i13_24737", "dxchange"))},
+                      subdir="dx")
+    np.testing.assert_array_equal(nx["projections"][...], plain["projections"])
+    np.testing.assert_array_equal(nx["flats"][...], plain["flats"].astype(nx["flats"].dtype))
+    np.testing.assert_allclose(nx["angles"][...], plain["theta_rad"])
+    for name in ("projections", "flats", "darks", "angles"):
+        np.testing.assert_array_equal(nx[name][...], dx[name][...])
+    assert dict(nx.attrs)["geometry"]["type"] == "parallel"  # the file states no distances
