@@ -203,7 +203,24 @@ def fingerprint(params: LoadParams, workflow_dir) -> dict:
                 st = q.stat()
                 stats.append([str(q), st.st_size, st.st_mtime_ns])
         out[slot] = stats
+    if params.format in ("nikon", "bruker") and "path" in out and out["path"][0] != "missing":
+        folder = _companion_folder(params.format, Path(out["path"][0][0]))
+        out["projections"] = ([[str(q), q.stat().st_size, q.stat().st_mtime_ns]
+                               for q in sorted(folder.iterdir()) if q.is_file()] if folder.is_dir()
+                              else ["missing", str(folder)])
     return out
+
+
+def _companion_folder(fmt: str, path: Path) -> Path:
+    """The folder of the TIFF projections that a Nikon .xtekct or a Bruker .log describes."""
+    if fmt == "bruker":
+        return path.parent
+    try:
+        folder = readers.ini_value(readers.read_ini(path, what="Nikon .xtekct"), path, "InputFolderName", str,
+                                   default="")
+    except ValueError:
+        folder = ""
+    return path.parent / folder
 
 
 # ---------------------------------------------------------------- angles

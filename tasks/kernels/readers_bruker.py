@@ -19,7 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .readers import PARALLEL_BEYOND_MM, TIFF_SUFFIXES, Scan, constant, ini_value, open_tiff, read_ini
+from .readers import (
+    PARALLEL_BEYOND_MM,
+    TIFF_SUFFIXES,
+    Scan,
+    constant,
+    ini_value,
+    open_tiff,
+    read_ini,
+)
 
 __all__ = ["open_scan"]
 

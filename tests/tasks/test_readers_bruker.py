@@ -97,3 +97,20 @@ def test_a_missing_projection_is_named(run_stage, tmp_path):
     _, result = run_stage("load", {"format": "bruker", "path": str(path)}, expect_ok=False)
     err = result.stages["scan"].error
     assert "5 TIFF files named bone_<digits>.tif" in err and "Number of Files = 7" in err, err
+
+
+def test_the_key_follows_the_projections_beside_the_log(workflow, tmp_path):
+    import tifffile
+
+    path, proj = write_bruker(tmp_path)
+    text = f"""
+    [workflow]
+    name = "fp"
+    [stages.scan]
+    task = "load"
+    format = "bruker"
+    path = "{path}"
+    """
+    key = workflow(text).key("scan")
+    tifffile.imwrite(tmp_path / "bone_00000004.tif", proj[4, ::-1].copy())
+    assert workflow(text).key("scan") != key

@@ -96,3 +96,21 @@ def test_a_missing_projection_is_named(run_stage, tmp_path):
     _, result = run_stage("load", {"format": "nikon", "path": str(path)}, expect_ok=False)
     err = result.stages["scan"].error
     assert "5 TIFF projections" in err and "Projections = 6" in err and str(tmp_path / "proj") in err, err
+
+
+def test_the_key_follows_the_projections_beside_the_file(workflow, tmp_path):
+    import tifffile
+
+    path, proj = write_nikon(tmp_path)
+    text = f"""
+    [workflow]
+    name = "fp"
+    [stages.scan]
+    task = "load"
+    format = "nikon"
+    path = "{path}"
+    """
+    key = workflow(text).key("scan")
+    assert workflow(text).key("scan") == key
+    tifffile.imwrite(tmp_path / "proj" / "part_0003.tif", proj[2, ::-1].copy())
+    assert workflow(text).key("scan") != key

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import workflow_text
 
 SPACING_XYZ, ORIGIN_XYZ = (0.5, 0.25, 2.0), (1.0, -2.0, 3.5)
