@@ -405,6 +405,18 @@ def export(workflow: WorkflowArg, stage: str, out: Annotated[Path, typer.Option(
 
 
 @app.command()
+def preview(workflow: WorkflowArg, stage: str,
+            out: Annotated[Path, typer.Option("-o", "--output", help="the file to write (its task says which kinds)")],
+            name: Annotated[str | None, typer.Option("--name", help="which of the stage's previews; its first by default")] = None,
+            set_: SetOpt = None,
+            scheduler: Annotated[str | None, typer.Option(help="local | threads | sync | tcp://HOST:PORT")] = None) -> None:
+    """A quick look at a stage before running it (a reconstruction's strip of trial centres, say)."""
+    wf = _load(workflow, set_)
+    for p in wf.preview(stage, out, name=name, scheduler=scheduler):
+        print(p)
+
+
+@app.command()
 def gc(
     workflow: Annotated[Path | None, typer.Argument(help="a workflow file, to find its store")] = None,
     store: Annotated[Path | None, typer.Option(help="the store directory (instead of a workflow)")] = None,

@@ -108,6 +108,10 @@ class Task:
     #: stages of a workflow for the data file at ``path`` (``ctflow init --from FILE FOLDER``; paths in
     #: the tables relative to ``folder``), or None where the task does not read such a file
     describe_file: Callable[[Any, Any], Mapping[str, Any] | None] | None = None
+    #: ``{name: preview(inputs, params, out) -> list[Path]}``: quick looks that a user takes before
+    #: committing to a run (``ctflow preview WORKFLOW STAGE``): each gets the stage's input
+    #: artifacts' entry folders by slot, its parameters and an output path, and writes there
+    previews: Mapping[str, Callable[[Mapping[str, Any], Any, Any], Any]] = field(default_factory=dict)
     #: the metrics (dotted names inside the stage's metrics) that summarise it:
     #: sweeps show these first, the report leads with them and a run ends with them
     headline: tuple[str, ...] = ()
