@@ -149,7 +149,13 @@ def _recon_block(sub, theta, rows, row0, geo, p):
         out = fbp.fbp_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
     else:
         out = fbp.fbp_parallel(sino, theta, **kw)
-    return out / np.float32(geo["col_pitch"])
+    return _masked(out / np.float32(geo["col_pitch"]), geo)
+
+
+def _masked(slices: np.ndarray, geo: dict) -> np.ndarray:
+    """Zero the pixels outside the circle that every projection saw (they hold no measurement)."""
+    slices[:, coverage.outside_circle(geo["shape_yx"], radius=geo["fov_pixels"])] = 0.0
+    return slices
 
 
 def _fdk_filter_block(block, theta, rows, geo, p):
@@ -161,7 +167,7 @@ def _fdk_block(sub, theta, row0, z_rows, geo):
     out = fbp.fdk_backproject(np.asarray(sub), theta, row0=row0, z=z_rows, r_src=geo["r_src"], r_det=geo["r_det"],
                           center=geo["center"], center_row=geo["center_row"], shape=geo["shape_yx"],
                           pixel=geo["pixel"])
-    return out / np.float32(geo["col_pitch"])
+    return _masked(out / np.float32(geo["col_pitch"]), geo)
 
 
 # ---------------------------------------------------------------- the stage
@@ -219,15 +225,18 @@ def run(ctx: StageContext) -> dict:
     magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
     z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
     rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
+    fov_mm = coverage.field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch
     try:
-        coverage.check_field_of_view((ny, nx), voxel, coverage.field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch)
+        if p.shape:  # a shape the user gave must lie inside the scanned circle; the scan's own is masked to it
+            coverage.check_field_of_view((ny, nx), voxel, fov_mm)
         coverage.check_rows(rows_all, n_rows, center_row=center_row, rows_per_slice=voxel * magnification / row_pitch)
     except ValueError as e:
         if p.shape:
             raise ctx.fail(f"{e} (voxel_mm = {voxel:g})", key="shape") from e
         raise ctx.fail(f"the scan's volume_shape {[nz, ny, nx]} of voxel_mm = {voxel:g}: {e}; give shape = [Z, Y, X]") from e
     geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
-           "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det}
+           "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det,
+           "fov_pixels": fov_mm / voxel}
     pd = {"algorithm": p.algorithm, "filter": FilterSpec(p.filter, p.cutoff, p.order)}
     # a block of slices reads every angle and column of its rows: bound its bytes
     # (sinogram rows and slices, float32), so that a task's memory does not grow with the volume
@@ -261,6 +270,7 @@ def run(ctx: StageContext) -> dict:
     info = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff,
             **({"order": p.order} if p.filter == "butterworth" else {}),
             "cutoff_convention": "fraction of the Nyquist frequency (ASTRA FilterD)",
+            "fov_radius_mm": round(float(fov_mm), 6),
             "center_col": center, "center_mode": "auto" if p.center == "auto" else (
                 "scan" if p.center is None else "given"), "beam": beam, "unit": "1/mm"}
     # stored in the workflow's chunks, whatever the compute blocks: the stages

@@ -131,3 +131,30 @@ def check_rows(rows: np.ndarray, n_rows: int, *, center_row: float, rows_per_sli
         most = int(np.floor(2 * half + 1e-6)) + 1
         raise ValueError(f"the {rows.size} slices reach detector rows {rows.min():.1f}..{rows.max():.1f}, "
                          f"outside the detector's 0..{n_rows - 1}; give at most {most} slices at this voxel size")
+
+
+def outside_circle(shape_yx: tuple[int, int], *, radius: float) -> np.ndarray:
+    """The pixels of a slice whose centre lies farther than ``radius`` from the axis.
+
+    Parameters
+    ----------
+    shape_yx : (ny, nx)
+        Slice shape; the axis passes through the slice's centre ``((ny - 1) / 2, (nx - 1) / 2)``.
+    radius : float
+        The scanned circle's radius in slice pixels (:func:`field_of_view` over the voxel size).
+
+    Returns
+    -------
+    outside : (ny, nx) bool ndarray
+        True where no projection saw the pixel whole: the reconstruction sets them to zero.
+
+    >>> outside_circle((4, 4), radius=1.6).astype(int)
+    array([[1, 0, 0, 1],
+           [0, 0, 0, 0],
+           [0, 0, 0, 0],
+           [1, 0, 0, 1]])
+    """
+    ny, nx = (int(v) for v in shape_yx)
+    y = np.arange(ny) - (ny - 1) / 2.0
+    x = np.arange(nx) - (nx - 1) / 2.0
+    return y[:, None] ** 2 + x[None, :] ** 2 > float(radius) ** 2
