@@ -17,12 +17,18 @@ angle); each function takes and returns one sinogram.
 
 ctflow runs these kernels on attenuation (``-log``) sinograms, where a
 detector gain error is an *additive* offset of its column and the background
-is zero. Two choices follow from that and differ from the papers, which work
-on flat-field-corrected intensities:
+is zero. These choices differ from the papers, which work on
+flat-field-corrected intensities:
 
 * the large-stripe correction subtracts a column offset rather than dividing
   by a gain ratio (``additive=True``; ``additive=False`` is the paper's ratio);
   a ratio is unstable where the smoothed profile is close to zero;
+* the large-stripe step compares each column's mean with a robust local
+  quadratic trend of the column means (Cleveland's LOWESS) instead of a
+  running median of the sorted sinogram, and corrects a column only by the
+  error that every run of angles agrees on: the running median took the
+  object's own ridges and valleys for stripes and removed them at every
+  angle, which left rings of its own (:func:`remove_large_stripes`);
 * the sorting step adds back, by default, the running median (over ``twicing``
   columns) of what its smoothing took away (Tukey's "twicing"): the paper's
   running median clips the ridges of an attenuation profile in the sorted
@@ -108,16 +114,96 @@ def remove_stripes_sorting(sinogram: np.ndarray, *, size: int = 21, twicing: int
     return _unsort(smooth, order)
 
 
-def remove_large_stripes(sinogram: np.ndarray, *, snr: float = 3.0, size: int = 51, drop_ratio: float = 0.1,
-                         additive: bool = True) -> np.ndarray:
-    """Vo 2018, algorithm 5: large stripes, by comparing each sorted column with its smoothed neighbours.
+def _local_quadratic(values: np.ndarray, weights: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares quadratic about each point, over the ``2 half + 1`` points around it.
 
-    The columns are sorted along the angles and the sorted image is
-    median-filtered across the columns. A column's mean (the ``drop_ratio`` extreme values left
-    out) against the smoothed image's mean gives its error: a difference for
-    attenuation data (``additive=True``), a ratio for intensities. Columns whose
-    error stands out (:func:`_detect_stripes`, then dilated by one column) are
-    corrected by it; the other columns are left as they are.
+    The window is flat (every point in it counts by its weight alone): a
+    tapered window such as LOWESS's tricube puts most of its weight on the
+    middle points, so a stripe there carries the fit with it. The window's
+    moments are correlations, so the fit costs a few passes over ``values``;
+    it is cut at the ends (no padding). Returns the fit and where it is
+    defined (a window holding weight enough for a quadratic); elsewhere the
+    fit is NaN.
+    """
+    j = np.arange(-half, half + 1, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    moments = [ndimage.correlate1d(w, j**p, mode="constant") for p in range(5)]
+    rhs = np.stack([ndimage.correlate1d(w * values, j**p, mode="constant") for p in range(3)], axis=-1)
+    normal = np.stack([np.stack(moments[a:a + 3], axis=-1) for a in range(3)], axis=-2)
+    det = np.linalg.det(normal)
+    ok = np.abs(det) > 1e-9 * np.maximum(moments[0], 1e-300) ** 3 * half**6
+    fit = np.full(w.shape, np.nan)
+    fit[ok] = np.linalg.solve(normal[ok], rhs[ok][..., None])[:, 0, 0]
+    return fit, ok
+
+
+def _robust_trend(values: np.ndarray, half: int, *, fits: int = 5) -> np.ndarray:
+    """The trend of a 1-D profile without its outliers: Cleveland's robust local regression (1979).
+
+    The first fit weighs every point alike (:func:`_local_quadratic`); each
+    next one weighs a point by the bisquare of its residual over six times
+    the median absolute residual, ``fits`` fits in all. A quadratic follows
+    the curvature of the object's profile (its ridges and valleys, which a
+    running median cuts), and a stripe narrower than about half the window
+    drops out (a running median, in contrast, follows a stripe that sits on a
+    monotone slope).
+    """
+    y = np.asarray(values, dtype=np.float64)
+    weights = np.ones_like(y)
+    trend, ok = _local_quadratic(y, weights, half)
+    trend[~ok] = y[~ok]  # fewer than three points: no trend to compare with
+    floor = 1e-9 * max(float(np.max(np.abs(y))), 1e-30)  # noise-free data: residuals of round-off
+    for _ in range(fits - 1):
+        resid = y - trend
+        u = resid / max(6.0 * float(np.median(np.abs(resid))), floor)
+        weights = np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0)
+        fit, ok = _local_quadratic(y, weights, half)
+        trend[ok] = fit[ok]  # a window whose points all dropped out keeps the last trend
+    return trend
+
+
+def _column_error(sino: np.ndarray, *, half: int, drop: float, additive: bool) -> np.ndarray:
+    """Each column's trimmed mean against the robust trend of its neighbours: a difference or a ratio."""
+    k = sino.shape[0]
+    cut = int(0.5 * drop * k)
+    means = np.sort(sino, axis=0)[cut:k - cut].mean(axis=0, dtype=np.float64)
+    trend = _robust_trend(means, half)
+    if additive:
+        return means - trend
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(trend != 0, means / trend, 1.0)
+
+
+def remove_large_stripes(sinogram: np.ndarray, *, snr: float = 3.0, size: int = 51, drop_ratio: float = 0.1,
+                         additive: bool = True, blocks: int = 4) -> np.ndarray:
+    """Vo 2018, algorithm 5: large stripes, by comparing each column's mean with the trend of its neighbours.
+
+    A column's error is its mean over the angles (the ``drop_ratio`` extreme
+    values left out) against the trend of the column means across the
+    detector: a difference for attenuation data (``additive=True``), a ratio
+    for intensities. Columns whose error stands out (:func:`_detect_stripes`,
+    then dilated by one column) are corrected by it; the others are left as
+    they are. Two choices differ from the paper, whose trend is the median
+    over ``size`` columns of the sorted sinogram:
+
+    * the trend is Cleveland's robust local quadratic regression over a flat
+      window of ``size`` columns (:func:`_robust_trend`). A running median
+      follows a stripe that sits on a steep part of the object's profile (a
+      median preserves a monotone run) and cuts the object's own ridges and
+      valleys, which the detection then takes for stripes: on a textured
+      phantom with no stripe at all, 150 of 512 columns;
+    * the correction is the error that every one of ``blocks`` equal runs of
+      angles agrees on: of the runs' errors, the smallest in magnitude when
+      they all have one sign, else none. A detector's gain error is there at
+      every angle; the object's share of a column mean comes from the angles
+      where a feature passes the column, so it differs from run to run. A
+      column flagged for the object's sake is then left (nearly) as it was,
+      instead of having the object's structure taken out at every angle,
+      which is a ring.
+
+    Where the object's shadow begins, the column means have a kink that a
+    quadratic does not follow, and a column or two there can be moved by a
+    few per cent of the attenuation beside it (a ring at the object's rim).
 
     Parameters
     ----------
@@ -125,32 +211,49 @@ def remove_large_stripes(sinogram: np.ndarray, *, snr: float = 3.0, size: int = 
     snr : float, optional
         Detection ratio of a stripe over the noise.
     size : int, optional
-        Window across the columns (the paper's 51-61).
+        Window across the columns (the paper's 51-61); stripes up to about half of it are found.
     drop_ratio : float, optional
         Fraction of the sorted values (half at each end) left out of the column means.
     additive : bool, optional
         Correct by subtracting an offset (``-log`` data, default) or by dividing by a gain (intensities).
+    blocks : int, optional
+        Runs of angles whose errors must agree; 1 corrects by the whole scan's error.
 
     Returns
     -------
     sinogram : (n_angles, n_det) float32 ndarray
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> sino = 1.0 + 0.01 * rng.standard_normal((360, 200))
+    >>> sino[:, 90:105] += 0.1
+    >>> out = remove_large_stripes(sino)
+    >>> bool(abs(out[:, 90:105].mean() - 1.0) < 0.005)
+    True
     """
     sino = np.array(sinogram, dtype=np.float32, copy=True)
     n_angles = sino.shape[0]
-    drop = int(0.5 * np.clip(drop_ratio, 0, 0.8) * n_angles)
-    srt = np.sort(sino, axis=0)
-    smooth = ndimage.median_filter(srt, size=(1, size), mode="nearest")
-    m1 = srt[drop:n_angles - drop].mean(axis=0)
-    m2 = smooth[drop:n_angles - drop].mean(axis=0)
+    drop = float(np.clip(drop_ratio, 0, 0.8))
+    half = max(1, int(size) // 2)
+    error = _column_error(sino, half=half, drop=drop, additive=additive)
+    neutral = 0.0 if additive else 1.0
+    mask = ndimage.binary_dilation(_detect_stripes(error, snr), iterations=1)
+    if not additive:
+        mask &= error > 0
+    if not mask.any():
+        return sino
+    runs = max(1, min(int(blocks), n_angles // 8))
+    if runs > 1:
+        edges = np.linspace(0, n_angles, runs + 1).astype(int)
+        errs = np.stack([_column_error(sino[a:b], half=half, drop=drop, additive=additive)
+                         for a, b in zip(edges[:-1], edges[1:], strict=True)]) - neutral
+        agree = np.all(np.sign(errs) == np.sign(errs[0]), axis=0)
+        error = neutral + np.where(agree, np.sign(errs[0]) * np.abs(errs).min(axis=0), 0.0)
     if additive:
-        error = m1 - m2
-        mask = ndimage.binary_dilation(_detect_stripes(error, snr), iterations=1)
-        sino[:, mask] -= error[None, mask]
+        sino[:, mask] -= error[None, mask].astype(np.float32)
     else:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            error = np.where(m2 != 0, m1 / m2, 1.0)
-        mask = ndimage.binary_dilation(_detect_stripes(error, snr), iterations=1) & (error > 0)
-        sino[:, mask] /= error[None, mask]
+        sino[:, mask] /= error[None, mask].astype(np.float32)
     return sino
 
 
