@@ -216,7 +216,12 @@ def filter_projections(
     -------
     filtered : (..., n_det) ndarray of float32
         The projections convolved with the windowed ramp (unit detector
-        spacing), zero-padded so the convolution does not wrap.
+        spacing). Each projection is padded to ``n_pad`` with its own first
+        and last values, half the padding on either side (as algotom and
+        TomoPy pad): an object that fills the detector (a truncated scan)
+        then meets no false edge at the detector's ends, whose ramp-filtered
+        jump would brighten the slice's rim; an object in air is padded
+        with the air's zero, as by zero-padding.
     """
     p = np.asarray(projections, dtype=np.float32)
     n_det = p.shape[-1]
@@ -230,8 +235,10 @@ def filter_projections(
     flat = p.reshape(-1, n_det)
     out = np.empty(flat.shape, dtype=np.float32)
     step = max(1, FILTER_BATCH // n_pad)
+    left = (n_pad - n_det) // 2
     for i in range(0, len(flat), step):
-        spec = np.fft.rfft(flat[i:i + step], n=n_pad, axis=-1)
+        rows = np.pad(flat[i:i + step], ((0, 0), (left, n_pad - n_det - left)), mode="edge")
+        spec = np.fft.rfft(rows, axis=-1)
         spec *= H
-        out[i:i + step] = np.fft.irfft(spec, n=n_pad, axis=-1)[:, :n_det]
+        out[i:i + step] = np.fft.irfft(spec, n=n_pad, axis=-1)[:, left:left + n_det]
     return out.reshape(p.shape)

@@ -167,9 +167,12 @@ def gridrec(
     n_pad = n_pad or 16 * int(np.ceil(2 * n_det / 16))
     if weights is None:
         weights = np.full(n_angles, np.pi / n_angles)
+    # each view padded with its own end values, half the padding on either side (as the FBP's
+    # filter pads: see filters.filter_projections), so the axis moves ``left`` columns on
+    left = (n_pad - n_det) // 2
     pts_y, pts_x, factor, bins, upper, keep = _polar_points(
         theta.tobytes(), np.ascontiguousarray(weights, dtype=np.float64).tobytes(), int(n_pad), (ny, nx),
-        float(pixel), center, FilterSpec.of(filter), float(f_max), bool(apodise))
+        float(pixel), center + left, FilterSpec.of(filter), float(f_max), bool(apodise))
     out = np.empty((n_slices, ny, nx), dtype=np.float32)
     plans: dict[int, object] = {}
     for s0 in range(0, n_slices, SLICE_BATCH):
@@ -178,7 +181,8 @@ def gridrec(
             plans[b] = finufft.Plan(1, (ny, nx), n_trans=b, eps=eps, isign=1, dtype="complex64",
                                     nthreads=int(threads or worker_threads()))
             plans[b].setpts(pts_y, pts_x)
-        spec = np.fft.rfft(sino[:, s0:s0 + b], n=n_pad, axis=-1)[:, :, bins]  # (K, b, bins)
+        padded = np.pad(sino[:, s0:s0 + b], ((0, 0), (0, 0), (left, n_pad - n_det - left)), mode="edge")
+        spec = np.fft.rfft(padded, axis=-1)[:, :, bins]  # (K, b, bins)
         strengths = np.ascontiguousarray(np.moveaxis(spec, 1, 0).reshape(b, -1)[:, keep])
         if upper.any():
             strengths[:, upper] = np.conj(strengths[:, upper])
