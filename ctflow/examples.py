@@ -13,6 +13,8 @@ from pathlib import Path
 
 from .errors import WorkflowError
 
+#: the folders of ``ctflow.data`` that the workflows read: simulated samples, and measured scans and a volume
+SAMPLE_FOLDERS = ("sample", "real")
 #: what the samples' paths read in the shipped workflows, and in DIR
 SOURCE_PREFIX, INIT_PREFIX = '"../data/', '"data/'
 
@@ -31,9 +33,11 @@ def _files(root, below: str = "") -> list[tuple[str, object]]:
 
 
 def plan() -> list[tuple[str, object]]:
-    """(path relative to DIR, resource) of what :func:`init` writes: the workflows, then ``data/sample/``."""
+    """(path relative to DIR, resource) of what :func:`init` writes: the workflows, then ``data/sample/`` and
+    ``data/real/``."""
     flows = [(name, r) for name, r in _files(resources.files("ctflow.workflows")) if name.endswith(".toml")]
-    samples = [(f"data/sample/{name}", r) for name, r in _files(resources.files("ctflow.data") / "sample")]
+    data = resources.files("ctflow.data")
+    samples = [(f"data/{folder}/{name}", r) for folder in SAMPLE_FOLDERS for name, r in _files(data / folder)]
     return flows + samples
 
 

@@ -9,7 +9,7 @@ from ctflow import Workflow
 from ctflow.examples import plan
 
 REPO = Path(__file__).parents[2]
-NAMES = {"quick.toml", "hand.toml", "industrial.toml", "from-tiff.toml", "sweep-cutoff.toml", "large.toml"}
+NAMES = {"quick.toml", "hand.toml", "industrial.toml", "from-tiff.toml", "sweep-cutoff.toml", "large.toml", "real-i13.toml"}
 
 
 def test_init_writes_the_workflows_and_samples_and_says_what_next(cli, tmp_path):
