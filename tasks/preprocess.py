@@ -3,8 +3,18 @@
 Steps, each optional and in this order, chunk-parallel over blocks of
 detector rows (with a halo of rows for the 2-D detector filters):
 
-1. ``normalize``: ``(P - D) / (F - D)`` with the mean flat and dark; values
-   that are not positive are clipped to 1e-6 and counted.
+1. ``normalize``: ``(P - D) / (F - D)`` with the mean flat and dark (over
+   their finite frames). Bad values are clipped or replaced and counted
+   (:func:`~ctflow.tasks.kernels.correct.normalize`): NaN or infinite values,
+   pixels whose flat is at or below the dark (or saturated), saturated values
+   (at ``saturation``, the detector's maximum count) and values at or below
+   the dark; after the bad pixels and zingers, transmissions above one by
+   more than the flats' noise explains
+   (:func:`~ctflow.tasks.kernels.correct.clip_transmission`).
+   The metrics give the counts under ``bad_data`` and, when any is not zero,
+   one ``warning`` line that the run's summary shows. Without ``normalize``
+   the sinograms are taken as given, NaN and infinite values interpolated and
+   counted. No NaN or infinite value reaches the output.
 2. ``bad_pixels``: a dead/hot pixel map from the flats and darks
    (:func:`~ctflow.tasks.kernels.correct.bad_pixel_map`), in-painted with the
    median of the good neighbours.
@@ -20,7 +30,8 @@ detector rows (with a halo of rows for the 2-D detector filters):
    object's reconstruction is flat. The metrics say which.
 
 The output group holds ``sinograms`` (n_angles, n_rows, n_cols) float32,
-chunked by detector rows, ``angles``, per-row counts under ``qc/``, and the
+chunked by detector rows, ``angles``, per-row counts under ``qc/`` (the
+kinds of bad values, ``zingers`` and ``bad_pixels``), and the
 scan's ``geometry`` and ``scanner`` attributes with a ``preprocess`` record.
 """
 
@@ -90,6 +101,10 @@ class Deconvolve(_Step):
 
 class PreprocessParams(Params):
     normalize: bool = Field(True, description="flat/dark correction and -log")
+    saturation: float | None = Field(
+        None, gt=0, description="the detector's maximum count: values at or above it are saturated; by default "
+                                "the scan's scanner.full_scale, else the largest value of the projections' integer "
+                                "type (65535 for uint16; give it for 12- or 14-bit data), else none")
     bad_pixels: BadPixels | None = None
     zingers: Zingers | None = None
     rings: Rings = Rings(method="none")
@@ -112,51 +127,70 @@ def _rings(sino: np.ndarray, r: Rings) -> np.ndarray:
     return rings.remove_stripes_wavelet_fft(sino, levels=r.levels, sigma=r.sigma)
 
 
+def count_names() -> tuple[str, ...]:
+    """The per-row counts :func:`prepare_block` returns, written under ``qc/``."""
+    from .kernels.correct import BAD_VALUES
+
+    return (*BAD_VALUES, "non_finite_output", "zingers", "bad_pixels")
+
+
 def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, halo: tuple[int, int],
-                  coefficients=None):
+                  coefficients=None, saturation: float | None = None, ceiling=None):
     """Preprocess one block of detector rows (with its halo rows).
 
     Parameters
     ----------
     projections : (n_angles, n_rows + halo rows, n_cols) ndarray, counts
     flat, dark : (n_rows + halo rows, n_cols) ndarray
-        Mean flat and dark of the same rows.
+        Mean flat and dark of the same rows (NaN where unknown).
     bad : (n_rows + halo rows, n_cols) bool ndarray or None
     halo : (before, after)
         Halo rows to trim from the result.
     coefficients : sequence of float, optional
         Beam-hardening coefficients ``[a2, ...]`` to apply; none to skip.
+    saturation : float, optional
+        The detector's maximum count (:func:`~ctflow.tasks.kernels.correct.normalize`).
+    ceiling : (n_rows + halo rows, n_cols) ndarray, optional
+        The largest transmission kept per pixel; one by default.
 
     Returns
     -------
     sinograms : (n_angles, n_rows, n_cols) float32 ndarray
+        Finite everywhere.
     counts : dict of (n_rows,) int64 ndarrays
-        ``clipped``, ``zingers`` and ``bad_pixels`` per row.
+        Per row: the kinds of bad values (:data:`~ctflow.tasks.kernels.correct.BAD_VALUES`),
+        ``non_finite_output`` (NaN or infinite values after the corrections, interpolated),
+        ``zingers`` and ``bad_pixels``.
     """
     from .kernels import correct
 
     p = params
     n_total = projections.shape[1]
     keep = slice(halo[0], n_total - halo[1])
+    n_rows = n_total - sum(halo)
+    counts = {name: np.zeros(n_rows, np.int64) for name in count_names()}
     if p.normalize:
-        data, _ = correct.normalize(projections, flat, dark)
-        clipped_mask = ~(np.asarray(projections, np.float32) - dark > 0) | ~(flat - dark > 0)
-        clipped = clipped_mask[:, keep].sum(axis=(0, 2))
+        data, found = correct.normalize(projections, flat, dark, saturation=saturation)
+        counts.update({k: v[keep] for k, v in found.items()})
     else:
-        data = np.asarray(projections, dtype=np.float32)
-        clipped = np.zeros(n_total - sum(halo), np.int64)
-    bad_count = np.zeros(n_total - sum(halo), np.int64)
+        data = np.array(projections, dtype=np.float32, copy=True)
+        non_finite = ~np.isfinite(data)
+        if non_finite.any():
+            correct.interpolate_columns(data, non_finite, fill=0.0)
+            counts["non_finite"] = non_finite[:, keep].sum(axis=(0, 2)).astype(np.int64)
     if bad is not None and bad.any():
         data = correct.inpaint_bad_pixels(data, bad, size=p.bad_pixels.size)
-        bad_count = bad[keep].sum(axis=1) * data.shape[0]
-    zing = np.zeros(n_total - sum(halo), np.int64)
+        counts["bad_pixels"] = (bad[keep].sum(axis=1) * data.shape[0]).astype(np.int64)
     if p.zingers is not None:
         before = data
         data, _ = correct.remove_zingers(data, threshold=p.zingers.threshold, size=p.zingers.size)
-        zing = (before != data)[:, keep].sum(axis=(0, 2))
+        counts["zingers"] = (before != data)[:, keep].sum(axis=(0, 2)).astype(np.int64)
+    if p.normalize:
+        data, above = correct.clip_transmission(data, 1.0 if ceiling is None else ceiling)
+        counts["above_one"] = above[keep]
     if p.deconvolve.method == "wiener":
         data = correct.wiener_deconvolve(data, sigma=p.deconvolve.sigma, noise=p.deconvolve.noise)
-        data = np.clip(data, 1e-6, None) if p.normalize else data
+        data = np.clip(data, correct.TRANSMISSION_FLOOR, None) if p.normalize else data
     data = data[:, keep]
     if p.normalize:
         data = correct.minus_log(data)
@@ -164,16 +198,19 @@ def prepare_block(projections, flat, dark, bad, *, params: PreprocessParams, hal
         data = np.stack([_rings(data[:, r], p.rings) for r in range(data.shape[1])], axis=1)
     if coefficients is not None:
         data = correct.apply_polynomial(data, coefficients)
-    counts = {"clipped": np.asarray(clipped, np.int64), "zingers": np.asarray(zing, np.int64),
-              "bad_pixels": np.asarray(bad_count, np.int64)}
-    return np.ascontiguousarray(data, dtype=np.float32), counts
+    data = np.ascontiguousarray(data, dtype=np.float32)
+    left = ~np.isfinite(data)
+    if left.any():  # a guard: the steps above keep finite values finite
+        correct.interpolate_columns(data, left, fill=0.0)
+        counts["non_finite_output"] = left.sum(axis=(0, 2)).astype(np.int64)
+    return data, counts
 
 
-def _block_task(proj, flat, dark, bad, params, halo, coefficients, qc_path, r0):
+def _block_task(proj, flat, dark, bad, ceiling, params, halo, coefficients, saturation, qc_path, r0):
     import zarr
 
     out, counts = prepare_block(np.asarray(proj), flat, dark, bad, params=params, halo=halo,
-                                coefficients=coefficients)
+                                coefficients=coefficients, saturation=saturation, ceiling=ceiling)
     if qc_path is not None:
         for name, c in counts.items():
             zarr.open_array(f"{qc_path}/{name}", mode="r+")[r0:r0 + c.size] = c
@@ -258,6 +295,17 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
 
 # ---------------------------------------------------------------- the stage
 
+def _saturation(p: PreprocessParams, attrs: dict, dtype) -> float | None:
+    """The detector's maximum count: the parameter, the scan's ``scanner.full_scale``, or the integer type's."""
+    if p.saturation is not None:
+        return float(p.saturation)
+    full_scale = (attrs.get("scanner") or {}).get("full_scale")
+    if full_scale:
+        return float(full_scale)
+    dtype = np.dtype(dtype)
+    return float(np.iinfo(dtype).max) if dtype.kind in "ui" else None
+
+
 def run(ctx: StageContext) -> dict:
     import dask.array as da
     from dask import delayed
@@ -274,8 +322,14 @@ def run(ctx: StageContext) -> dict:
     proj = src.array("projections")
     n_angles, n_rows, n_cols = proj.shape
     theta = np.asarray(group["angles"][...], dtype=np.float64)
-    flat = np.asarray(group["flats"][...], np.float32).mean(axis=0) if p.normalize else None
-    dark = np.asarray(group["darks"][...], np.float32).mean(axis=0) if p.normalize else None
+    flat = dark = ceiling = None
+    frames = {"flats": 0, "darks": 0}
+    saturation = _saturation(p, attrs, proj.dtype)
+    if p.normalize:
+        flats, darks = group["flats"][...], group["darks"][...]
+        flat, frames["flats"] = correct.field_mean(flats)
+        dark, frames["darks"] = correct.field_mean(darks)
+        ceiling = correct.transmission_ceiling(flats, darks)
     bad = None
     if p.bad_pixels is not None:
         bad = correct.bad_pixel_map(group["flats"][...], group["darks"][...], size=p.bad_pixels.size,
@@ -292,9 +346,9 @@ def run(ctx: StageContext) -> dict:
     def block(r0, r1, coefficients, qc_path):
         a, b = max(0, r0 - h), min(n_rows, r1 + h)
         sl = slice(a, b)
-        part = delayed(_block_task, pure=True)(
-            proj[:, sl, :], None if flat is None else flat[sl], None if dark is None else dark[sl],
-            None if bad is None else bad[sl], p, (r0 - a, b - r1), coefficients, qc_path, r0)
+        rows = [None if x is None else x[sl] for x in (flat, dark, bad, ceiling)]
+        part = delayed(_block_task, pure=True)(proj[:, sl, :], *rows, p, (r0 - a, b - r1), coefficients,
+                                               saturation, qc_path, r0)
         return da.from_delayed(part, shape=(n_angles, r1 - r0, n_cols), dtype=np.float32)
 
     steps = [s for s, on in [("normalize", p.normalize), ("bad_pixels", bad is not None),
@@ -314,7 +368,7 @@ def run(ctx: StageContext) -> dict:
         coefficients, record["beam_hardening"] = _beam_hardening_fit(ctx, p.beam_hardening, attrs, sample,
                                                                      theta, geometry)
     qc_path = str(ctx.path / ZARR_DIR / "qc")
-    for name in ("clipped", "zingers", "bad_pixels"):
+    for name in count_names():
         ctx.write_array(f"qc/{name}", np.zeros(n_rows, np.int64), chunks=(rows_per_chunk,))
     blocks = [block(r0, min(n_rows, r0 + rows_per_chunk), coefficients, qc_path)
               for r0 in range(0, n_rows, rows_per_chunk)]
@@ -324,10 +378,19 @@ def run(ctx: StageContext) -> dict:
                                       "axes": ["angle", "row", "col"]})
     ctx.write_array("angles", theta)
     out = ctx.group()
-    qc = {name: int(np.asarray(out[f"qc/{name}"][...]).sum()) for name in ("clipped", "zingers", "bad_pixels")}
-    record.update({"clipped_values": qc["clipped"], "zingers_replaced": qc["zingers"],
-                   "bad_pixel_values_replaced": qc["bad_pixels"],
-                   "bad_pixels_in_map": int(bad.sum()) if bad is not None else 0})
+    qc = {name: int(np.asarray(out[f"qc/{name}"][...]).sum()) for name in count_names()}
+    bad_data = {k: qc[k] for k in correct.BAD_VALUES}
+    n_bad_pixels = int(bad.sum()) if bad is not None else 0
+    record.update({"clipped_values": sum(bad_data.values()), "zingers_replaced": qc["zingers"],
+                   "bad_pixel_values_replaced": qc["bad_pixels"], "bad_pixels_in_map": n_bad_pixels,
+                   "saturation_counts": saturation,
+                   "bad_data": {**bad_data, "non_finite_flat_values": frames["flats"],
+                                "non_finite_dark_values": frames["darks"],
+                                "non_finite_after_corrections": qc["non_finite_output"]}})
+    warning = correct.bad_data_warning(bad_data, saturation=saturation, frames=frames, bad_pixels=n_bad_pixels,
+                                       after_corrections=qc["non_finite_output"])
+    if warning:
+        record["warning"] = warning
     if p.rings.method != "none":
         record["rings"] = p.rings.model_dump()
     out.attrs.update({"geometry": geometry, "preprocess": record,
@@ -356,5 +419,6 @@ task = Task(
     run=run,
     libraries=("numpy", "scipy", "scikit-image", "numba"),
     arrays=planned_arrays,
+    headline=("warning",),
     description="flat/dark, bad pixels, zingers, deconvolution, -log, rings and beam hardening",
 )

@@ -197,3 +197,158 @@ def test_stage_beam_hardening_auto_removes_cupping(workflow):
     after = _cupping(np.asarray(fixed.array("recon"))[1], 25.6)
     assert before > 0.05
     assert abs(after) <= 0.2 * before
+
+
+# ---------------------------------------------------------------- bad real data
+
+BAD_THETA = np.linspace(0, np.pi, 90, endpoint=False)
+DARK, OPEN = 100.0, 10000.0  # counts: the dark level and the open beam above it
+
+
+def _clean_counts(n_rows=4, n_cols=64):
+    """Projections, flats and darks (float32 counts) of a disc over 90 angles, noise-free."""
+    paths = parallel_sinogram(BAD_THETA, n_cols, [(0.02, 0.0, 0.0, 24.0, 24.0, 0.0)])
+    proj = DARK + OPEN * np.repeat(np.exp(-paths)[:, None, :], n_rows, axis=1)
+    flats = np.full((4, n_rows, n_cols), DARK + OPEN)
+    darks = np.full((4, n_rows, n_cols), DARK)
+    return proj.astype(np.float32), flats.astype(np.float32), darks.astype(np.float32)
+
+
+BAD_STAGES = """
+[workflow]
+name = "bad-data"
+[stages.clean]
+task = "load"
+format = "npy"
+path = "clean_p.npy"
+flats = "clean_f.npy"
+darks = "clean_d.npy"
+angles = [0.0, 180.0]
+[stages.scan]
+task = "load"
+format = "npy"
+path = "bad_p.npy"
+flats = "bad_f.npy"
+darks = "bad_d.npy"
+angles = [0.0, 180.0]
+[stages.prep_clean]
+task = "preprocess"
+input = "clean"
+[stages.prep]
+task = "preprocess"
+input = "scan"
+{prep}
+"""
+
+
+def _run_bad(workflow, tmp_path, bad, prep="", name="workflow.toml"):
+    """Run the clean and the ``bad`` (projections, flats, darks) scans through load and preprocess.
+
+    ``bad`` None: the files written before (writing them again would change
+    their mtime and so the load stages' keys).
+    """
+    for tag, arrays in (("clean", _clean_counts()), ("bad", bad)) if bad is not None else ():
+        for part, arr in zip("pfd", arrays, strict=True):
+            np.save(tmp_path / f"{tag}_{part}.npy", arr)
+    wf = workflow(BAD_STAGES.format(prep=prep), name=name)
+    result = wf.run(scheduler="sync")
+    assert result.ok, {k: s.error for k, s in result.stages.items() if s.error}
+    return wf, result
+
+
+def _flat_at_dark(p, f, d):
+    f[:, 1, 20] = DARK  # a dead pixel: no gain
+    return {"no_gain": 90}, "whose flat is at or below the dark", [(1, 20)]
+
+
+def _flat_below_dark(p, f, d):
+    f[:, 2, 30] = DARK - 10
+    return {"no_gain": 90}, "whose flat is at or below the dark", [(2, 30)]
+
+
+def _above_one(p, f, d):
+    p[:10, 0, 3] = DARK + 1.3 * OPEN  # the open beam, 30 % brighter than its flat
+    return {"above_one": 10}, "transmissions above one", [(0, 3)]
+
+
+def _at_zero(p, f, d):
+    p[:5, 3, 32] = DARK - 3
+    p[5:7, 3, 32] = DARK
+    return {"at_zero": 7}, "at or below the dark", []
+
+
+def _saturated(p, f, d):
+    p[:7, 0, 61] = 60000.0  # the open beam at the detector's full scale (saturation below)
+    return {"saturated": 7}, "saturated values at 60000 counts", [(0, 61)]
+
+
+def _nan_projections(p, f, d):
+    p[5, 1, 10] = np.nan
+    p[6, 2, 11] = np.inf
+    p[7, 2, 12] = -np.inf
+    return {"non_finite": 3}, "NaN or infinite projection values", [(1, 10), (2, 11), (2, 12)]
+
+
+def _nan_flats(p, f, d):
+    f[0, 0, 50] = np.nan  # one frame of four: the others give the mean
+    f[:, 3, 51] = np.nan  # every frame: the pixel has no gain
+    return {"non_finite_flat_values": 5, "no_gain": 90}, "in the flats", [(0, 50), (3, 51)]
+
+
+def _nan_darks(p, f, d):
+    d[1, 2, 5] = np.nan
+    return {"non_finite_dark_values": 1}, "in the darks", [(2, 5)]
+
+
+@pytest.mark.parametrize("case", [_flat_at_dark, _flat_below_dark, _above_one, _at_zero, _saturated,
+                                  _nan_projections, _nan_flats, _nan_darks], ids=lambda c: c.__name__[1:])
+def test_bad_data_is_clipped_counted_and_warned(workflow, tmp_path, case):
+    proj, flats, darks = _clean_counts()
+    expected, phrase, repaired = case(proj, flats, darks)
+    wf, result = _run_bad(workflow, tmp_path, (proj, flats, darks), prep="saturation = 60000")
+    m = wf.meta("prep")["metrics"]
+    found = {k: v for k, v in m["bad_data"].items() if v}
+    assert found == expected
+    assert phrase in m["warning"] and m["warning"].startswith("bad data: ")
+    assert "warning" not in wf.meta("prep_clean")["metrics"]
+    sino = np.asarray(wf.array("prep"))
+    clean = np.asarray(wf.array("prep_clean"))
+    assert np.isfinite(sino).all()
+    for r, c in repaired:  # interpolated from the row's neighbours, or the open beam's zero
+        assert np.abs(sino[:, r, c] - clean[:, r, c]).max() < 0.02
+    # the run's summary shows the warning line
+    from ctflow.summary import lines
+
+    assert any(line.startswith("  prep: warning bad data: ") for line in lines(wf, result))
+
+
+def test_bad_data_counts_are_chunk_invariant(workflow, tmp_path):
+    proj, flats, darks = _clean_counts()
+    for case in (_flat_at_dark, _above_one, _at_zero, _nan_projections, _nan_flats):
+        case(proj, flats, darks)
+    prep = 'bad_pixels = { size = 3 }\nzingers = { threshold = 0.1, size = 3 }\nrings = { method = "vo-all", large_size = 31, small_size = 11 }'
+    wf, _ = _run_bad(workflow, tmp_path, (proj, flats, darks), prep=prep + "\nrows_per_chunk = 1")
+    one, _ = _run_bad(workflow, tmp_path, None, prep=prep + "\nrows_per_chunk = 4", name="one.toml")
+    a, b = np.asarray(wf.array("prep")), np.asarray(one.array("prep"))
+    assert np.isfinite(a).all()
+    np.testing.assert_array_equal(a, b)
+    assert wf.meta("prep")["metrics"]["bad_data"] == one.meta("prep")["metrics"]["bad_data"]
+    assert wf.meta("prep")["metrics"]["bad_pixels_in_map"] >= 2  # the dead and the flat-less pixels
+
+
+def test_saturation_defaults_to_the_integer_type(workflow, tmp_path):
+    proj, flats, darks = _clean_counts()
+    proj[:4, 0, 2] = 65535
+    wf, _ = _run_bad(workflow, tmp_path, tuple(a.astype(np.uint16) for a in (proj, flats, darks)))
+    m = wf.meta("prep")["metrics"]
+    assert m["saturation_counts"] == 65535 and m["bad_data"]["saturated"] == 4
+    assert np.abs(np.asarray(wf.array("prep"))[:4, 0, 2]).max() == 0.0
+
+
+def test_sinograms_given_as_attenuation_lose_their_nans(workflow, tmp_path):
+    proj, flats, darks = _clean_counts()
+    proj[3, 1, 7] = np.nan
+    wf, _ = _run_bad(workflow, tmp_path, (proj, flats, darks), prep="normalize = false")
+    m = wf.meta("prep")["metrics"]
+    assert m["bad_data"]["non_finite"] == 1 and "NaN" in m["warning"]
+    assert np.isfinite(np.asarray(wf.array("prep"))).all()
