@@ -29,11 +29,16 @@ Methods: none, ctflow's default ("vo-all", ``remove_all_stripes`` with snr 3,
 large 51, small 21) and algotom's ``remove_all_stripe`` with its defaults
 (snr 3, la_size 51, sm_size 21). The table gives the medians over the seeds
 and the ratio ctflow / algotom; the bar is a ring ratio of at most 1.1 on
-every family. If ``data/real/`` holds a sinogram (``*.npy``, (n_angles,
-n_det) attenuation, with ``*_clean.npy`` beside it when a stripe-free one is
-known), it is run too; without a reference only the sinogram-domain change is
-shown. Needs the bench extra (algotom). Run:
-.venv/bin/python benchmarks/rings.py [--seeds 5] [--n 512] [--angles 720]
+every family.
+
+Then the measured scans of ``data/real/`` (tests/tasks/real_data.py: Diamond
+I13-2 scan 24737, 160 columns and 91 angles, and TomoPy's tooth, 640 columns
+and 181 angles), each its reference row with the same stripe families added
+to its transmission, reconstructed about algotom's centre. Their reference is
+the scan as measured, so a method that also takes out the scan's own rings
+is charged for it; and Vo's windows (51 and 21 columns) are wide on a
+160-column detector. Needs the bench extra (algotom). Run:
+.venv/bin/python benchmarks/rings.py [--seeds 5] [--n 512] [--angles 720] [--amplitude 1] [--no-real]
 """
 
 from __future__ import annotations
@@ -103,7 +108,7 @@ def add_stripes(counts: np.ndarray, family: str, rng: np.random.Generator, *, am
         x = np.arange(n)
         slot = 0.7 * n / 4  # one stripe in each quarter of [0.15 n, 0.85 n]: none overlaps another
         for i in range(4):
-            width = rng.uniform(8, 25)
+            width = min(rng.uniform(8, 25), slot / 2)  # a narrow detector has narrower slots
             centre = 0.15 * n + slot * i + rng.uniform(width, slot - width)
             profile = 1 / (1 + np.exp((np.abs(x - centre) - width / 2) / 1.5))  # a smooth top hat
             out *= 1 + rng.choice([-1, 1]) * rng.uniform(0.01, 0.04) * profile[None, :]
@@ -154,7 +159,7 @@ def ring_metrics(image: np.ndarray, reference: np.ndarray) -> tuple[float, float
     return float(np.sqrt(np.mean(profile**2))), float(np.sqrt(np.mean(diff**2)))
 
 
-def run_case(theta, reference, striped) -> dict:
+def run_case(theta, reference, striped, center=None) -> dict:
     """{method: (rings, rmse, seconds)} for one case, the methods reconstructed in one stack."""
     outs, secs = {}, {}
     for name, fn in METHODS.items():
@@ -162,23 +167,61 @@ def run_case(theta, reference, striped) -> dict:
         outs[name] = np.asarray(fn(striped), np.float32)
         secs[name] = time.perf_counter() - t
     stack = np.stack([reference.astype(np.float32)] + [outs[m] for m in METHODS], axis=1)
-    recon = fbp_parallel(stack, theta)
+    recon = fbp_parallel(stack, theta, center=center)
     return {m: (*ring_metrics(recon[i + 1], recon[0]), secs[m]) for i, m in enumerate(METHODS)}
 
 
-def real_cases(folder: Path):
-    """(name, sinogram, reference or None) for each ``*.npy`` sinogram in ``folder``."""
-    for path in sorted(folder.glob("*.npy")):
-        if path.stem.endswith("_clean"):
+def real_sinograms():
+    """(name, theta, sinogram, centre) of each scan in data/real/ (tests/tasks/real_data.py): its reference row.
+
+    The centre is algotom's (``find_center_vo``, data/real/reference.json), so
+    that the rotation axis is the reconstruction's centre and its rings are
+    centred where the metric averages.
+    """
+    try:
+        from real_data import SCANS, real_sinogram, reference
+    except ImportError:
+        return
+    for name in SCANS:
+        try:
+            sino, theta = real_sinogram(name)
+        except (FileNotFoundError, OSError):
             continue
-        clean = path.with_name(path.stem + "_clean.npy")
-        yield path.stem, np.load(path), (np.load(clean) if clean.exists() else None)
+        yield name, theta, sino.astype(np.float32), float(reference()[name]["vo_default"])
+
+
+def real_case(sino: np.ndarray, family: str, seed: int, *, amplitude: float = 1.0) -> np.ndarray:
+    """A real sinogram with one family's stripes, added to its transmission as to counts of 10^4 photons."""
+    rng = np.random.default_rng(seed)
+    counts = PHOTONS * np.exp(-np.asarray(sino, np.float64))
+    return (-np.log(add_stripes(counts, family, rng, amplitude=amplitude) / PHOTONS)).astype(np.float32)
 
 
 # ---------------------------------------------------------------- the table
 
 def _row(name, values):
     return f"{name:<10}" + "".join(f"{v:>12.4g}" if isinstance(v, float) else f"{v:>12}" for v in values)
+
+
+def table(title: str, cases) -> float:
+    """Print one table: per family, the medians over ``cases[family]`` (a list of run_case inputs); the worst ratio."""
+    print(title)
+    print(_row("family", ["none rings", "ctflow", "algotom", "ring ratio", "none rmse", "ctflow", "algotom",
+                          "rmse ratio", "ctflow s", "algotom s"]))
+    worst = 0.0
+    for fam, runs in cases.items():
+        per = {m: [] for m in METHODS}
+        for args in runs:
+            for m, v in run_case(*args).items():
+                per[m].append(v)
+        med = {m: np.median(np.asarray(v), axis=0) for m, v in per.items()}
+        ratio = float(med["ctflow"][0] / med["algotom"][0])
+        worst = max(worst, ratio)
+        print(_row(fam, [float(med["none"][0]), float(med["ctflow"][0]), float(med["algotom"][0]), ratio,
+                         float(med["none"][1]), float(med["ctflow"][1]), float(med["algotom"][1]),
+                         float(med["ctflow"][1] / med["algotom"][1]), float(med["ctflow"][2]),
+                         float(med["algotom"][2])]))
+    return worst
 
 
 def main(argv=None) -> None:
@@ -188,38 +231,24 @@ def main(argv=None) -> None:
     ap.add_argument("--angles", type=int, default=720)
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--amplitude", type=float, default=1.0, help="a factor on every stripe's attenuation")
+    ap.add_argument("--no-real", action="store_true", help="synthetic cases only")
     a = ap.parse_args(argv)
     families = [f for f in a.families.split(",") if f]
-    print(f"{a.n} columns, {a.angles} angles, {PHOTONS:g} photons, stripes x{a.amplitude:g}, seeds 0-{a.seeds - 1}; "
-          "medians over seeds")
-    print(_row("family", ["none rings", "ctflow", "algotom", "ring ratio", "none rmse", "ctflow", "algotom",
-                          "rmse ratio", "ctflow s", "algotom s"]))
-    worst = 0.0
-    for fam in families:
-        per = {m: [] for m in METHODS}
-        for seed in range(a.seeds):
-            for m, v in run_case(*case(fam, seed, n=a.n, n_angles=a.angles, amplitude=a.amplitude)).items():
-                per[m].append(v)
-        med = {m: np.median(np.asarray(v), axis=0) for m, v in per.items()}
-        ratio = float(med["ctflow"][0] / med["algotom"][0])
-        worst = max(worst, ratio)
-        print(_row(fam, [float(med["none"][0]), float(med["ctflow"][0]), float(med["algotom"][0]), ratio,
-                         float(med["none"][1]), float(med["ctflow"][1]), float(med["algotom"][1]),
-                         float(med["ctflow"][1] / med["algotom"][1]), float(med["ctflow"][2]),
-                         float(med["algotom"][2])]))
+    seeds = range(a.seeds)
+
+    def lazy(fam):  # the cases are made as the table reaches them
+        for seed in seeds:
+            yield case(fam, seed, n=a.n, n_angles=a.angles, amplitude=a.amplitude)
+
+    worst = table(f"synthetic: {a.n} columns, {a.angles} angles, {PHOTONS:g} photons, stripes x{a.amplitude:g}, "
+                  f"seeds 0-{a.seeds - 1}; medians over seeds", {fam: lazy(fam) for fam in families})
+    for name, theta, sino, centre in ([] if a.no_real else real_sinograms()):
+        cases = {fam: [(theta, sino, real_case(sino, fam, seed, amplitude=a.amplitude), centre) for seed in seeds]
+                 for fam in families}
+        worst = max(worst, table(f"real: {name}, reference row, {sino.shape[1]} columns, {sino.shape[0]} angles, "
+                                 f"centre {centre:g}, with the synthetic stripes; the reference is the scan as "
+                                 "measured (its own rings included)", cases))
     print(f"worst ring ratio ctflow / algotom: {worst:.3f} (bar: 1.1)")
-    real = ROOT / "data" / "real"
-    if real.is_dir():
-        for name, sino, ref in real_cases(real):
-            theta = np.linspace(0, np.pi, sino.shape[0], endpoint=False)
-            if ref is not None:
-                res = run_case(theta, ref, sino)
-                print(_row(name, [res[m][0] for m in METHODS] + [res["ctflow"][0] / res["algotom"][0]]))
-            else:
-                change = {m: float(np.sqrt(np.mean((METHODS[m](sino) - sino) ** 2))) for m in ("ctflow", "algotom")}
-                print(f"{name}: no stripe-free reference; RMS change of the sinogram {change}")
-    else:
-        print("no data/real/ folder: synthetic cases only")
 
 
 if __name__ == "__main__":
