@@ -33,6 +33,8 @@ da = lazy_module("dask.array")
 coverage = lazy_module("ctflow.tasks.kernels.coverage")
 fbp = lazy_module("ctflow.tasks.kernels.fbp")
 fourier = lazy_module("ctflow.tasks.kernels.gridrec")
+halfacq = lazy_module("ctflow.tasks.kernels.halfacq")
+axis = lazy_module("ctflow.tasks.kernels.axis")
 
 VERSION = "1"
 Algorithm = Literal["fbp", "gridrec", "fdk"]
@@ -138,8 +140,17 @@ def _interpolate_rows(sub: np.ndarray, rows: np.ndarray, row0: int) -> np.ndarra
     return out
 
 
+def _half_weighted(sino: np.ndarray, theta: np.ndarray, geo: dict) -> np.ndarray:
+    """A half acquisition's views weighted so that each line's two measurements sum to one, and padded."""
+    if not geo["half"]:
+        return sino
+    out, _ = halfacq.weight_displaced_detector(sino, theta, center=geo["half"]["center"], r_src=geo["r_src"],
+                                               r_det=geo["r_det"])
+    return out
+
+
 def _recon_block(sub, theta, rows, row0, geo, p):
-    sino = _interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0)
+    sino = _half_weighted(_interpolate_rows(np.asarray(sub, dtype=np.float32), rows, row0), theta, geo)
     kw = dict(shape=geo["shape_yx"], pixel=geo["pixel"], filter=p["filter"], center=geo["center"])
     if p["algorithm"] == "gridrec" and geo["type"] == "fan":
         out = fourier.gridrec_fan(sino, theta, r_src=geo["r_src"], r_det=geo["r_det"], **kw)
@@ -159,6 +170,7 @@ def _masked(slices: np.ndarray, geo: dict) -> np.ndarray:
 
 
 def _fdk_filter_block(block, theta, rows, geo, p):
+    block = _half_weighted(np.asarray(block, dtype=np.float32), theta, geo)
     return fbp.fdk_filter(block, theta, rows=rows, r_src=geo["r_src"], r_det=geo["r_det"], center=geo["center"],
                       center_row=geo["center_row"], filter=p["filter"])
 
@@ -168,6 +180,19 @@ def _fdk_block(sub, theta, row0, z_rows, geo):
                           center=geo["center"], center_row=geo["center_row"], shape=geo["shape_yx"],
                           pixel=geo["pixel"])
     return _masked(out / np.float32(geo["col_pitch"]), geo)
+
+
+def _locate_axis(ctx, p, sino, theta, g, *, beam, center_row, r_src, r_det):
+    """The rotation axis (:func:`.axis.locate`), reading only the rows it looks at."""
+    n_rows, n_det = sino.shape[1], sino.shape[2]
+
+    def read_rows(rows):
+        (sub,) = ctx.compute([sino[:, list(rows), :]], label="centre")
+        return np.asarray(sub, dtype=np.float32)
+
+    return axis.locate(read_rows, theta, beam=beam, n_rows=n_rows, n_det=n_det, center_row=center_row,
+                       requested=p.center, scan_center=g.get("center_col"), scan_half=g.get("half_acquisition"),
+                       r_src=r_src, r_det=r_det)
 
 
 # ---------------------------------------------------------------- the stage
@@ -194,25 +219,29 @@ def run(ctx: StageContext) -> dict:
     voxel = float(p.voxel_mm or g["voxel_size_mm"])
     nz, ny, nx = (int(v) for v in (p.shape or g["volume_shape"]))
     center_row = float(g.get("center_row", (n_rows - 1) / 2.0))
-    if p.center == "auto":
-        if beam != "parallel":
-            raise ctx.fail(f"'auto' needs a parallel-beam scan; give the column for {beam!r} beam", key="center")
-        (mid,) = ctx.compute([sino[:, int(round(center_row)) if 0 <= center_row < n_rows else n_rows // 2, :]],
-                             label="centre")
-        center = fbp.find_center(mid, theta)
-    elif p.center is None:
-        center = float(g.get("center_col", (n_det - 1) / 2.0))
-    else:
-        center = float(p.center)
+    r_src = float(g.get("source_origin_mm") or 0.0) / col_pitch
+    r_det = float(g.get("origin_detector_mm") or 0.0) / col_pitch
+    try:
+        found = _locate_axis(ctx, p, sino, theta, g, beam=beam, center_row=center_row, r_src=r_src, r_det=r_det)
+    except ValueError as e:
+        if p.center == "auto":
+            raise ctx.fail(f"finding the rotation axis: {e}; give center = COLUMN", key="center") from e
+        raise ctx.fail(str(e), key="center") from e
+    center = found.center
     try:
         coverage.check_center(center, n_det)
     except ValueError as e:
         if p.center is not None:
             raise ctx.fail(str(e), key="center") from e
         raise ctx.fail(f"the scan's center_col = {center:g}: {e}; give center = COLUMN") from e
-    r_src = float(g.get("source_origin_mm") or 0.0) / col_pitch
-    r_det = float(g.get("origin_detector_mm") or 0.0) / col_pitch
-    fan = coverage.half_fan(n_det, center, r_src=r_src, r_det=r_det)
+    n_eff, center_eff = n_det, center  # the (padded) detector the kernels see
+    if found.half_acquisition:  # weighted and zero-padded to the width the mirrored views reach
+        n_eff = n_det + int(np.floor(abs(2 * center - (n_det - 1))))
+        center_eff = center if found.half_acquisition == "right" else center + (n_eff - n_det)
+        if not p.shape:
+            wide = int(np.ceil(n_eff * (r_src / (r_src + r_det) if r_src > 0 else 1.0) * col_pitch / voxel))
+            ny = nx = max(ny, nx, wide)
+    fan = coverage.half_fan(n_eff, center_eff, r_src=r_src, r_det=r_det)
     try:
         coverage.check_angles(theta, min_arc=np.pi + 2 * fan, need=f"{p.algorithm!r} on a {beam}-beam scan")
     except ValueError as e:
@@ -225,7 +254,7 @@ def run(ctx: StageContext) -> dict:
     magnification = 1.0 if beam == "parallel" else (r_src + r_det) / r_src
     z_mm = (np.arange(nz) - (nz - 1) / 2.0) * voxel
     rows_all = _slice_rows(z_mm, row_pitch=row_pitch, magnification=magnification, center_row=center_row)
-    fov_mm = coverage.field_of_view(n_det, center, r_src=r_src, r_det=r_det) * col_pitch
+    fov_mm = coverage.field_of_view(n_eff, center_eff, r_src=r_src, r_det=r_det) * col_pitch
     try:
         if p.shape:  # a shape the user gave must lie inside the scanned circle; the scan's own is masked to it
             coverage.check_field_of_view((ny, nx), voxel, fov_mm)
@@ -234,13 +263,13 @@ def run(ctx: StageContext) -> dict:
         if p.shape:
             raise ctx.fail(f"{e} (voxel_mm = {voxel:g})", key="shape") from e
         raise ctx.fail(f"the scan's volume_shape {[nz, ny, nx]} of voxel_mm = {voxel:g}: {e}; give shape = [Z, Y, X]") from e
-    geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center,
+    geo = {"type": beam, "shape_yx": (ny, nx), "pixel": voxel / col_pitch, "center": center_eff,
            "center_row": center_row, "col_pitch": col_pitch, "r_src": r_src, "r_det": r_det,
-           "fov_pixels": fov_mm / voxel}
+           "fov_pixels": fov_mm / voxel, "half": {"center": center} if found.half_acquisition else None}
     pd = {"algorithm": p.algorithm, "filter": FilterSpec(p.filter, p.cutoff, p.order)}
     # a block of slices reads every angle and column of its rows: bound its bytes
     # (sinogram rows and slices, float32), so that a task's memory does not grow with the volume
-    slice_bytes = (n_angles * n_det + ny * nx) * 4
+    slice_bytes = (n_angles * n_eff + ny * nx) * 4
     per_chunk = int(p.slices_per_chunk or max(1, min(ctx.default_chunks((nz, ny, nx))[0],
                                                      BLOCK_BYTES // slice_bytes)))
 
@@ -257,7 +286,7 @@ def run(ctx: StageContext) -> dict:
         filtered = sino.map_blocks(
             lambda b, block_info=None: _fdk_filter_block(
                 b, theta, np.arange(*block_info[0]["array-location"][1]), geo, pd),
-            dtype=np.float32)
+            dtype=np.float32, chunks=(sino.chunks[0], sino.chunks[1], (n_eff,)))
         radius = np.hypot(nx, ny) / 2.0 * geo["pixel"]
         for z0 in range(0, nz, per_chunk):
             z_rows = z_mm[z0:z0 + per_chunk] / row_pitch  # heights in detector rows
@@ -270,9 +299,7 @@ def run(ctx: StageContext) -> dict:
     info = {"algorithm": p.algorithm, "filter": p.filter, "cutoff": p.cutoff,
             **({"order": p.order} if p.filter == "butterworth" else {}),
             "cutoff_convention": "fraction of the Nyquist frequency (ASTRA FilterD)",
-            "fov_radius_mm": round(float(fov_mm), 6),
-            "center_col": center, "center_mode": "auto" if p.center == "auto" else (
-                "scan" if p.center is None else "given"), "beam": beam, "unit": "1/mm"}
+            "fov_radius_mm": round(float(fov_mm), 6), **found.record(), "beam": beam, "unit": "1/mm"}
     # stored in the workflow's chunks, whatever the compute blocks: the stages
     # downstream then work on chunks of the same size at every volume size
     ctx.write_array("volume", volume, chunks=ctx.default_chunks((nz, ny, nx)), dtype="float32", main=True,
@@ -280,7 +307,95 @@ def run(ctx: StageContext) -> dict:
     grp = ctx.group()
     grp.attrs.update({"geometry": g, "reconstruction": info, **({"scanner": attrs["scanner"]}
                                                                    if "scanner" in attrs else {})})
-    return {**info, "shape": [nz, ny, nx], "voxel_mm": voxel, "chunks": len(blocks)}
+    warnings = [f"rotation axis: {found.warning}"] if found.warning else []
+    return {**info, "shape": [nz, ny, nx], "voxel_mm": voxel, "chunks": len(blocks),
+            **({"warnings": warnings} if warnings else {})}
+
+
+# ---------------------------------------------------------------- the centre preview
+
+#: the trial centres' offsets from the estimate, px: what a beamline user steps through by eye
+PREVIEW_OFFSETS = (-4.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 4.0)
+
+
+def preview_centres(inputs, params: ReconstructParams, out) -> list:
+    """A strip of one slice reconstructed at trial centres about the stage's own (``ctflow preview WORKFLOW STAGE``).
+
+    The estimate is the stage's centre as it would run (``auto`` found, a given column, or the
+    scan's); each panel is the central detector row reconstructed with the stage's filter at
+    ``estimate + offset`` (:data:`PREVIEW_OFFSETS`), titled with its column: a wrong centre shows
+    as doubled edges and crescents. No number is given to judge them by (a wrong centre's streaks
+    raise the gradient energy that a sharpness measure rewards). ``out`` is a ``.png``; a ``.json``
+    beside it holds the centres and how the estimate was found.
+    """
+    import json
+    from pathlib import Path
+
+    from ctflow.artifacts import open_zarr
+
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"-o {out}: the centre preview is a .png (a .json is written beside it)")
+    group = open_zarr(Path(inputs["input"]))
+    g = dict(group.attrs).get("geometry") or {}
+    if not g:
+        raise ValueError(f"{inputs['input']}: the input has no 'geometry'; feed it a preprocess stage's sinograms")
+    sino, theta = group["sinograms"], np.asarray(group["angles"][...], dtype=np.float64)
+    n_angles, n_rows, n_det = sino.shape
+    beam = g["type"]
+    pitch = float(g["pixel_pitch_mm"][1])
+    r_src = float(g.get("source_origin_mm") or 0.0) / pitch
+    r_det = float(g.get("origin_detector_mm") or 0.0) / pitch
+    center_row = float(g.get("center_row", (n_rows - 1) / 2.0))
+    found = axis.locate(lambda rows: np.asarray(sino.get_orthogonal_selection((slice(None), list(rows), slice(None))),
+                                                dtype=np.float32),
+                        theta, beam=beam, n_rows=n_rows, n_det=n_det, center_row=center_row,
+                        requested=params.center, scan_center=g.get("center_col"),
+                        scan_half=g.get("half_acquisition"), r_src=r_src, r_det=r_det)
+    row = int(np.clip(round(center_row), 0, n_rows - 1))
+    rows = [row] if beam != "cone" else list(range(max(0, row - 1), min(n_rows, row + 2)))
+    views = np.asarray(sino.get_orthogonal_selection((slice(None), rows, slice(None))), dtype=np.float32)
+    spec = FilterSpec(params.filter, params.cutoff, params.order)
+    panels = []
+    for off in PREVIEW_OFFSETS:
+        c = found.center + off
+        geo = {"half": {"center": c} if found.half_acquisition else None, "r_src": r_src, "r_det": r_det}
+        v = _half_weighted(views, theta, geo)
+        ce = c if not found.half_acquisition or found.half_acquisition == "right" else c + v.shape[-1] - n_det
+        n = v.shape[-1]
+        if beam == "parallel":
+            img = fbp.fbp_parallel(v[:, :1], theta, center=ce, filter=spec)[0]
+        elif beam == "fan":
+            img = fbp.fbp_fan(v[:, :1], theta, r_src=r_src, r_det=r_det, center=ce, filter=spec,
+                              pixel=r_src / (r_src + r_det))[0]
+        else:
+            img = fbp.fdk(v, theta, r_src=r_src, r_det=r_det, center=ce, center_row=center_row - rows[0],
+                          shape=(1, n, n), pixel=r_src / (r_src + r_det), filter=spec)[0]
+        fov = coverage.field_of_view(n, ce, r_src=r_src, r_det=r_det) * (1.0 if beam == "parallel" else (r_src + r_det) / r_src)
+        img[coverage.outside_circle(img.shape, radius=fov)] = 0.0
+        panels.append((c, off, img))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(2.0 * len(panels), 2.6), dpi=100)
+    lo, hi = np.percentile(np.concatenate([im.ravel() for _, _, im in panels]), [1, 99.5])
+    for ax, (c, off, img) in zip(axes, panels, strict=True):
+        ax.imshow(img, cmap="gray", vmin=lo, vmax=hi)
+        ax.set_title(f"{c:.2f}" + (" (estimate)" if off == 0 else f" ({off:+g})"), fontsize=8,
+                     color="C3" if off == 0 else "black")
+        ax.axis("off")
+    fig.suptitle(f"trial centres about {found.center:.2f} ({found.method}"
+                 + (f", confidence {found.confidence:.2f}" if found.confidence is not None else "")
+                 + f"), detector row {row}", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    side = out.with_suffix(".json")
+    side.write_text(json.dumps({"estimate": found.record(), "row": row, "warning": found.warning,
+                                "trials": [{"center": c, "offset": off} for c, off, _ in panels]}, indent=1))
+    return [out, side]
 
 
 task = Task(
@@ -291,5 +406,7 @@ task = Task(
     output="zarr/volume",
     run=run,
     libraries=("numpy", "numba", "finufft"),
+    previews={"centre": preview_centres},
+    headline=("center_col", "center_method", "center_confidence", "fov_radius_mm"),
     description="FBP (parallel, fan), gridrec (Fourier: parallel, fan) and FDK (cone) reconstruction in 1/mm",
 )
