@@ -389,8 +389,8 @@ def run(ctx: StageContext) -> dict:
                                 "non_finite_after_corrections": qc["non_finite_output"]}})
     warning = correct.bad_data_warning(bad_data, saturation=saturation, frames=frames, bad_pixels=n_bad_pixels,
                                        after_corrections=qc["non_finite_output"])
-    if warning:
-        record["warning"] = warning
+    if warning:  # the run's summary says every stage's warnings, first
+        record["warnings"] = [warning]
     if p.rings.method != "none":
         record["rings"] = p.rings.model_dump()
     out.attrs.update({"geometry": geometry, "preprocess": record,
@@ -419,6 +419,6 @@ task = Task(
     run=run,
     libraries=("numpy", "scipy", "scikit-image", "numba"),
     arrays=planned_arrays,
-    headline=("warning",),
+    headline=("clipped_values", "zingers_replaced", "bad_pixels_in_map"),
     description="flat/dark, bad pixels, zingers, deconvolution, -log, rings and beam hardening",
 )

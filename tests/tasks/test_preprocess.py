@@ -309,8 +309,9 @@ def test_bad_data_is_clipped_counted_and_warned(workflow, tmp_path, case):
     m = wf.meta("prep")["metrics"]
     found = {k: v for k, v in m["bad_data"].items() if v}
     assert found == expected
-    assert phrase in m["warning"] and m["warning"].startswith("bad data: ")
-    assert "warning" not in wf.meta("prep_clean")["metrics"]
+    (line,) = m["warnings"]
+    assert phrase in line and line.startswith("bad data: ")
+    assert "warnings" not in wf.meta("prep_clean")["metrics"]
     sino = np.asarray(wf.array("prep"))
     clean = np.asarray(wf.array("prep_clean"))
     assert np.isfinite(sino).all()
@@ -319,7 +320,8 @@ def test_bad_data_is_clipped_counted_and_warned(workflow, tmp_path, case):
     # the run's summary shows the warning line
     from ctflow.summary import lines
 
-    assert any(line.startswith("  prep: warning bad data: ") for line in lines(wf, result))
+    said = lines(wf, result)
+    assert said[0] == "warnings:" and any(line.startswith("  WARNING prep: bad data: ") for line in said)
 
 
 def test_bad_data_counts_are_chunk_invariant(workflow, tmp_path):
@@ -350,5 +352,5 @@ def test_sinograms_given_as_attenuation_lose_their_nans(workflow, tmp_path):
     proj[3, 1, 7] = np.nan
     wf, _ = _run_bad(workflow, tmp_path, (proj, flats, darks), prep="normalize = false")
     m = wf.meta("prep")["metrics"]
-    assert m["bad_data"]["non_finite"] == 1 and "NaN" in m["warning"]
+    assert m["bad_data"]["non_finite"] == 1 and "NaN" in m["warnings"][0]
     assert np.isfinite(np.asarray(wf.array("prep"))).all()
