@@ -112,7 +112,9 @@ class CenterResult:
     method : str
         ``"vo"`` (Vo's method on the rows), ``"vo+pair"`` (Vo's, checked with
         the opposite views) or ``"pair"`` (the opposite views alone, where
-        Vo's half-turn search found no convincing minimum).
+        Vo's half-turn search found no convincing minimum), from
+        :func:`find_center`; ``"sharpness"`` from :func:`find_center_cone`,
+        whose confidence and depth are defined there.
     confidence : float
         In [0, 1], the product of three checks. The rows: the share of rows
         whose centre lies within 0.5 px of the median (times 0.75 when only
