@@ -27,6 +27,16 @@ Sections (``--sections``, all by default):
   their slice time (from ``slices``, the same slice size) times the number
   of slices. Scanning and preprocessing run once, before the timings.
 
+* ``real``: the bundled real scans (data/real/: Diamond I13-2 scan 24737,
+  TomoPy's tooth), each as given, with its detector cropped on one side (the
+  axis far from the middle) and with every other angle: the rotation centre
+  by ctflow's ``center = "auto"`` (kernels/axis.py), algotom's
+  ``find_center_vo`` (its default search, and told where to look) and
+  algotom's 0/180 phase correlation; then the slice at ctflow's centre by
+  ctflow ``fbp``, algotom's FBP and ASTRA's CPU FBP (the sinogram shifted so
+  the centre is ASTRA's), their times, and their correlations inside the
+  scanned circle, as is and flipped.
+
 Every section interleaves its methods repeat by repeat; the machine is shared,
 so compare ratios within one run. Needs the bench extra (astra-toolbox,
 algotom, itk-rtk). Run: .venv/bin/python benchmarks/recon.py [--repeat 3]
@@ -235,7 +245,8 @@ def fdk_vs_rtk(repeat: int, n: int = 96, k: int = 240) -> None:
     for dz in s:
         for dy in s:
             for dx in s:
-                z, y, x = ((c + dz)[:, None, None], (c + dy)[None, :, None], (c + dx)[None, None, :])
+                # row 0 at the largest y (ctflow's orientation, ASTRA's)
+                z, y, x = ((c + dz)[:, None, None], (-c + dy)[None, :, None], (c + dx)[None, None, :])
                 for mu, x0, y0, z0, r in spheres:
                     truth += mu * ((x * pixel - x0) ** 2 + (y * pixel - y0) ** 2 + (z * pixel - z0) ** 2 < r * r)
     truth /= 8
@@ -345,10 +356,86 @@ def volumes(repeat: int, names: list[str], slice_times: dict, per_slice: dict, *
                       f"{rmse[algorithm]:.5f} | {'; '.join(peers)} |", flush=True)
 
 
+def real(repeat: int) -> None:
+    """The bundled real scans: centres and slices against algotom and ASTRA (see the module docstring)."""
+    import astra  # noqa: F401
+    from algotom.prep import calculation as calc
+    from algotom.rec import reconstruction as arec
+    from real_data import disk_corr, load_real_scan, minus_log
+    from scipy import ndimage
+
+    from ctflow.tasks.kernels import axis
+
+    def astra_at(sino, theta, c):
+        shifted = ndimage.shift(sino, (0, (sino.shape[1] - 1) / 2 - c), order=3, mode="nearest")
+        return astra_fbp(shifted.astype(np.float32), theta)
+
+    print("\n## Real scans: the rotation centre and the slice (medians of", repeat, "runs)\n")
+    print("| scan | variant | truth (algotom on the whole detector) | ctflow centre (method, confidence) | "
+          "algotom default | algotom told | algotom 0/180 | centre s: ctflow / algotom told | "
+          "fbp s: ctflow / algotom / ASTRA | corr ctflow-algotom | corr ctflow-ASTRA | corr flipped |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    from real_data import reference
+
+    for name in ("i13_24737", "tomopy_tooth"):
+        scan = load_real_scan(name)
+        for variant in ("as given", "axis near the left edge", "axis near the right edge", "every other angle"):
+            p, f, d, t = scan["projections"], scan["flats"], scan["darks"], scan["theta_rad"]
+            n = p.shape[-1]
+            cols = {"axis near the left edge": slice(int(0.35 * n), None),
+                    "axis near the right edge": slice(None, int(0.62 * n))}.get(variant, slice(None))
+            views = slice(None, None, 2) if variant == "every other angle" else slice(None)
+            p, f, d, t = p[views][..., cols], f[..., cols], d[..., cols], t[views]
+            truth = reference()[name]["vo_default"] - (cols.start or 0)
+            sinos = minus_log(p, f, d).astype(np.float32)  # (angles, rows, cols)
+            row = scan["row"]
+            sino = sinos[:, row]
+            n = sino.shape[1]
+            times: dict[str, list[float]] = {k: [] for k in ("ctflow centre", "algotom centre", "ctflow", "algotom",
+                                                             "astra")}
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                found = axis.locate(lambda rows: sinos[:, list(rows)], t, beam="parallel", n_rows=sinos.shape[1],
+                                    n_det=n, center_row=(sinos.shape[1] - 1) / 2, requested="auto",
+                                    scan_center=None)
+                times["ctflow centre"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    told = float(calc.find_center_vo(sino.astype(np.float64), start=truth - 10, stop=truth + 10))
+                times["algotom centre"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                ours = fbp_parallel(sino[:, None], t, center=found.center)[0]
+                times["ctflow"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                theirs = np.asarray(arec.fbp_reconstruction(sino, found.center, angles=t, apply_log=False,
+                                                            gpu=False, ratio=None, filter_name=None))
+                times["algotom"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                ast = astra_at(sino, t, found.center)
+                times["astra"].append(time.perf_counter() - t0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                default = float(calc.find_center_vo(sino.astype(np.float64)))
+                i1 = int(np.argmin(np.abs(t - (t[0] + np.pi))))
+                pair = (float(calc.find_center_based_phase_correlation(p[0].astype(float), p[i1].astype(float)))
+                        if abs(t[i1] - t[0] - np.pi) < 0.6 * np.median(np.diff(t)) else float("nan"))
+            radius = 0.45 * min(1.0, 2 * (min(found.center, n - 1 - found.center) + 0.5) / n)
+            c1 = disk_corr(ours, theirs, radius=radius)
+            c2 = disk_corr(ours, ast, radius=radius)
+            cf = max(disk_corr(ours[::-1], theirs, radius=radius), disk_corr(ours[:, ::-1], theirs, radius=radius))
+            conf = f"{found.confidence:.2f}" if found.confidence is not None else "-"
+            med = {k: float(np.median(v)) for k, v in times.items()}
+            print(f"| {name} | {variant} | {truth:.2f} | {found.center:.2f} ({found.method}, {conf}) | {default:.2f} | "
+                  f"{told:.2f} | {pair:.2f} | {med['ctflow centre']:.3f} / {med['algotom centre']:.3f} | "
+                  f"{med['ctflow']:.3f} / {med['algotom']:.3f} / {med['astra']:.3f} | {c1:.4f} | {c2:.4f} | "
+                  f"{cf:.2f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--sections", default="slices,blocks,fdk,volumes")
+    ap.add_argument("--sections", default="slices,blocks,fdk,volumes,real")
     ap.add_argument("--volumes", default="hand,large", help="workflows whose reconstruct stage to time")
     ap.add_argument("--downstream", action="store_true", help="also segment each volume and print the Dice")
     ap.add_argument("--store", help="a directory to keep the workflows' stores in (scans and sinograms are "
@@ -359,6 +446,8 @@ def main() -> None:
     per_slice = blocks(a.repeat) if "blocks" in sections else {}
     if "fdk" in sections:
         fdk_vs_rtk(a.repeat)
+    if "real" in sections:
+        real(a.repeat)
     if "volumes" in sections:
         volumes(max(1, a.repeat - 1), a.volumes.split(","), slice_times, per_slice, downstream=a.downstream,
                 store=a.store)
