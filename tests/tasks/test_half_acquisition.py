@@ -76,3 +76,25 @@ def test_half_acquisition_found_and_as_good_as_a_full_detector(tmp_path, offset)
                 'center = "auto"\nshape = [4, 128, 128]')
     ratio = rmse(np.asarray(same.array("recon"))) / rmse(np.asarray(full.array("recon")))
     assert ratio <= 1.1, ratio
+
+
+def test_cone_beam_displaced_detector_found_and_weighted(tmp_path):
+    """A cone-beam 360 deg scan on a detector displaced to one side: the sharpness search finds the
+    central ray's column and the stage weights the views across the overlap (RTK's displaced-detector
+    weighting; benchmarks/halfacq.py compares it with RTK's own)."""
+    cone = ('geometry = "cone"\nangles = 360\n', 'algorithm = "fdk"\nshape = [4, 120, 120]\n')
+    full = _run(tmp_path, "full", cone[0], cone[1])
+    half = _run(tmp_path, "half", cone[0] + "n_cols = 88\ncenter_offset_px = 34.0", cone[1] + 'center = "auto"')
+    m = half.meta("recon")["metrics"]
+    assert m["half_acquisition"] == "right" and m["center_method"] == "sharpness"
+    assert abs(m["center_col"] - 77.5) <= 0.1
+    truth = np.asarray(full.artifact("scan")["truth/mu"][...])[:, 4:124, 4:124]
+    c = np.arange(120) - 59.5
+    inside = (c[None] ** 2 + c[:, None] ** 2) < 56 ** 2
+
+    def rmse(wf):
+        return float(np.sqrt(np.mean((np.asarray(wf.array("recon")) - truth)[:, inside] ** 2)))
+
+    # measured 1.064 here (1.175 at 8 slices of 128^2): the displaced detector's views of the overlap are
+    # not interleaved as a centred detector's are (benchmarks/halfacq.py: RTK's weighting pays the same)
+    assert rmse(half) <= 1.25 * rmse(full)

@@ -54,11 +54,14 @@ def _variant(scan: dict, variant: str) -> dict:
             "row": scan["row"], "offset": cols.start or 0}
 
 
+def _write(write_workflow, v: dict):
+    """The workflow beside the scan's arrays, as .npy files."""
+    return write_workflow(WORKFLOW, arrays={"projections.npy": v["projections"], "flats.npy": v["flats"],
+                                            "darks.npy": v["darks"], "angles.npy": v["theta_rad"]})
+
+
 def _run(tmp_path, write_workflow, v: dict, **overrides):
-    arrays = {"projections.npy": v["projections"], "flats.npy": v["flats"], "darks.npy": v["darks"],
-              "angles.npy": v["theta_rad"]}
-    path = write_workflow(WORKFLOW, arrays=arrays)
-    wf = Workflow.load(path, overrides=overrides)
+    wf = Workflow.load(_write(write_workflow, v), overrides=overrides)
     result = wf.run(scheduler="sync")
     assert result.ok, {k: s.error for k, s in result.stages.items()}
     return wf
@@ -92,9 +95,7 @@ def test_default_reconstruction_finds_algotoms_centre_and_slice(tmp_path, write_
 
 def test_the_scans_geometry_and_centre_are_in_the_summary(tmp_path, write_workflow, cli):
     v = _variant(load_real_scan("i13_24737"), "as given")
-    arrays = {"projections.npy": v["projections"], "flats.npy": v["flats"], "darks.npy": v["darks"],
-              "angles.npy": v["theta_rad"]}
-    path = write_workflow(WORKFLOW, arrays=arrays)
+    path = _write(write_workflow, v)
     proc = cli("run", path, "--scheduler", "sync")
     assert proc.returncode == 0, proc.stderr
     line = next(x for x in proc.stdout.splitlines() if x.startswith("  recon:"))
@@ -107,9 +108,7 @@ def test_centre_preview_writes_a_strip_about_the_estimate(tmp_path, write_workfl
     from PIL import Image
 
     v = _variant(load_real_scan("i13_24737"), "as given")
-    arrays = {"projections.npy": v["projections"], "flats.npy": v["flats"], "darks.npy": v["darks"],
-              "angles.npy": v["theta_rad"]}
-    path = write_workflow(WORKFLOW, arrays=arrays)
+    path = _write(write_workflow, v)
     out = tmp_path / "centre.png"
     proc = cli("preview", path, "recon", "-o", out, "--scheduler", "sync")
     assert proc.returncode == 0, proc.stderr
@@ -122,3 +121,45 @@ def test_centre_preview_writes_a_strip_about_the_estimate(tmp_path, write_workfl
     assert all(abs(t["center"] - est - t["offset"]) < 1e-9 for t in info["trials"])
     # nothing of the preview is in the store: the stage itself is still to run
     assert Workflow.load(path).status()["recon"]["status"] == "missing"
+
+
+def test_the_real_head_volume_loads_with_its_spacing_and_round_trips_through_nrrd(write_workflow, tmp_path):
+    from real_data import load_real_volume, real_volume_path
+
+    head = load_real_volume()
+    path = write_workflow(f"""
+        [workflow]
+        name = "head"
+        store = ".ctflow"
+        chunks = [32, 64, 64]
+
+        [stages.head]
+        task = "load"
+        format = "tiff-volume"
+        path = "{real_volume_path()}"
+        spacing_mm = [1.5, 3.2, 3.2]
+        """)
+    wf = Workflow.load(path)
+    assert wf.run(scheduler="sync").ok
+    vol = np.asarray(wf.array("head"))
+    assert vol.shape == (93, 64, 64) and np.array_equal(vol, head["volume"].astype(np.float32))
+    out = tmp_path / "head.nrrd"
+    wf.export("head", out)
+    again = write_workflow(f"""
+        [workflow]
+        name = "again"
+        store = ".ctflow"
+        chunks = [32, 64, 64]
+
+        [stages.head]
+        task = "load"
+        format = "volume"
+        path = "{out}"
+        """, name="again.toml")
+    wf2 = Workflow.load(again)
+    assert wf2.run(scheduler="sync").ok
+    np.testing.assert_array_equal(np.asarray(wf2.array("head")), vol)
+    from ctflow.artifacts import image_geometry
+
+    for w in (wf, wf2):
+        assert np.allclose(image_geometry(w.artifact("head"), "volume")["scale"], [1.5, 3.2, 3.2])
