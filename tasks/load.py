@@ -640,8 +640,8 @@ def detect_format(path: Path) -> str | None:
 
 def describe_file(path, folder) -> dict | None:
     """A workflow's stages for the scan or volume at ``path``: the load, with the geometry the file gives,
-    then (for projections) ``preprocess`` and ``reconstruct``, with ``center = "auto"`` for a parallel beam
-    (the reconstruct stage fits no other beam's centre; there the file's centre stands).
+    then (for projections) ``preprocess`` and ``reconstruct``, with ``center = "auto"`` (the reconstruct stage
+    finds the axis of every beam; the file's centre is written in the geometry to compare).
 
     Paths are written relative to ``folder``, where the workflow file goes. Returns None for a file that
     no load format reads; raises ValueError (one line) for a file of a known format that is bad.
@@ -665,9 +665,8 @@ def describe_file(path, folder) -> dict | None:
         geometry = GeometryParams(**geometry).model_dump(exclude_none=True, mode="json")
     scan["geometry"] = geometry
     beam = geometry.get("type", "parallel")
-    recon: dict[str, Any] = {"task": "reconstruct", "input": "prep", "algorithm": "fdk" if beam == "cone" else "fbp"}
-    if beam == "parallel":  # the reconstruct stage fits the centre of parallel-beam scans only: others keep the file's
-        recon["center"] = "auto"
+    recon: dict[str, Any] = {"task": "reconstruct", "input": "prep", "algorithm": "fdk" if beam == "cone" else "fbp",
+                             "center": "auto"}
     maker = {"nxtomo": "an NXtomo", "nikon": "a Nikon", "zeiss": "a Zeiss", "bruker": "a Bruker SkyScan",
              "dxchange": "a DXchange"}[fmt]
     return {"description": f"{path.name}: {maker} scan",

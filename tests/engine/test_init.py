@@ -100,7 +100,7 @@ def test_init_from_a_cone_beam_scan_and_a_dxchange_file(cli, tmp_path):
     doc = tomllib.loads((tmp_path / "cone.toml").read_text())
     assert doc["stages"]["scan"]["geometry"]["type"] == "cone"
     assert doc["stages"]["scan"]["geometry"]["source_origin_mm"] == 100.0
-    assert doc["stages"]["recon"]["algorithm"] == "fdk" and "center" not in doc["stages"]["recon"]
+    assert doc["stages"]["recon"]["algorithm"] == "fdk" and doc["stages"]["recon"]["center"] == "auto"
     with h5py.File(tmp_path / "dx.h5", "w") as f:  # .h5 by content: DXchange, not NXtomo
         f["/exchange/data"] = np.ones((3, 4, 6), np.uint16)
     assert cli("init", "--from", tmp_path / "dx.h5", tmp_path).returncode == 0
