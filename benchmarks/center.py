@@ -21,8 +21,9 @@ Methods, each on the same sinograms (the single-row ones on row 0):
 * ``algotom pair``: algotom's ``find_center_based_phase_correlation`` on views 0 and 180.
 
 Printed: per condition and axis position, the median and largest |error| (px) over the
-seeds, then each method's median time per call; then the bundled real scans (data/real/),
-where algotom's Vo centre and its 0/180 pair are the references. The machine is shared:
+seeds, then each method's median time per call; then the bundled real scans (data/real/), whole
+and cropped to their first 62 % of columns (the axis then at 75-86 % of the width, the object cut
+off), where algotom's Vo centre and its 0/180 pair are the references. The machine is shared:
 compare times within one run. Run: .venv/bin/python benchmarks/center.py [--seeds 5] [--n 512]
 """
 
@@ -155,11 +156,13 @@ def real() -> None:
         calc = None
     ref = reference()
     heads = ("ctflow", "ctflow vo (row)", "centroid (row)", "algotom vo", "algotom vo full", "algotom pair")
-    print("\nreal scans (data/real/): centre (column) and time; the single-row methods on the reference row")
-    print("scan".ljust(14) + " ".join(h.rjust(18) for h in heads))
-    for name in ("i13_24737", "tomopy_tooth"):
+    print("\nreal scans (data/real/): centre (column) and time; the single-row methods on the reference row;"
+          " 'right 62 %': the detector's first 62 % of columns (the axis at 75-86 % of them, the object cut)")
+    print("scan".ljust(24) + " ".join(h.rjust(18) for h in heads))
+    for name, crop in [(n, c) for n in ("i13_24737", "tomopy_tooth") for c in ("whole", "right 62 %")]:
         s = load_real_scan(name)
-        sinos = minus_log(s["projections"], s["flats"], s["darks"])
+        cols = slice(None) if crop == "whole" else slice(None, int(0.62 * s["projections"].shape[-1]))
+        sinos = minus_log(s["projections"][..., cols], s["flats"][..., cols], s["darks"][..., cols])
         theta, row = s["theta_rad"], s["row"]
         i, j = ref[name]["pair_indices"]
         runs = _real_runs(sinos, theta, row, (i, j), calc)
@@ -173,9 +176,9 @@ def real() -> None:
                 warnings.simplefilter("ignore")
                 value = runs[h]()
             cells.append(f"{value:.2f} {time.perf_counter() - t:.2f}s")
-        print(name.ljust(14) + " ".join(c.rjust(18) for c in cells))
+        print(f"{name} {crop}".ljust(24) + " ".join(c.rjust(18) for c in cells))
         res = center.find_center(sinos, theta)
-        print(" " * 14 + f"ctflow: {res.method}, confidence {res.confidence:.2f}, rows {list(res.rows)}, "
+        print(" " * 24 + f"ctflow: {res.method}, confidence {res.confidence:.2f}, rows {list(res.rows)}, "
               f"spread {res.spread:.2f} px, pair {res.pair if res.pair is None else round(res.pair, 2)}, "
               f"warning {res.warning}; algotom pair on views {i}, {j} "
               f"({np.degrees(theta[j] - theta[i]):.2f} deg apart)")

@@ -27,7 +27,11 @@ Methods
     the share of the spectral energy in the wedge, so an axis at 15 % of the
     width is found as well as one in the middle; algotom's default range is
     ``ncol/2 +- ncol/16`` (algotom #7), and its filling of the unmeasured
-    columns makes the detector's ends look best once the range is widened;
+    columns makes the detector's ends look best once the range is widened.
+    The coarse centre is the trial whose metric dips deepest below its
+    neighbours (a window on columns that hold mostly background can score
+    low, but it hardly changes as the mirror moves), among the trials whose
+    window holds a fair share of what varies with the angle;
   - the finer levels compare all their trials on one fixed window, so where
     a window cuts through a truncated object costs the same at every trial;
   - it works on the column gradient, in which a background up to quadratic
@@ -74,13 +78,18 @@ COARSE_SMOOTH, FINE_SMOOTH = (3.0, 1.0), (1.0, 1.0)
 TAPER, FIXED_TAPER = 3.0, 8.0
 #: the finer levels search at least this far (px) about the last estimate
 REACH = 4.0
-#: a coarse trial whose common columns hold less than this share of the widest window's
-#: spectral energy is no evidence for a centre
-EVIDENCE = 0.05
-#: a half-turn minimum this far (a fraction) below the coarse curve's median is convincing:
-#: 0.97-1.0 on the test phantoms (truncated, noisy, with flat-field errors), 0.4-0.8 on
-#: 360-degree scans whose axis sits at 10 % of the width, offset for a wider field of view
-VO_MIN_DEPTH = 0.9
+#: a coarse trial whose common columns hold less than this share of the half turn's variance
+#: along the angle (of its column gradient, summed over the detector) is no evidence for a centre
+#: (0.05 let a window on background win on a real scan cropped so that the axis sits at 86 %)
+EVIDENCE = 0.2
+#: the coarse centre is the trial whose metric lies deepest below the lower of its neighbours
+#: this many trials (two columns of the level) either side
+DIP_STEPS = 4
+#: Vo's coarse minimum is convincing when it lies this far (a fraction) below the lower of its
+#: neighbours DIP_STEPS trials away: 0.78-1.0 a row on the test phantoms (truncated, noisy, with
+#: flat-field errors, axis at 15-85 %), 0.62-0.99 on the bundled real scans and their crops
+#: (0.94-0.99 the median row); 0.21-0.26 on 360-degree scans whose axis sits at 10 % of the width
+VO_MIN_DEPTH = 0.5
 #: the pair's integer search needs this share of the row in common between the two views
 PAIR_MIN_OVERLAP = 0.1
 #: the least share of each view's energy that the pair's common columns count as holding
@@ -131,8 +140,10 @@ class CenterResult:
     spread : float
         The range (max - min) of ``per_row``, px.
     depth : float
-        How convincing Vo's minimum is: the rows' median of ``1 - min / median``
-        of the coarse metric (0 flat, towards 1 sharp; see :data:`VO_MIN_DEPTH`).
+        How convincing Vo's minimum is: the rows' median of ``1 - m(c) /
+        min(m(c - d), m(c + d))``, the coarse metric ``m`` at the centre found
+        against its neighbours two coarse columns away (0 flat, towards 1
+        sharp; see :data:`VO_MIN_DEPTH`).
     pair : float or None
         The centre from the opposite views, or None where the scan has none.
     warning : str or None
@@ -204,7 +215,7 @@ def find_center_vo(
 
 
 def _vo(sinogram, theta, *, start, stop, step=0.25, ratio=2.0) -> tuple[float, float]:
-    """Vo's centre and the depth of its coarse minimum (see :attr:`CenterResult.depth`)."""
+    """Vo's centre and the depth of its coarse minimum (see :class:`CenterResult`)."""
     sino = _half_turn(sinogram, theta)
     n_det = sino.shape[1]
     if not ratio > 0:
@@ -223,7 +234,11 @@ def _vo(sinogram, theta, *, start, stop, step=0.25, ratio=2.0) -> tuple[float, f
     metric = np.array([level.metric(c) for c in trials])
     if not np.isfinite(metric).any():
         raise ValueError("the sinogram holds nothing to find a centre from (no trial window has any signal)")
-    center, depth = float(trials[int(np.argmin(metric))]), _depth(metric)
+    # the deepest dip rather than the lowest value: a window on columns that hold little but
+    # background can score low, but moving the mirror changes it little
+    dips = _dip(metric, DIP_STEPS)
+    k = int(np.argmin(dips))
+    center, depth = float(trials[k]), float(1.0 - dips[k]) if np.isfinite(dips[k]) else 0.0
     # then on fixed windows, which do not move with the trial
     center = _descend(level, center, reach=REACH * factors[0], step=0.5 * factors[0], lo=lo, hi=hi)
     for i, f in enumerate(factors[1:], start=1):
@@ -233,6 +248,16 @@ def _vo(sinogram, theta, *, start, stop, step=0.25, ratio=2.0) -> tuple[float, f
         center = _descend(level, center, reach=max(factors[i - 1], REACH),
                           step=step if last else 0.5 * f, lo=lo, hi=hi, refine=last)
     return center, depth
+
+
+def _dip(metric: np.ndarray, steps: int) -> np.ndarray:
+    """Each trial's metric over the lower of its neighbours ``steps`` trials either side (inf at the ends)."""
+    padded = np.concatenate([np.full(steps, np.inf), metric, np.full(steps, np.inf)])
+    side = np.minimum(padded[: metric.size], padded[2 * steps :])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = metric / side
+    ratio[~(np.isfinite(ratio) & np.isfinite(metric))] = np.inf
+    return ratio
 
 
 def _pyramid(n_det: int) -> list[int]:
@@ -265,13 +290,6 @@ def _descend(level, center, *, reach, step, lo, hi, refine=False, max_moves=12) 
     return center
 
 
-def _depth(metric: np.ndarray) -> float:
-    """How far (a fraction) a curve's minimum lies below its median: 0 flat, towards 1 sharp."""
-    finite = metric[np.isfinite(metric)]
-    mid = float(np.median(finite)) if finite.size >= 3 else 0.0
-    return float(1.0 - finite.min() / mid) if mid > 0 else 0.0
-
-
 class _VoLevel:
     """Vo's metric on one level of the pyramid: the half turn block-averaged, smoothed, differentiated."""
 
@@ -293,9 +311,8 @@ class _VoLevel:
         self.k = sfft.rfftfreq(width)[None, :]  # cycles per column
         # the lowest harmonics (smooth backgrounds, slow drifts) and detector frequencies are left out
         self.keep = (self.m > max(1, min(20, int(0.05 * height)))) & (self.k * width > 1.5)
-        middle = 0.5 * (width - 1)
-        widest = _taper(np.arange(width) - middle, middle + 0.5, TAPER)
-        self.widest = self._energies(middle, widest, middle)[1]
+        self.angular_variance = self.sino.var(axis=0)  # what varies with the angle, per column
+        self.whole = float(self.angular_variance.sum())
 
     def level_column(self, center: float) -> float:
         return (center - 0.5 * (self.factor - 1)) / self.factor
@@ -311,8 +328,9 @@ class _VoLevel:
         """The wedge's share of the joined turn's spectral energy at a trial centre (full-res columns).
 
         Without ``window`` both halves are windowed to the columns they both
-        measure at this centre, and a window with too little in it
-        (:data:`EVIDENCE`) scores ``inf``; with one, that fixed window is used.
+        measure at this centre, and a window holding too little of what
+        varies with the angle (:data:`EVIDENCE`) scores ``inf``; with one,
+        that fixed window is used.
         """
         width = self.sino.shape[1]
         c = self.level_column(center)
@@ -323,8 +341,10 @@ class _VoLevel:
             weights = _taper(np.arange(width) - c, half + 0.5, TAPER)
         else:
             weights, half = window
+        if window is None and (weights**2 * self.angular_variance).sum() < EVIDENCE * self.whole:
+            return np.inf
         wedge, total = self._energies(c, weights, half)
-        if total <= 0 or window is None and total < EVIDENCE * self.widest:
+        if total <= 0:
             return np.inf
         return float(wedge / total)
 

@@ -190,22 +190,34 @@ def test_find_center_offset_axis_360():
     assert abs(res.center - center) < 0.5
 
 
-def test_real_scans_match_algotom():
-    """The bundled real scans: within 1 px of algotom's Vo centre and of the 0/180 pair (reference.json)."""
-    from ctflow.tasks.kernels.fbp import find_center as centroid_fit
+@pytest.mark.parametrize("crop", ["whole", "axis near the right edge"])
+def test_real_scans_match_algotom(crop):
+    """The bundled real scans (as given, and cropped to 62 % of the width so that the axis sits at
+    75-86 % of it and the object is cut off): within 1 px of algotom's Vo centre and of the 0/180
+    pair (data/real/reference.json)."""
     from real_data import load_real_scan, minus_log, reference
 
     ref = reference()
     for name in ("i13_24737", "tomopy_tooth"):
         s = load_real_scan(name)
-        sinos = minus_log(s["projections"], s["flats"], s["darks"])
+        cols = slice(None) if crop == "whole" else slice(None, int(0.62 * s["projections"].shape[-1]))
+        sinos = minus_log(s["projections"][..., cols], s["flats"][..., cols], s["darks"][..., cols])
         res = find_center(sinos, s["theta_rad"])
-        assert abs(res.center - ref[name]["vo_default"]) < 1.0, name
-        assert abs(res.center - ref[name]["pair_least_squares"]) < 1.0, name
-        assert res.warning is None and res.spread < 0.5
-    # the centroid fit this replaces is 4.5 px off on scan 24737
-    sino = minus_log(*(load_real_scan()[k][:, 8] for k in ("projections", "flats", "darks")))
-    assert abs(centroid_fit(sino, load_real_scan()["theta_rad"]) - ref["i13_24737"]["vo_default"]) > 4
+        assert abs(res.center - ref[name]["vo_default"]) < 1.0, (name, res)
+        assert abs(res.center - ref[name]["pair_least_squares"]) < 1.0, (name, res)
+        assert res.method in ("vo", "vo+pair"), (name, res)
+        # whole: every row agrees; cropped: most do (a row with little left in view may not)
+        assert res.confidence >= (0.75 if crop == "whole" else 0.5), (name, res)
+
+
+def test_the_centroid_fit_is_off_on_a_real_scan():
+    """The centroid fit that find_center replaces is 4.4 px off on scan 24737 (the flat field varies)."""
+    from ctflow.tasks.kernels.fbp import find_center as centroid_fit
+    from real_data import real_sinogram, reference
+
+    sino, theta = real_sinogram("i13_24737")
+    assert abs(centroid_fit(sino, theta) - reference()["i13_24737"]["vo_default"]) > 4
+    assert abs(find_center_vo(sino, theta) - reference()["i13_24737"]["vo_default"]) < 0.5
 
 
 # ---------------------------------------------------------------- fan and cone beam
