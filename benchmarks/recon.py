@@ -361,10 +361,9 @@ def real(repeat: int) -> None:
     import astra  # noqa: F401
     from algotom.prep import calculation as calc
     from algotom.rec import reconstruction as arec
+    from ctflow.tasks.kernels import axis
     from real_data import disk_corr, load_real_scan, minus_log
     from scipy import ndimage
-
-    from ctflow.tasks.kernels import axis
 
     def astra_at(sino, theta, c):
         shifted = ndimage.shift(sino, (0, (sino.shape[1] - 1) / 2 - c), order=3, mode="nearest")
@@ -395,7 +394,7 @@ def real(repeat: int) -> None:
                                                              "astra")}
             for _ in range(repeat):
                 t0 = time.perf_counter()
-                found = axis.locate(lambda rows: sinos[:, list(rows)], t, beam="parallel", n_rows=sinos.shape[1],
+                found = axis.locate(lambda rows, s=sinos: s[:, list(rows)], t, beam="parallel", n_rows=sinos.shape[1],
                                     n_det=n, center_row=(sinos.shape[1] - 1) / 2, requested="auto",
                                     scan_center=None)
                 times["ctflow centre"].append(time.perf_counter() - t0)

@@ -314,24 +314,21 @@ def run(ctx: StageContext) -> dict:
 
 # ---------------------------------------------------------------- the centre preview
 
-#: the trial centres' offsets from the estimate, px: what a beamline user steps through by eye
-PREVIEW_OFFSETS = (-4.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 4.0)
-
-
 def preview_centres(inputs, params: ReconstructParams, out) -> list:
     """A strip of one slice reconstructed at trial centres about the stage's own (``ctflow preview WORKFLOW STAGE``).
 
     The estimate is the stage's centre as it would run (``auto`` found, a given column, or the
     scan's); each panel is the central detector row reconstructed with the stage's filter at
-    ``estimate + offset`` (:data:`PREVIEW_OFFSETS`), titled with its column: a wrong centre shows
-    as doubled edges and crescents. No number is given to judge them by (a wrong centre's streaks
-    raise the gradient energy that a sharpness measure rewards). ``out`` is a ``.png``; a ``.json``
-    beside it holds the centres and how the estimate was found.
+    ``estimate + offset`` (:data:`.axis_preview.OFFSETS`), titled with its column: a wrong centre
+    shows as doubled edges and crescents. ``out`` is a ``.png``; a ``.json`` beside it holds the
+    centres and how the estimate was found.
     """
     import json
     from pathlib import Path
 
     from ctflow.artifacts import open_zarr
+
+    from .kernels import axis_preview
 
     out = Path(out)
     if out.suffix.lower() != ".png":
@@ -341,60 +338,26 @@ def preview_centres(inputs, params: ReconstructParams, out) -> list:
     if not g:
         raise ValueError(f"{inputs['input']}: the input has no 'geometry'; feed it a preprocess stage's sinograms")
     sino, theta = group["sinograms"], np.asarray(group["angles"][...], dtype=np.float64)
-    n_angles, n_rows, n_det = sino.shape
-    beam = g["type"]
+    n_rows, n_det = sino.shape[1:]
     pitch = float(g["pixel_pitch_mm"][1])
-    r_src = float(g.get("source_origin_mm") or 0.0) / pitch
-    r_det = float(g.get("origin_detector_mm") or 0.0) / pitch
+    r_src, r_det = (float(g.get(k) or 0.0) / pitch for k in ("source_origin_mm", "origin_detector_mm"))
     center_row = float(g.get("center_row", (n_rows - 1) / 2.0))
-    found = axis.locate(lambda rows: np.asarray(sino.get_orthogonal_selection((slice(None), list(rows), slice(None))),
-                                                dtype=np.float32),
-                        theta, beam=beam, n_rows=n_rows, n_det=n_det, center_row=center_row,
+
+    def read_rows(rows):
+        return np.asarray(sino.get_orthogonal_selection((slice(None), list(rows), slice(None))), dtype=np.float32)
+
+    found = axis.locate(read_rows, theta, beam=g["type"], n_rows=n_rows, n_det=n_det, center_row=center_row,
                         requested=params.center, scan_center=g.get("center_col"),
                         scan_half=g.get("half_acquisition"), r_src=r_src, r_det=r_det)
     row = int(np.clip(round(center_row), 0, n_rows - 1))
-    rows = [row] if beam != "cone" else list(range(max(0, row - 1), min(n_rows, row + 2)))
-    views = np.asarray(sino.get_orthogonal_selection((slice(None), rows, slice(None))), dtype=np.float32)
-    spec = FilterSpec(params.filter, params.cutoff, params.order)
-    panels = []
-    for off in PREVIEW_OFFSETS:
-        c = found.center + off
-        geo = {"half": {"center": c} if found.half_acquisition else None, "r_src": r_src, "r_det": r_det}
-        v = _half_weighted(views, theta, geo)
-        ce = c if not found.half_acquisition or found.half_acquisition == "right" else c + v.shape[-1] - n_det
-        n = v.shape[-1]
-        if beam == "parallel":
-            img = fbp.fbp_parallel(v[:, :1], theta, center=ce, filter=spec)[0]
-        elif beam == "fan":
-            img = fbp.fbp_fan(v[:, :1], theta, r_src=r_src, r_det=r_det, center=ce, filter=spec,
-                              pixel=r_src / (r_src + r_det))[0]
-        else:
-            img = fbp.fdk(v, theta, r_src=r_src, r_det=r_det, center=ce, center_row=center_row - rows[0],
-                          shape=(1, n, n), pixel=r_src / (r_src + r_det), filter=spec)[0]
-        fov = coverage.field_of_view(n, ce, r_src=r_src, r_det=r_det) * (1.0 if beam == "parallel" else (r_src + r_det) / r_src)
-        img[coverage.outside_circle(img.shape, radius=fov)] = 0.0
-        panels.append((c, off, img))
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(panels), figsize=(2.0 * len(panels), 2.6), dpi=100)
-    lo, hi = np.percentile(np.concatenate([im.ravel() for _, _, im in panels]), [1, 99.5])
-    for ax, (c, off, img) in zip(axes, panels, strict=True):
-        ax.imshow(img, cmap="gray", vmin=lo, vmax=hi)
-        ax.set_title(f"{c:.2f}" + (" (estimate)" if off == 0 else f" ({off:+g})"), fontsize=8,
-                     color="C3" if off == 0 else "black")
-        ax.axis("off")
-    fig.suptitle(f"trial centres about {found.center:.2f} ({found.method}"
-                 + (f", confidence {found.confidence:.2f}" if found.confidence is not None else "")
-                 + f"), detector row {row}", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    rows = [row] if g["type"] != "cone" else list(range(max(0, row - 1), min(n_rows, row + 2)))
+    trials = axis_preview.trial_slices(read_rows(rows), theta, found, beam=g["type"], r_src=r_src, r_det=r_det,
+                                       center_row=center_row - rows[0],
+                                       filter=FilterSpec(params.filter, params.cutoff, params.order))
+    axis_preview.draw_strip(trials, found, out, title=f"detector row {row}")
     side = out.with_suffix(".json")
     side.write_text(json.dumps({"estimate": found.record(), "row": row, "warning": found.warning,
-                                "trials": [{"center": c, "offset": off} for c, off, _ in panels]}, indent=1))
+                                "trials": [{"center": c, "offset": off} for c, off, _ in trials]}, indent=1))
     return [out, side]
 
 

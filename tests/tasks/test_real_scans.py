@@ -12,7 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from real_data import algotom_centre, algotom_reference, disk_corr, load_real_scan, minus_log, reference
+from real_data import (
+    algotom_centre,
+    algotom_reference,
+    disk_corr,
+    load_real_scan,
+    minus_log,
+    reference,
+)
 
 from ctflow import Workflow
 
