@@ -75,7 +75,6 @@ file, says what is wrong and what would be accepted.
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any, Literal
@@ -86,15 +85,17 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from ctflow import Params, StageContext, Task
 
 from ._lazy import lazy_module
+from .kernels import dicomseries, scanfiles
+from .kernels.scanfiles import SUFFIX_FORMATS, detect_format, geometry_attrs, normalise, out_dtype
 
 readers = lazy_module("ctflow.tasks.kernels.readers")
-
-nxtomo = lazy_module("ctflow.tasks.kernels.readers_nxtomo")
-nikon = lazy_module("ctflow.tasks.kernels.readers_nikon")
-zeiss = lazy_module("ctflow.tasks.kernels.readers_zeiss")
-bruker = lazy_module("ctflow.tasks.kernels.readers_bruker")
 volumes = lazy_module("ctflow.tasks.kernels.readers_volume")
 enhanced = lazy_module("ctflow.tasks.kernels.readers_dicom")
+
+__all__ = ["GEOMETRY_DEFAULTS", "PROJECTION_FORMATS", "SCANNER_FORMATS", "SUFFIX_FORMATS", "VOLUME_FORMATS",
+           "GeometryParams", "LoadParams", "describe_file", "detect_format", "fingerprint", "load_dicom",
+           "load_enhanced_dicom", "load_projections", "load_tiff_volume", "load_volume", "merged_geometry",
+           "normalise", "output_kind", "run", "task"]
 
 VERSION = "2"
 #: formats whose file states the scan's geometry (the workflow's ``geometry`` overrides it field by field)
@@ -180,6 +181,7 @@ def output_kind(params: LoadParams) -> str:
     return "zarr/volume" if params.format in VOLUME_FORMATS else "zarr/scan"
 
 
+
 # ---------------------------------------------------------------- files
 
 
@@ -204,83 +206,14 @@ def fingerprint(params: LoadParams, workflow_dir) -> dict:
                 stats.append([str(q), st.st_size, st.st_mtime_ns])
         out[slot] = stats
     if params.format in ("nikon", "bruker") and "path" in out and out["path"][0] != "missing":
-        folder = _companion_folder(params.format, Path(out["path"][0][0]))
+        folder = scanfiles.companion_folder(params.format, Path(out["path"][0][0]))
         out["projections"] = ([[str(q), q.stat().st_size, q.stat().st_mtime_ns]
                                for q in sorted(folder.iterdir()) if q.is_file()] if folder.is_dir()
                               else ["missing", str(folder)])
     return out
 
 
-def _companion_folder(fmt: str, path: Path) -> Path:
-    """The folder of the TIFF projections that a Nikon .xtekct or a Bruker .log describes."""
-    if fmt == "bruker":
-        return path.parent
-    try:
-        folder = readers.ini_value(readers.read_ini(path, what="Nikon .xtekct"), path, "InputFolderName", str,
-                                   default="")
-    except ValueError:
-        folder = ""
-    return path.parent / folder
-
-
-# ---------------------------------------------------------------- angles
-
-
-def _angles(params: LoadParams, base: Path, n: int, label: str, from_data: np.ndarray | None,
-            data_unit: str = "deg") -> np.ndarray:
-    spec = params.angles
-    unit = params.angles_unit
-    source = "angles"
-    if spec is None:
-        if from_data is None:
-            raise ValueError(f"{label}: no angles; give angles = [start, stop], a list, or a file")
-        values, unit, source = np.asarray(from_data, dtype=np.float64).ravel(), data_unit, label
-    elif isinstance(spec, str):
-        path = readers.resolve(spec, base, what="angles")[0]
-        source = str(path)
-        try:
-            values = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, ndmin=1)
-        except (ValueError, OSError) as e:
-            raise ValueError(f"{path}: not a readable angles file ({e}); accepted: numbers, one a line, or .npy") from e
-        values = np.asarray(values, dtype=np.float64).ravel()
-    elif len(spec) == 2 and n != 2:
-        start, stop = spec
-        values = np.linspace(start, stop, n, endpoint=params.angles_endpoint)
-    else:
-        values = np.asarray(spec, dtype=np.float64)
-    if values.size != n:
-        raise ValueError(f"{source}: {values.size} angles for the {n} projections in {label}; "
-                         "give one angle per projection, or angles = [start, stop]")
-    steps = np.diff(values)
-    if np.any(steps <= 0):
-        i = int(np.argmax(steps <= 0))
-        raise ValueError(f"{source}: angles must increase; angle {i + 1} ({values[i + 1]:g}) is not above "
-                         f"angle {i} ({values[i]:g})")
-    return np.deg2rad(values) if unit == "deg" else values
-
-
 # ---------------------------------------------------------------- the stage
-
-
-def _geometry(g: GeometryParams, n_angles: int, n_rows: int, n_cols: int, theta: np.ndarray, *,
-              center_col: float, center_row: float) -> dict:
-    mag = 1.0 if g.type == "parallel" else (g.source_origin_mm + g.origin_detector_mm) / g.source_origin_mm
-    voxel = g.voxel_size_mm or g.pixel_pitch_mm[1] / mag
-    step = float(np.median(np.diff(theta))) if n_angles > 1 else 0.0
-    arc = math.degrees(theta[-1] - theta[0] + step)
-    out = {"type": g.type, "n_angles": n_angles, "n_rows": n_rows, "n_cols": n_cols,
-           "pixel_pitch_mm": list(g.pixel_pitch_mm), "source_origin_mm": g.source_origin_mm,
-           "origin_detector_mm": g.origin_detector_mm, "magnification": mag,
-           "center_col": center_col, "center_row": center_row, "voxel_size_mm": voxel,
-           "volume_shape": list(g.volume_shape) if g.volume_shape else [n_rows, n_cols, n_cols],
-           "arc_deg": 360.0 if abs(arc - 360) < 2 else (180.0 if abs(arc - 180) < 2 else arc)}
-    if g.type == "cone":
-        out["half_cone_deg"] = math.degrees(math.atan(0.5 * n_rows * g.pixel_pitch_mm[0] /
-                                                      (g.source_origin_mm + g.origin_detector_mm)))
-    if g.half_acquisition is not None:
-        out["half_acquisition"] = g.half_acquisition
-    return out
-
 
 #: what a geometry field is where neither the workflow nor the file says
 GEOMETRY_DEFAULTS = {"type": "parallel", "pixel_pitch_mm": (1.0, 1.0), "rotation": "ccw", "flip_cols": False,
@@ -307,137 +240,10 @@ def merged_geometry(params: LoadParams, from_file: dict, label: str) -> Geometry
     return g
 
 
-def _stack(spec: str, base: Path, what: str):
-    """Flats or darks given beside a scanner's file: .npy, zarr, or TIFF (a file, folder or glob)."""
-    full = readers.resolve(spec, base, what=what)
-    fmt = "npy" if full[0].suffix.lower() == ".npy" else ("zarr" if full[0].is_dir() else "tiff")
-    return readers.open_stack(fmt, spec, base, what)
-
-
-def _scan(p: LoadParams, base: Path):
-    """The format's :class:`~ctflow.tasks.kernels.readers.Scan`, the workflow's flats and darks put over it."""
-    if p.format in SCANNER_FORMATS:
-        module = {"nxtomo": nxtomo, "nikon": nikon, "zeiss": zeiss, "bruker": bruker}[p.format]
-        path = readers.resolve(p.path, base, what=f"{p.format} file")[0]
-        scan = module.open_scan(path)
-        scan.projections.check("projections")
-        for slot in ("flats", "darks"):
-            spec = getattr(p, slot)
-            if spec is not None:
-                setattr(scan, slot, _stack(spec, base, slot))
-            elif getattr(scan, slot) is None:
-                raise ValueError(f"{path}: the file holds no {slot}; give {slot} = a .npy, TIFF or zarr path")
-            getattr(scan, slot).check(slot)
-        return scan
-    proj, flats, darks, theta, unit = _projection_sources(p, base)
-    return readers.Scan(proj, flats, darks, theta, unit)
-
-
-def _projection_sources(p: LoadParams, base: Path):
-    if p.format == "dxchange":
-        files = readers.resolve(p.path, base, what="DXchange file")
-        path = files[0]
-        proj = readers.open_h5(path, "/exchange/data")
-        flats = (readers.open_h5(path, "/exchange/data_white") if p.flats is None
-                 else readers.open_stack("npy", p.flats, base, "flats"))
-        darks = (readers.open_h5(path, "/exchange/data_dark") if p.darks is None
-                 else readers.open_stack("npy", p.darks, base, "darks"))
-        for s, what in ((proj, "projections"), (flats, "flats"), (darks, "darks")):
-            s.check(what)
-        theta = None
-        if p.angles is None:
-            import h5py
-
-            with h5py.File(path, "r") as f:
-                if "/exchange/theta" not in f:
-                    raise ValueError(f"{path}: no /exchange/theta; give angles in the workflow")
-                theta = np.asarray(f["/exchange/theta"][...])
-        return proj, flats, darks, theta, "deg"
-    if p.format == "zarr":
-        import zarr
-
-        root = readers.resolve(p.path, base, what="zarr store")[0]
-        try:
-            node = zarr.open(str(root), mode="r")
-        except Exception as e:
-            raise ValueError(f"{root}: not a readable zarr store ({type(e).__name__})") from e
-        if hasattr(node, "array_keys"):
-            names = set(node.array_keys())
-            for need in ("projections",) + (() if p.flats else ("flats",)) + (() if p.darks else ("darks",)):
-                if need not in names:
-                    raise ValueError(f"{root}: the zarr group has no {need!r} array; it has "
-                                     f"{', '.join(sorted(names)) or 'none'}")
-            proj = readers.open_zarr_array(root, "projections", "projections")
-            flats = (readers.open_zarr_array(root, "flats", "flats") if not p.flats
-                     else readers.open_stack("zarr", p.flats, base, "flats"))
-            darks = (readers.open_zarr_array(root, "darks", "darks") if not p.darks
-                     else readers.open_stack("zarr", p.darks, base, "darks"))
-            theta = np.asarray(node["angles"][...]) if "angles" in names and p.angles is None else None
-        else:
-            if not (p.flats and p.darks):
-                raise ValueError(f"{root}: a bare zarr array needs flats and darks given as paths")
-            proj = readers.open_zarr_array(root, "", "projections")
-            flats = readers.open_stack("zarr", p.flats, base, "flats")
-            darks, theta = readers.open_stack("zarr", p.darks, base, "darks"), None
-        for s, what in ((proj, "projections"), (flats, "flats"), (darks, "darks")):
-            s.check(what)
-        return proj, flats, darks, theta, "rad"
-    proj = readers.open_stack(p.format, p.path, base, "projections")
-    flats = readers.open_stack(p.format, p.flats, base, "flats")
-    darks = readers.open_stack(p.format, p.darks, base, "darks")
-    return proj, flats, darks, None, "deg"
-
-
-def _out_dtype(dtype: np.dtype) -> np.dtype:
-    return np.dtype(np.uint16) if dtype.kind == "u" and dtype.itemsize <= 2 else np.dtype(np.float32)
-
-
-def normalise(projections, flats: np.ndarray, darks: np.ndarray, theta: np.ndarray, g: GeometryParams, *,
-              n_rows: int, n_cols: int):
-    """Projections, flats, darks and angles turned into ctflow's convention (ccw, no flip).
-
-    Parameters
-    ----------
-    projections : (n_angles, n_rows, n_cols) dask array
-        read lazily; reversed by slicing only.
-    flats, darks : (n, n_rows, n_cols) ndarray
-    theta : (n_angles,) ndarray
-        radians, increasing, in the file's sense of rotation.
-    g : GeometryParams
-        ``rotation``, ``flip_cols`` and ``flip_rows`` say what the file holds;
-        ``center_col`` and ``center_row`` are in its pixel order.
-
-    Returns
-    -------
-    projections, flats, darks, theta, center_col, center_row
-        ``theta`` increasing and counter-clockwise; the centres in the stored pixel order.
-
-    Examples
-    --------
-    >>> import dask.array as da
-    >>> p = da.arange(6).reshape(2, 1, 3)
-    >>> g = GeometryParams(rotation="cw", flip_cols=True, flip_rows=False, center_col=0.5)
-    >>> out = normalise(p, p[:1].compute(), p[:1].compute(), np.array([0.0, 1.0]), g, n_rows=1, n_cols=3)
-    >>> out[0].compute()[:, 0].tolist(), out[3].tolist(), out[4]
-    ([[5, 4, 3], [2, 1, 0]], [-1.0, -0.0], 1.5)
-    """
-    center_col = g.center_col if g.center_col is not None else (n_cols - 1) / 2
-    center_row = g.center_row if g.center_row is not None else (n_rows - 1) / 2
-    if g.flip_cols:
-        projections, flats, darks = projections[:, :, ::-1], flats[:, :, ::-1], darks[:, :, ::-1]
-        center_col = n_cols - 1 - center_col
-    if g.flip_rows:
-        projections, flats, darks = projections[:, ::-1, :], flats[:, ::-1, :], darks[:, ::-1, :]
-        center_row = n_rows - 1 - center_row
-    if g.rotation == "cw":  # -theta decreases: reverse the order so that the angles increase again
-        projections, theta = projections[::-1], -theta[::-1]
-    return projections, flats, darks, theta, float(center_col), float(center_row)
-
-
 def load_projections(ctx: StageContext) -> dict:
     p: LoadParams = ctx.params
     base = Path(ctx.workflow_dir)
-    scan = _scan(p, base)
+    scan = scanfiles.open_scan(p.format, p.path, p.flats, p.darks, base, angles_given=p.angles is not None)
     proj, flats, darks = scan.projections, scan.flats, scan.darks
     n_angles, n_rows, n_cols = proj.shape
     for s, what in ((flats, "flats"), (darks, "darks")):
@@ -445,19 +251,20 @@ def load_projections(ctx: StageContext) -> dict:
             raise ValueError(f"{s.label}: {what} are {s.shape[1]}x{s.shape[2]} pixels but the projections "
                              f"({proj.label}) are {n_rows}x{n_cols}; {what} must match the projections' rows and columns")
     g = merged_geometry(p, scan.geometry, proj.label)
-    theta = _angles(p, base, n_angles, proj.label, scan.angles, scan.angles_unit)
+    theta = scanfiles.read_angles(p.angles, p.angles_unit, p.angles_endpoint, base, n_angles, proj.label,
+                                  scan.angles, scan.angles_unit)
     row_chunk = max(1, min(ctx.chunks[0], n_rows))
-    dtype = _out_dtype(proj.dtype)
+    dtype = out_dtype(proj.dtype)
     block = max(1, min(n_angles, (64 << 20) // max(1, n_rows * n_cols * proj.dtype.itemsize)))
     stack, flat_images, dark_images, theta, center_col, center_row = normalise(
         proj.dask(block), flats.read(), darks.read(), theta, g, n_rows=n_rows, n_cols=n_cols)
-    ctx.write_array("flats", flat_images.astype(_out_dtype(flats.dtype)), chunks=(flats.shape[0], row_chunk, n_cols))
-    ctx.write_array("darks", dark_images.astype(_out_dtype(darks.dtype)), chunks=(darks.shape[0], row_chunk, n_cols))
+    ctx.write_array("flats", flat_images.astype(out_dtype(flats.dtype)), chunks=(flats.shape[0], row_chunk, n_cols))
+    ctx.write_array("darks", dark_images.astype(out_dtype(darks.dtype)), chunks=(darks.shape[0], row_chunk, n_cols))
     ctx.write_array("angles", theta, chunks=(n_angles,), attrs={"units": "rad"})
     ctx.write_array("projections", stack, dtype=dtype, chunks=(n_angles, row_chunk, n_cols), main=True,
                     attrs={"units": "counts", "axes": ["angle", "row", "col"]})
     group = ctx.group()
-    geometry = _geometry(g, n_angles, n_rows, n_cols, theta, center_col=center_col, center_row=center_row)
+    geometry = geometry_attrs(g, n_angles, n_rows, n_cols, theta, center_col=center_col, center_row=center_row)
     geometry["as_loaded"] = {"rotation": g.rotation, "flip_cols": g.flip_cols, "flip_rows": g.flip_rows,
                              "center_col": g.center_col, "center_row": g.center_row}
     group.attrs["geometry"] = geometry
@@ -470,98 +277,25 @@ def load_projections(ctx: StageContext) -> dict:
 # ---------------------------------------------------------------- volumes
 
 
-def _slice_spacing(pos: np.ndarray, names: list[str], where: str) -> float:
-    """The even step (mm) between sorted slice positions; a duplicate or a gap is one ValueError line."""
-    steps = np.diff(pos)
-    if np.any(steps <= 1e-6):
-        i = int(np.argmax(steps <= 1e-6))
-        raise ValueError(f"{where}{names[i + 1]}: the slice at {pos[i + 1]:g} mm duplicates {names[i]}; "
-                         "a volume has one slice per position")
-    dz = float(np.median(steps))
-    bad = np.abs(steps - dz) > 0.1 * dz
-    if np.any(bad):
-        i = int(np.argmax(bad))
-        raise ValueError(f"{where}{names[i + 1]}: a gap in the series: {steps[i]:g} mm after {names[i]} where "
-                         f"the slices are {dz:g} mm apart; the series must be complete and evenly spaced")
-    return dz
-
-
 def load_dicom(ctx: StageContext) -> dict:
     p: LoadParams = ctx.params
     files = readers.resolve(p.path, Path(ctx.workflow_dir), what="DICOM series")
-    first = enhanced.read_header(files[0])
-    if enhanced.is_enhanced(first):
-        if len(files) > 1:
-            raise ValueError(f"{files[0]}: an enhanced (multi-frame) DICOM file among {len(files)} files; "
-                             "point path at the one file")
-        return load_enhanced_dicom(ctx, files[0], first)
-    heads = readers.dicom_headers(files)
-    uids = {}
-    for f, ds in zip(files, heads, strict=True):
-        uids.setdefault(str(getattr(ds, "SeriesInstanceUID", "")), []).append(f)
-    if len(uids) > 1:
-        (u0, f0), (u1, f1) = list(uids.items())[:2]
-        raise ValueError(f"{f1[0]}: belongs to series {u1}, but {f0[0]} to series {u0}; "
-                         f"the files hold {len(uids)} series: point path at one series")
-    orient = np.asarray(getattr(heads[0], "ImageOrientationPatient", [1, 0, 0, 0, 1, 0]), dtype=float)
-    normal = np.cross(orient[:3], orient[3:])
-    pos = np.array([float(np.dot(np.asarray(ds.ImagePositionPatient, float), normal)) for ds in heads])
-    order = np.argsort(pos, kind="stable")
-    files = [files[i] for i in order]
-    heads = [heads[i] for i in order]
-    pos = pos[order]
-    shapes = {(int(ds.Rows), int(ds.Columns)) for ds in heads}
-    if len(shapes) > 1:
-        raise ValueError(f"{files[0].parent}: the slices differ in size ({sorted(shapes)}); a series has one size")
-    if len(files) > 1:
-        dz = _slice_spacing(pos, [f.name for f in files], f"{files[0].parent}/")
-    else:
-        dz = float(getattr(heads[0], "SliceThickness", 1.0) or 1.0)
-    dy, dx = (float(v) for v in heads[0].PixelSpacing)
-    ny, nx = shapes.pop()
-    src = readers.Source(str(files[0].parent), (len(files), ny, nx), np.float32, readers.read_dicom,
-                         (tuple(map(str, files)),))
-    zc = max(1, ctx.chunks[0])
-    origin = np.asarray(heads[0].ImagePositionPatient, float)
-    ctx.write_array("volume", src.dask(zc), dtype=np.float32, main=True,
-                    image={"axes": ("z", "y", "x"), "scale": [dz, dy, dx], "translation": [float(pos[0]), origin[1], origin[0]]},
-                    attrs={"units": p.units or "HU"})
-    ctx.group().attrs["units"] = p.units or "HU"
-    ctx.group().attrs["source"] = {"format": "dicom", "folder": str(files[0].parent), "n_files": len(files),
-                                   "series_uid": next(iter(uids)),
-                                   "modality": str(getattr(heads[0], "Modality", ""))}
-    return {"shape": [len(files), ny, nx], "spacing_mm": [dz, dy, dx]}
+    return _write_dicom(ctx, *dicomseries.open_dicom(files))
 
 
 def load_enhanced_dicom(ctx: StageContext, path: Path, header) -> dict:
     """One enhanced CT file: frames sorted along the slice normal, rescaled to HU, a slab at a time."""
-    p: LoadParams = ctx.params
-    info = enhanced.enhanced_frames(path, header)
-    orient = info["orientation"]
-    normal = np.cross(orient[:3], orient[3:])
-    pos = info["positions"] @ normal
-    order = np.argsort(pos, kind="stable")
-    pos = pos[order]
-    n = len(order)
-    if n > 1:
-        dz = _slice_spacing(pos, [f"frame {i}" for i in order], f"{path}: ")
-    else:
-        dz = info["thickness"] or 1.0
-    dy, dx = info["pixel_spacing"]
-    ny, nx = info["shape"]
-    src = readers.Source(str(path), (n, ny, nx), np.float32, enhanced.read_frames,
-                         (str(path), tuple(int(i) for i in order), tuple(float(v) for v in info["slopes"][order]),
-                          tuple(float(v) for v in info["intercepts"][order])))
-    origin = info["positions"][order[0]]
+    return _write_dicom(ctx, *dicomseries.open_enhanced(path, header))
+
+
+def _write_dicom(ctx: StageContext, src, scale: list, translation: list, source: dict, summary: dict) -> dict:
+    units = ctx.params.units or "HU"
     ctx.write_array("volume", src.dask(max(1, ctx.chunks[0])), dtype=np.float32, main=True,
-                    image={"axes": ("z", "y", "x"), "scale": [dz, dy, dx],
-                           "translation": [float(pos[0]), float(origin[1]), float(origin[0])]},
-                    attrs={"units": p.units or "HU"})
-    ctx.group().attrs["units"] = p.units or "HU"
-    ctx.group().attrs["source"] = {"format": "dicom", "file": str(path), "enhanced": True, "n_frames": n,
-                                   "series_uid": str(getattr(header, "SeriesInstanceUID", "")),
-                                   "modality": str(getattr(header, "Modality", ""))}
-    return {"shape": [n, ny, nx], "spacing_mm": [dz, dy, dx]}
+                    image={"axes": ("z", "y", "x"), "scale": scale, "translation": translation},
+                    attrs={"units": units})
+    ctx.group().attrs["units"] = units
+    ctx.group().attrs["source"] = source
+    return summary
 
 
 def load_volume(ctx: StageContext) -> dict:
@@ -609,34 +343,6 @@ def run(ctx: StageContext) -> dict:
 
 # ---------------------------------------------------------------- ctflow init --from FILE
 
-#: file name endings and the formats they may hold (HDF5: NXtomo or DXchange, told apart by content)
-SUFFIX_FORMATS = {".xtekct": "nikon", ".txrm": "zeiss", ".txm": "zeiss", ".log": "bruker", ".dcm": "dicom",
-                  ".nrrd": "volume", ".nhdr": "volume", ".mha": "volume", ".mhd": "volume", ".nii": "volume",
-                  ".nii.gz": "volume", ".nxs": "hdf5", ".nx5": "hdf5", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5"}
-
-
-def detect_format(path: Path) -> str | None:
-    """The load format of the file at ``path``, by its name and content; None where none fits."""
-    path = Path(path)
-    if path.is_dir():  # a folder of DICOM slices
-        return "dicom" if any(f.suffix.lower() == ".dcm" for f in path.iterdir()) else None
-    name = path.name.lower()
-    fmt = SUFFIX_FORMATS.get(".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower())
-    if fmt == "hdf5":
-        if nxtomo.is_nxtomo(path):
-            return "nxtomo"
-        import h5py
-
-        try:
-            with h5py.File(path, "r") as f:
-                return "dxchange" if "/exchange/data" in f else None
-        except OSError:
-            return None
-    if fmt == "bruker":  # a .log is a SkyScan log only when it says so
-        head = path.read_text(encoding="latin-1", errors="replace")[:20000].lower()
-        return fmt if "object to source" in head and "filename prefix" in head else None
-    return fmt
-
 
 def describe_file(path, folder) -> dict | None:
     """A workflow's stages for the scan or volume at ``path``: the load, with the geometry the file gives,
@@ -660,7 +366,7 @@ def describe_file(path, folder) -> dict | None:
         return {"description": f"{path.name}: a reconstructed volume ({fmt})", "stages": {"volume": scan}}
     geometry: dict[str, Any] = {"type": "parallel"}
     if fmt in SCANNER_FORMATS:
-        found = {"nxtomo": nxtomo, "nikon": nikon, "zeiss": zeiss, "bruker": bruker}[fmt].open_scan(path)
+        found = scanfiles.SCANNER_READERS[fmt].open_scan(path)
         geometry = {k: (list(v) if isinstance(v, tuple) else v) for k, v in found.geometry.items() if v is not None}
         geometry = GeometryParams(**geometry).model_dump(exclude_none=True, mode="json")
     scan["geometry"] = geometry
