@@ -105,7 +105,7 @@ def key_of(parts: dict[str, Any]) -> str:
 # so it is parsed again; an unchanged file never is. Module files are found
 # from their package's directory, without importing anything.
 
-CODE_CACHE_TAG = "ctflow.code-cache/1"
+CODE_CACHE_TAG = "ctflow.code-cache/2"  # 2: lazy_module("...") calls count as imports
 CODE_CACHE_FILE = "code-versions.json"
 
 
@@ -189,6 +189,11 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
+#: the name of the call that binds a module imported on first use (``tasks/_lazy.py``'s): its
+#: string argument is one of the module's imports, and its code is part of the code version
+LAZY_IMPORT = "lazy_module"
+
+
 def _imports(tree: ast.Module, module: str, is_package: bool) -> tuple[list[str], list[str]]:
     """What ``module`` imports: (modules, names that may be submodules), absolute."""
     package = module if is_package else module.rpartition(".")[0]
@@ -197,6 +202,9 @@ def _imports(tree: ast.Module, module: str, is_package: bool) -> tuple[list[str]
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             modules.update(alias.name for alias in node.names)
+        elif (isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) == LAZY_IMPORT
+              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            modules.add(node.args[0].value)  # a lazy import (SPEC 1): lazy_module("pkg.module")
         elif isinstance(node, ast.ImportFrom):
             try:
                 target = importlib.util.resolve_name("." * node.level + (node.module or ""), package)

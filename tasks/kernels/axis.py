@@ -12,7 +12,7 @@ little more than half the object; :mod:`.halfacq`):
   that centre; any other scan takes Vo's Fourier method on several detector
   rows, cross-checked with the 0/180 deg pair (:func:`.center.find_center`).
 * ``"auto"``, fan and cone beam: the sharpest of trial FDK central slices
-  (:func:`.center.find_center_cone`).
+  (:func:`.center_cone.find_center_cone`).
 * A given or recorded centre on a 360 deg scan is a half acquisition when the
   scan says so (``half_acquisition`` in its geometry) or, when it says
   nothing, when the axis lies within a quarter of the detector's width of an
@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import center as centre
-from . import halfacq
+from . import center_cone, halfacq
 from .backproject import scan_arc
 from .fbp import FULL_SCAN_TOLERANCE
 
@@ -169,7 +169,7 @@ def locate(read_rows: ReadRows, theta: np.ndarray, *, beam: str, n_rows: int, n_
         rows = list(range(first, min(n_rows, first + 4)))
     else:
         rows = sample_rows(n_rows, center_row=center_row, count=3)
-    res = centre.find_center_cone(read_rows(rows), theta, r_src=r_src, r_det=r_det,
+    res = center_cone.find_center_cone(read_rows(rows), theta, r_src=r_src, r_det=r_det,
                                   center_row=float(center_row - rows[0]) if beam == "cone" else None,
                                   beam=beam)
     side = half_acquisition_side(n_det, res.center, theta, recorded=scan_half)

@@ -106,6 +106,34 @@ def test_helper_module_edits_change_the_code_version(package):
     assert keys.code_version("1", "kvpkg.stage") != v1
 
 
+def test_lazily_imported_modules_are_part_of_the_code_version(package):
+    """A module bound by lazy_module("...") (imported on first use) counts as imported."""
+    _write(package / "lazy.py", '''
+        def lazy_module(name):
+            import importlib
+            return importlib.import_module(name)
+    ''')
+    _write(package / "kernel.py", '''
+        def k():
+            return 1
+    ''')
+    _write(package / "stage.py", '''
+        from .lazy import lazy_module
+
+        kernel = lazy_module("kvpkg.kernel")
+
+        def run(ctx):
+            return kernel.k()
+    ''')
+    assert "kvpkg.kernel" in set(keys.module_closure("kvpkg.stage"))
+    v1 = keys.code_version("1", "kvpkg.stage")
+    _write(package / "kernel.py", '''
+        def k():
+            return 2
+    ''')
+    assert keys.code_version("1", "kvpkg.stage") != v1
+
+
 def test_declared_version_is_part_of_the_code_version(package):
     assert keys.code_version("1", "kvpkg.stage") != keys.code_version("2", "kvpkg.stage")
 

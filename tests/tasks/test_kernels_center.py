@@ -15,11 +15,11 @@ from analytic import ellipse_projection
 from ctflow.tasks.kernels import project
 from ctflow.tasks.kernels.center import (
     find_center,
-    find_center_cone,
     find_center_pair,
     find_center_vo,
     opposite_views,
 )
+from ctflow.tasks.kernels.center_cone import find_center_cone
 from ctflow.tasks.kernels.phantoms import body
 
 N = 256
