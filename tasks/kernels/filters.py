@@ -195,6 +195,15 @@ def fbp_filter(n_pad: int, *, filter: str = "ramp", cutoff: float = 1.0, order: 
     return H * window(nu, filter=filter, cutoff=cutoff, order=order)
 
 
+def pad_with_ends(rows: np.ndarray, before: int, after: int) -> np.ndarray:
+    """Rows padded along their last axis with their first and last values (algotom's and TomoPy's padding).
+
+    >>> pad_with_ends(np.array([[1.0, 3.0, 5.0]]), 2, 1)
+    array([[1., 1., 1., 3., 5., 5.]])
+    """
+    return np.pad(rows, [(0, 0)] * (rows.ndim - 1) + [(before, after)], mode="edge")
+
+
 def filter_projections(
     projections: np.ndarray,
     *,
@@ -216,12 +225,13 @@ def filter_projections(
     -------
     filtered : (..., n_det) ndarray of float32
         The projections convolved with the windowed ramp (unit detector
-        spacing). Each projection is padded to ``n_pad`` with its own first
-        and last values, half the padding on either side (as algotom and
-        TomoPy pad): an object that fills the detector (a truncated scan)
-        then meets no false edge at the detector's ends, whose ramp-filtered
-        jump would brighten the slice's rim; an object in air is padded
-        with the air's zero, as by zero-padding.
+        spacing). Each projection is padded to ``n_pad`` with its own end
+        values, half the padding on either side (:func:`pad_with_ends`, as
+        algotom and TomoPy pad): an object that fills the
+        detector (a truncated scan) then meets no false edge at the
+        detector's ends, whose ramp-filtered jump would brighten the slice's
+        rim; an object in air is padded with the air's zero, as by
+        zero-padding.
     """
     p = np.asarray(projections, dtype=np.float32)
     n_det = p.shape[-1]
@@ -237,7 +247,7 @@ def filter_projections(
     step = max(1, FILTER_BATCH // n_pad)
     left = (n_pad - n_det) // 2
     for i in range(0, len(flat), step):
-        rows = np.pad(flat[i:i + step], ((0, 0), (left, n_pad - n_det - left)), mode="edge")
+        rows = pad_with_ends(flat[i:i + step], left, n_pad - n_det - left)
         spec = np.fft.rfft(rows, axis=-1)
         spec *= H
         out[i:i + step] = np.fft.irfft(spec, n=n_pad, axis=-1)[:, left:left + n_det]

@@ -43,7 +43,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .filters import FilterSpec
+from .filters import FilterSpec, pad_with_ends
 
 #: the NUFFT's relative tolerance, single precision (see the module docstring)
 EPS = 1e-3
@@ -167,7 +167,7 @@ def gridrec(
     n_pad = n_pad or 16 * int(np.ceil(2 * n_det / 16))
     if weights is None:
         weights = np.full(n_angles, np.pi / n_angles)
-    # each view padded with its own end values, half the padding on either side (as the FBP's
+    # each view padded with its own level at either end, half the padding on either side (as the FBP's
     # filter pads: see filters.filter_projections), so the axis moves ``left`` columns on
     left = (n_pad - n_det) // 2
     pts_y, pts_x, factor, bins, upper, keep = _polar_points(
@@ -181,7 +181,7 @@ def gridrec(
             plans[b] = finufft.Plan(1, (ny, nx), n_trans=b, eps=eps, isign=1, dtype="complex64",
                                     nthreads=int(threads or worker_threads()))
             plans[b].setpts(pts_y, pts_x)
-        padded = np.pad(sino[:, s0:s0 + b], ((0, 0), (0, 0), (left, n_pad - n_det - left)), mode="edge")
+        padded = pad_with_ends(sino[:, s0:s0 + b], left, n_pad - n_det - left)
         spec = np.fft.rfft(padded, axis=-1)[:, :, bins]  # (K, b, bins)
         strengths = np.ascontiguousarray(np.moveaxis(spec, 1, 0).reshape(b, -1)[:, keep])
         if upper.any():
