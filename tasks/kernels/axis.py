@@ -26,7 +26,7 @@ few rows it needs from a chunked array.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -41,6 +41,9 @@ ROWS = 7
 OVERLAP_ROWS = 3
 #: a half acquisition's match below this confidence is not taken (:class:`.halfacq.Overlap`)
 OVERLAP_CONFIDENCE = 0.5
+
+#: a found centre of lower confidence than this is said in the run's summary, with the way to check it
+CONFIDENCE_FLOOR = 0.5
 
 ReadRows = Callable[[Sequence[int]], np.ndarray]
 
@@ -79,16 +82,16 @@ def sample_rows(n_rows: int, *, center_row: float, count: int = ROWS) -> list[in
     """Up to ``count`` detector rows spread over the middle 80 % of the detector, the central row among them.
 
     >>> sample_rows(16, center_row=7.5, count=5)
-    [1, 4, 8, 11, 14]
+    [2, 4, 8, 10, 14]
     >>> sample_rows(2, center_row=0.5)
     [0, 1]
     """
     if n_rows <= count:
         return list(range(n_rows))
-    lo, hi = 0.1 * (n_rows - 1), 0.9 * (n_rows - 1)
-    rows = set(np.rint(np.linspace(lo, hi, count)).astype(int).tolist())
-    rows.add(int(np.clip(round(center_row), 0, n_rows - 1)))
-    return sorted(rows)[:count] if len(rows) > count else sorted(rows)
+    rows = np.rint(np.linspace(0.1 * (n_rows - 1), 0.9 * (n_rows - 1), count)).astype(int)
+    middle = int(np.clip(round(center_row), 0, n_rows - 1))
+    rows[np.argmin(np.abs(rows - middle))] = middle  # the nearest sample moves onto the central row
+    return sorted(set(rows.tolist()))
 
 
 def is_full_scan(theta: np.ndarray) -> bool:
@@ -117,9 +120,23 @@ def half_acquisition_side(n_det: int, center: float, theta: np.ndarray, *, recor
     return side
 
 
-def locate(read_rows: ReadRows, theta: np.ndarray, *, beam: str, n_rows: int, n_det: int, center_row: float,
-           requested: float | str | None, scan_center: float | None, scan_half: bool | None = None,
-           r_src: float = 0.0, r_det: float = 0.0) -> Axis:
+def locate(read_rows: ReadRows, theta: np.ndarray, **kw) -> Axis:
+    """The rotation axis of a scan (:func:`find_axis`), with a warning when a found centre is in doubt.
+
+    A centre found with a confidence under :data:`CONFIDENCE_FLOOR` says so, and how to check it,
+    even where the finder itself raised no doubt.
+    """
+    found = find_axis(read_rows, theta, **kw)
+    if found.confidence is None or found.confidence >= CONFIDENCE_FLOOR:
+        return found
+    doubt = (f"confidence {found.confidence:.2f} (under {CONFIDENCE_FLOOR}) in the centre {found.center:.2f} "
+             f"({found.method}): check it with 'ctflow preview WORKFLOW STAGE -o centre.png', or give center")
+    return replace(found, warning=f"{found.warning}; {doubt}" if found.warning else doubt)
+
+
+def find_axis(read_rows: ReadRows, theta: np.ndarray, *, beam: str, n_rows: int, n_det: int, center_row: float,
+              requested: float | str | None, scan_center: float | None, scan_half: bool | None = None,
+              r_src: float = 0.0, r_det: float = 0.0) -> Axis:
     """The rotation axis of a scan: see the module docstring.
 
     Parameters
