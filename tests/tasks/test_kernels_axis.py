@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 from analytic import ELLIPSES, parallel_sinogram, scaled
-
 from ctflow.tasks.kernels import axis
 
 
