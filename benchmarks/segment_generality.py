@@ -3,7 +3,10 @@
 The volumes come from the phantom families of ``tests/tasks/segment_families.py``
 (made without ctflow's simulator): sphere packings (sand / powder grains) at
 three radius ranges, pairs of bone-like tubes along z and tilted, bundles of
-three and four, and an industrial part. Each volume is segmented by
+three and four, an industrial part, and the thin and curved families of
+``tests/tasks/segment_families_thin.py`` (thin rings, U-shaped and helical
+tubes, a holed shell, a Y-branching tube, a cap touching a blob; one summary
+row each). Each volume is segmented by
 
 * **porespy's SNOW** (:func:`peers.snow`: Otsu, then
   ``snow_partitioning(binary, r_max=4, sigma=0.4)``), the yardstick;
@@ -18,7 +21,7 @@ The rows of one volume are printed together, then a summary per family.
 Times are wall-clock seconds of one call, after a warm-up call (numba's
 compilation excluded), on one process.
 
-    python benchmarks/segment_generality.py [--n 96] [--families spheres,tubes,...]
+    python benchmarks/segment_generality.py [--n 96] [--families spheres,tubes,rings,u,...]
                                             [--seeds 5] [--markers auto,study,distance]
                                             [--no-ctflow] [--no-snow]
     python benchmarks/segment_generality.py --stage 128 [--chunk 64] [--repeat 3]
@@ -47,7 +50,11 @@ sys.path.insert(0, str(HERE))
 CTFLOW_STRATEGIES = ["auto", "study", "distance"]
 # ----------------------------------------------------------------------------------------------
 
-FAMILIES = ("spheres", "tubes", "bundle", "industrial")
+FAMILIES = ("spheres", "tubes", "bundle", "industrial", "rings", "u", "helix", "shell", "y", "shell_blob")
+
+#: the thin families' rows in the tables (their generators: ``segment_families_thin.THIN_FAMILIES``)
+THIN_ROWS = {"rings": "thin rings", "u": "U tube", "helix": "helix", "shell": "holed shell",
+             "y": "Y branch", "shell_blob": "cap touching a blob"}
 
 
 #: the materials: "auto" (grains in air are two phases, bones in tissue three), as a user of such scans sets it
@@ -63,7 +70,7 @@ def run_ctflow(volume: np.ndarray, markers: str) -> np.ndarray:
 
 def volumes(n: int, families: tuple[str, ...], seeds: int):
     """Yield (family, seed, volume, truth, info) for the benchmark's volumes."""
-    from segment_families import industrial_part, sphere_packing, textured_tubes
+    from segment_families import THIN_FAMILIES, industrial_part, sphere_packing, textured_tubes
 
     if "spheres" in families:
         for radii in ((4, 7), (6, 10), (8, 14)):
@@ -82,6 +89,10 @@ def volumes(n: int, families: tuple[str, ...], seeds: int):
     if "industrial" in families:
         for seed in range(seeds):
             yield ("industrial part", seed, *industrial_part(n, seed=seed))
+    for name, row in THIN_ROWS.items():
+        if name in families:
+            for seed in range(seeds):
+                yield (row, seed, *THIN_FAMILIES[name](n, seed))
 
 
 def timed(fn, *args):
@@ -183,7 +194,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=96, help="the volumes' edge, voxels (default 96)")
     ap.add_argument("--families", default=",".join(FAMILIES), help=f"comma-separated, of {', '.join(FAMILIES)}")
-    ap.add_argument("--seeds", type=int, default=5, help="seeds per sphere radius range (default 5)")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds per sphere radius range, tube tilt, thin family (default 5)")
     ap.add_argument("--no-ctflow", action="store_true", help="porespy only")
     ap.add_argument("--markers", default=",".join(CTFLOW_STRATEGIES),
                     help=f"ctflow's marker strategies to run, comma-separated (default {','.join(CTFLOW_STRATEGIES)})")

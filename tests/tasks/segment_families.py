@@ -24,6 +24,21 @@ resolution), then noised. The families:
 * :func:`industrial_part`: an aluminium-like block with a through bore, a thin
   wall and a pressed-in steel-like pin, turned and shifted at random.
 
+The thin and curved families live in :mod:`segment_families_thin` and are
+importable from here too (``from segment_families import u_tube``), with its
+registry ``THIN_FAMILIES`` (a family's name -> ``make(n, seed)``):
+
+* :func:`thin_ring` (``"rings"``): two or three thin tori that do not touch,
+  in air or in tissue (drawn per seed).
+* :func:`u_tube` (``"u"``): a U-shaped tube (a jaw, a rib arch), in tissue.
+* :func:`helix` (``"helix"``): a helical tube of two to three turns, in air
+  or in tissue (drawn per seed).
+* :func:`shell` (``"shell"``): a thin spherical shell with one to three round
+  holes (a skull), in tissue.
+* :func:`y_branch` (``"y"``): a tube splitting into two thinner branches, in tissue.
+* :func:`shell_blob` (``"shell_blob"``): a spherical cap and an ellipsoid that
+  touches it, two objects, in tissue.
+
 All of them are independent of :mod:`ctflow.tasks.kernels.phantoms` and of
 the simulate stage, so the segment stage is measured on input that its own
 simulator did not make.
@@ -448,3 +463,18 @@ def industrial_part(n: int = 96, *, wall: float = 1.5, cupping: bool = True,
             "cupping": cup,
             "blur": blur, "noise": sd, "contrast": contrast}
     return vol, truth, info
+
+
+# ------------------------------------------------------------------ the thin families
+
+#: the names that :mod:`segment_families_thin` defines, served from here on first use (PEP 562); a
+#: trailing import would make the two modules' import order matter (each imports the other)
+THIN_NAMES = ("THIN_FAMILIES", "helix", "shell", "shell_blob", "thin_ring", "u_tube", "y_branch")
+
+
+def __getattr__(name: str):
+    if name in THIN_NAMES:
+        import segment_families_thin
+
+        return getattr(segment_families_thin, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
