@@ -50,7 +50,7 @@ from ctflow import Params, StageContext, Task
 if TYPE_CHECKING:  # annotations only: imported where the work is done
     from .kernels import watershed as ws
 
-VERSION = "2"
+VERSION = "3"
 
 
 class SplitParams(Params):
@@ -108,6 +108,10 @@ class SegmentParams(Params):
                             "object of its own, relative_h decides)")
     relative_h: float = Field(0.1, ge=0, lt=1, description="('distance', 'auto'): ... and this fraction of its "
                               "own height (a bump on a thick object is no object of its own)")
+    ridge_tolerance: float = Field(1.0, ge=0, le=4, description="voxels of the coarsest axis ('distance', "
+                                   "'auto'): a saddle at most this far below the higher of the two peaks is "
+                                   "the voxel lattice's ripple along the ridge of a thin object (a ring, an arch, "
+                                   "a shell), no neck: a neck must be deeper than that below both sides")
     distance_halo: float = Field(16.0, ge=2, le=64, description="voxels ('distance', 'auto'): the distance "
                                  "transform is capped here, which is its chunk halo; objects wider than twice "
                                  "this are told apart only where their neck is below it")
@@ -138,6 +142,7 @@ class SegmentParams(Params):
                                  extent_threshold=None if self.extent_threshold == "none" else self.extent_threshold,
                                  peel_level=self.peel_level, markers=self.markers, marker_h=self.marker_h,
                                  distance_halo=self.distance_halo, neck_ratio=self.neck_ratio, relative_h=self.relative_h,
+                                 ridge_tolerance=self.ridge_tolerance,
                                  bulge_separation=self.bulge_separation, phases=self.phases)
 
 

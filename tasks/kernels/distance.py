@@ -33,7 +33,18 @@ same functions per chunk (:mod:`ctflow.tasks.chunked.distance`):
    group whose top is no peak of its own beside the other's joins it, so a
    low region touching several objects joins the one across its highest
    saddle, not all of them, and a summit stands against the group it meets,
-   not only against its direct neighbours. With
+   not only against its direct neighbours. A summit is no peak of its own
+   either where the saddle lies within ``ridge_tolerance`` voxels (of the
+   coarsest axis) of the *higher* group's top: the ridge of a thin object
+   that bends (a ring, an arch, a shell, a branching tube) keeps its
+   thickness, but the distance to the nearest background voxel centre
+   takes the lattice's discrete values along it (2.24, 2.83 and 3 voxels on
+   a tube of radius 3; 4.47 and 5 on part_like's ring insert), a ripple of
+   up to one voxel that stands 10-33 % above its saddles between equal
+   peaks. A neck that touching objects make is deeper than that below the
+   larger of the two: of 458 contacts between grains of radius 4-10 in
+   six packings, the shallowest stood 1.16 voxels below the larger
+   grain's peak, the median 3.9. With
    ``markers = "auto"``: A bone whose ends flare has a distance peak in each end and a
    saddle along its shaft; two grains in contact have a peak each and a
    saddle at their contact. What tells them apart is where the peaks lie: two
@@ -304,7 +315,7 @@ def combine_saddles(parts: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, separation: float,
-              merge_bulges: bool = True, relative_h: float = 0.1,
+              merge_bulges: bool = True, relative_h: float = 0.1, ridge_tolerance: float = 1.0,
               spacing: Sequence[float] | None = None) -> np.ndarray:
     """Join neighbouring peak regions that are one object (see the module docstring).
 
@@ -322,7 +333,10 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
        region between several objects (the tissue that a closing lifts
        between three tubes in a bundle) thus joins the one across its highest
        saddle instead of chaining them all, and a summit between two higher
-       ones along a shaft no longer leaves them apart.
+       ones along a shaft no longer leaves them apart. The lower group joins
+       too where the saddle lies within ``ridge_tolerance`` voxels of the
+       coarsest axis below the higher group's top: along a ridge of constant
+       thickness the lattice's ripple is no neck.
     2. With ``merge_bulges``, the groups are joined where they are the bulges
        of one elongated object: the highest saddle between their members is
        at least ``neck_ratio`` of the lower of their peaks, and their peaks'
@@ -334,6 +348,8 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
     saddles : (P, 3) :func:`saddle_table` (combined)
     neck_ratio : the saddle must be at least this fraction of the lower peak (bulges)
     relative_h : a peak less than this fraction of its height above the saddle is no peak of its own
+    ridge_tolerance : voxels of the coarsest axis: a saddle at most this far below the higher group's top is
+        the lattice's ripple along a ridge, no neck (0: off)
     separation : the markers' centroids must lie this many times the sum of the two peaks apart
     spacing : voxel spacing, for the centroids' distance in the distance map's unit
 
@@ -343,6 +359,7 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
     """
     n = len(peaks) - 1
     s = np.asarray(sampling(spacing))
+    lattice = float(ridge_tolerance) * float(s.max())  # voxels of the coarsest axis, in the map's unit
     count = np.maximum(peaks[:, 1], 1)
     centre = peaks[:, 2:5] / count[:, None] * s
     pairs = [(int(a), int(b), float(sd)) for a, b, sd in np.asarray(saddles).reshape(-1, 3)
@@ -367,7 +384,8 @@ def merge_lut(peaks: np.ndarray, saddles: np.ndarray, *, neck_ratio: float, sepa
         p_lo = top[lo]  # the lower top, within the ball of a higher peak across the saddle, or low above it:
         inside = any(np.linalg.norm(centre[p_lo] - centre[c]) < peaks[c, 0]
                      for c in (across, top[hi]) if peaks[c, 0] >= peaks[p_lo, 0])
-        if inside or saddle >= (1.0 - relative_h) * peaks[p_lo, 0]:
+        ridge = peaks[top[hi], 0] - saddle <= lattice + TOLERANCE  # within the lattice's ripple of both tops
+        if inside or ridge or saddle >= (1.0 - relative_h) * peaks[p_lo, 0]:
             group[lo] = hi
     top = np.array([top[_root(group, i)] for i in range(n + 1)])
     parent = top.copy()
@@ -403,7 +421,8 @@ def _root(parent: np.ndarray, i: int) -> int:
 
 
 def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, neck_ratio: float,
-                     separation: float, relative_h: float = 0.1, spacing: Sequence[float] | None = None,
+                     separation: float, relative_h: float = 0.1, ridge_tolerance: float = 1.0,
+                     spacing: Sequence[float] | None = None,
                      core: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
     """Steps 1–4 on one array: (regions int64 1..k, the number of markers, k).
 
@@ -423,5 +442,6 @@ def distance_regions(objects: np.ndarray, *, h: float, cap: float, merge: bool, 
         return regions, n, n
     lut = merge_lut(peak_table(regions, dist, markers, n=n), saddle_table(regions, dist),
                     neck_ratio=neck_ratio, separation=separation, merge_bulges=merge, relative_h=relative_h,
+                    ridge_tolerance=ridge_tolerance,
                     spacing=spacing)
     return lut[regions], n, int(lut.max())

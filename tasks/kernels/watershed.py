@@ -128,6 +128,7 @@ class SegmentOptions:
     markers: str = "auto"
     marker_h: float = 0.1
     relative_h: float = 0.1
+    ridge_tolerance: float = 1.0
     distance_halo: float = 16.0
     neck_ratio: float = 0.7
     bulge_separation: float = 2.0
@@ -368,6 +369,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
             regions, info.n_markers, _ = distance.distance_regions(
                 obj, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
+                ridge_tolerance=opts.ridge_tolerance,
                 spacing=opts.spacing, core=core)
         else:
             if mode == "2d":

@@ -131,7 +131,8 @@ def test_chunked_pipeline_matches_one_chunk(ex, name, mode):
 
 
 #: part_like's insert is a ring round the bore, whose distance ridge has a lattice bump between each pair of
-#: its six peaks (5.0 and 4.47 voxels): the distance markers cut it (the xfail below), the study's do not
+#: its six peaks (5.0 and 4.47 voxels): the distance markers keep it whole since they take such a ripple for
+#: none of a neck (``ridge_tolerance``; below); these tests hold the study's markers to the same bars
 RING_MARKERS = "study"
 
 
@@ -278,13 +279,21 @@ def test_part_dice_and_thin_wall_connected():
     assert n == 1
 
 
-@pytest.mark.xfail(strict=True, reason="the distance markers cut a ring: the lattice's bumps on its distance ridge "
-                   "stand 0.53 voxel (over marker_h and 10 % of the peak) between six equal peaks")
 @pytest.mark.parametrize("n", [48, 96])
 def test_distance_markers_keep_a_ring_insert_whole(n):
     v, truth = part_like(n)
     s = _scores(ws.segment_array(v, ws.SegmentOptions(markers="auto", peel_level="local"))[0], truth)
     assert s["split"] == 0 and s["dice"]["2"] >= 0.98, s
+
+
+@pytest.mark.parametrize("n", [48, 96])
+def test_without_the_ridge_tolerance_the_lattice_ripple_cuts_the_ring(n):
+    """What the tolerance is for: merged only by their height relative to the lower peak (10 %), the ring's
+    equal peaks stay apart across saddles 0.53 voxel (96^3) or one voxel (48^3) below them."""
+    v, truth = part_like(n)
+    s = _scores(ws.segment_array(v, ws.SegmentOptions(markers="auto", peel_level="local", ridge_tolerance=0))[0],
+                truth)
+    assert s["split"] == 1, s
 
 
 def test_thresholds_on_known_histograms():
