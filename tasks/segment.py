@@ -14,6 +14,8 @@
     phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
     markers = "auto"            # 3d: "auto" (3D distance peaks, an elongated object's bulges joined) | "distance" | "study"
     marker_h = 0.1              # voxels ("distance", "auto"): a peak this high above its saddle seeds a region
+    ridge_tolerance = 1.0       # voxels of the coarsest axis: a saddle this close to both peaks is no neck
+    units = "auto"              # "HU": thresholds checked against the Hounsfield scale; "auto": the input's units
     neck_depth = 1.0            # voxels ("study"): a neck this much narrower than both sides splits two objects
     in_memory_mib = 32          # a volume up to this size is one task (the in-memory pipeline); 0: always chunked
 
@@ -128,9 +130,14 @@ class SegmentParams(Params):
     in_memory_mib: float = Field(32.0, ge=0, description="MiB: a volume (float32) up to this size is segmented "
                                  "as one task by the in-memory pipeline, which the chunked one equals; below "
                                  "it the chunks' passes cost more than their parallelism gains. 0: always chunked")
+    units: Literal["auto", "HU", "none"] = Field(
+        "auto", description="the volume's grey scale: 'HU' (Hounsfield units: thresholds left to the histogram "
+        "are checked against the physical scale, air about -1000, soft tissue 0 to 100, bone from about +300, "
+        "and placed on it where they fall outside), 'none' (any monotone scale), or 'auto' (the input's "
+        "'units' attribute: 'HU' from a DICOM series)")
     corrections: Corrections = Field(default_factory=Corrections, description="drop, merge, split, keep_largest")
 
-    def options(self) -> ws.SegmentOptions:
+    def options(self, units: str | None = None) -> ws.SegmentOptions:
         from .kernels import watershed as ws
 
         env = None if self.envelope_threshold == "none" else self.envelope_threshold
@@ -143,7 +150,8 @@ class SegmentParams(Params):
                                  peel_level=self.peel_level, markers=self.markers, marker_h=self.marker_h,
                                  distance_halo=self.distance_halo, neck_ratio=self.neck_ratio, relative_h=self.relative_h,
                                  ridge_tolerance=self.ridge_tolerance,
-                                 bulge_separation=self.bulge_separation, phases=self.phases)
+                                 bulge_separation=self.bulge_separation, phases=self.phases,
+                                 units={"auto": units, "HU": "HU", "none": None}[self.units])
 
 
 # ------------------------------------------------------------------ checks shared by the API and the stage
@@ -266,6 +274,7 @@ def run(ctx: StageContext):
     from . import chunked
     from .chunked import tables
     from .kernels import labels as labelling
+    from .kernels import watershed as ws
 
     p: SegmentParams = ctx.params
     art = ctx.input()
@@ -276,7 +285,7 @@ def run(ctx: StageContext):
     spacing, origin = tables.geometry(group, volume.shape)
     volume = volume.astype(np.float32).rechunk(ctx.default_chunks(volume.shape))
     ex = chunked.Executor(ctx.path / "scratch", compute=ctx.compute)
-    opts = dataclasses.replace(p.options(), spacing=tuple(spacing))
+    opts = dataclasses.replace(p.options(units=group.attrs.get("units") or None), spacing=tuple(spacing))
     try:
         if volume.nbytes <= p.in_memory_mib * 2**20:
             auto, info = _in_one_task(volume, opts, ctx, corrected=p.corrections.any())
@@ -330,6 +339,12 @@ def run(ctx: StageContext):
         "method": p.method,
         "corrected": p.corrections.any(),
     }
+    metrics["thresholds_from"] = sources = ws.threshold_sources(opts, info)
+    placed = [k for k, v in sources.items() if v == "HU scale"]
+    if placed:
+        values = {"envelope": info.t_envelope, "objects": info.t_objects, "extent": info.extra.get("t_extent")}
+        metrics["warnings"] = [f"{k} threshold: the histogram's fell outside the Hounsfield scale's band; "
+                               f"placed at {values[k]:.0f} HU (give a number to override)" for k in placed]
     for key, name in (("t_extent", "threshold_extent"), ("t_core", "threshold_core"), ("peel_levels", "peel_levels")):
         if info.extra.get(key) is not None:
             metrics[name] = info.extra[key]

@@ -280,3 +280,45 @@ def pick(threshold: str | float, counts: np.ndarray, edges: np.ndarray, *, upper
             return valley(counts, edges)
         raise ValueError(f"threshold {threshold!r}: must be 'otsu', 'multi-otsu', 'valley' or a number")
     return float(threshold)
+
+
+# ------------------------------------------------------------------ Hounsfield units
+
+#: the physical scale of a CT volume in Hounsfield units: (lowest, highest, placed) per threshold. Air is
+#: about -1000 HU and lung -900 to -500, fat about -100, soft tissue 0 to 100 and bone from about +300
+#: (cancellous bone 300-800, cortical 1000 and more). Air against material lies between air and fat; the
+#: bone's threshold at the start of bone; the extent (tissue against the partial volume round a bone)
+#: above soft tissue and at most the bone's threshold.
+HU_BANDS = {"envelope": (-900.0, -200.0, -500.0), "objects": (200.0, 700.0, 300.0),
+            "extent": (100.0, 700.0, 150.0)}
+
+
+def hounsfield(kind: str, t: float, *, at_most: float | None = None) -> tuple[float, str]:
+    """Check a threshold found in a volume's histogram against the physical scale of Hounsfield units.
+
+    Parameters
+    ----------
+    kind : ``"envelope"``, ``"objects"`` or ``"extent"`` (:data:`HU_BANDS`)
+    t : the threshold that the histogram gave, HU
+    at_most : an upper bound the result keeps (the extent: the objects' threshold)
+
+    Returns
+    -------
+    ``(threshold, source)``: ``t`` and ``"histogram"`` where it lies in the band, else the band's placed
+    value and ``"HU scale"``. Where bone is a small fraction of the voxels (a head, a knee in its
+    soft tissue) the three classes' upper threshold can fall between fat and muscle, and the lower
+    one inside the air's noise; the physical scale does not depend on the fractions.
+
+    >>> hounsfield("objects", 40.0)
+    (300.0, 'HU scale')
+    >>> hounsfield("envelope", -430.0)
+    (-430.0, 'histogram')
+    """
+    try:
+        lo, hi, placed = HU_BANDS[kind]
+    except KeyError:
+        raise ValueError(f"kind {kind!r}: must be one of {sorted(HU_BANDS)}") from None
+    t, source = (float(t), "histogram") if lo <= t <= hi else (placed, "HU scale")
+    if at_most is not None and t > at_most:
+        t = float(at_most)
+    return t, source

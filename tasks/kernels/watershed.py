@@ -129,6 +129,7 @@ class SegmentOptions:
     marker_h: float = 0.1
     relative_h: float = 0.1
     ridge_tolerance: float = 1.0
+    units: str | None = None
     distance_halo: float = 16.0
     neck_ratio: float = 0.7
     bulge_separation: float = 2.0
@@ -288,7 +289,8 @@ def objects_level(opts: SegmentOptions, n_phases: int, t_env: float | None, afte
     envelope, or, in a two-phase volume at ``"otsu"``, the envelope's own (the volume's Otsu threshold)."""
     if n_phases == 2 and t_env is not None and opts.threshold == "otsu":
         return t_env
-    return thresholds.pick(opts.threshold, after, edges, upper=True)
+    t = thresholds.pick(opts.threshold, after, edges, upper=True)
+    return _physical("objects", t, opts.threshold, opts)
 
 
 def envelope_threshold(volume: np.ndarray, opts: SegmentOptions, edges: np.ndarray, before: np.ndarray):
@@ -299,7 +301,37 @@ def envelope_threshold(volume: np.ndarray, opts: SegmentOptions, edges: np.ndarr
     t = thresholds.pick(opts.envelope_threshold, before, edges)
     if isinstance(opts.envelope_threshold, str):  # the air's peak: the highest under t
         t = thresholds.above_peak(t, before, edges, below=t)
-    return t
+    return _physical("envelope", t, opts.envelope_threshold, opts)
+
+
+def _physical(kind: str, t: float, given, opts: SegmentOptions, at_most: float | None = None) -> float:
+    """``t``, or in a volume in Hounsfield units (``opts.units``) with the threshold left to the histogram,
+    :func:`.thresholds.hounsfield`'s check of it (a number given by the user stands)."""
+    if not isinstance(given, str) or not is_hounsfield(opts.units):
+        return t
+    return thresholds.hounsfield(kind, t, at_most=at_most)[0]
+
+
+def is_hounsfield(units: str | None) -> bool:
+    """Whether a volume's units attribute names Hounsfield units (``"HU"``, any case)."""
+    return (units or "").strip().lower() in ("hu", "hounsfield", "hounsfield units")
+
+
+def threshold_sources(opts: SegmentOptions, info: SegmentInfo) -> dict:
+    """Where each threshold came from: ``"histogram"``, ``"given"`` or ``"HU scale"`` (by :func:`_physical`)."""
+    out = {}
+    for kind, given, t in (("envelope", opts.envelope_threshold, info.t_envelope),
+                           ("objects", opts.threshold, info.t_objects),
+                           ("extent", opts.extent_threshold, info.extra.get("t_extent"))):
+        if t is None or given is None:
+            continue
+        if not isinstance(given, str):
+            out[kind] = "given"
+        elif is_hounsfield(opts.units):
+            out[kind] = "HU scale" if t == thresholds.HU_BANDS[kind][2] else "histogram (checked against HU)"
+        else:
+            out[kind] = "histogram"
+    return out
 
 
 def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -> tuple[np.ndarray, SegmentInfo]:
@@ -449,7 +481,7 @@ def extent_level(opts: SegmentOptions, after: np.ndarray, edges: np.ndarray, t_o
     t = thresholds.pick(opts.extent_threshold, after, edges)
     if isinstance(opts.extent_threshold, str):  # the envelope material's peak: the highest under t_obj
         t = thresholds.above_peak(t, after, edges, below=t_obj)
-    return min(t, t_obj)
+    return min(_physical("extent", t, opts.extent_threshold, opts, at_most=t_obj), t_obj)
 
 
 def fill_slices(extent: np.ndarray, envelope: np.ndarray) -> np.ndarray:

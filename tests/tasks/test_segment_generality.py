@@ -120,3 +120,41 @@ def test_industrial_parts_keep_their_pins_with_the_defaults(seed):
     s = _score(truth, segment_volume(volume))
     assert s["matched_fraction"] == 1.0 and s["merges"] == 0 and s["splits"] == 0, (info, s)
     assert min(s["dice"].values()) >= 0.97, (info, s)
+
+
+# ------------------------------------------------------------------ thin, curved and branching objects
+
+
+def _thin(name: str, seed: int, n: int = 64):
+    from segment_families import THIN_FAMILIES
+
+    volume, truth, info = THIN_FAMILIES[name](n, seed)
+    return _score(truth, segment_volume(volume)), info
+
+
+@pytest.mark.parametrize("name", ["u", "y"])
+def test_arches_and_branching_tubes_stay_one_object(name):
+    """A U-shaped tube (a jaw, a rib) and a Y (a branching vessel, a bone's fork), five seeds each with
+    the defaults: each one object (their distance ridges ripple on the lattice, no neck)."""
+    for seed in range(5):
+        s, info = _thin(name, seed)
+        assert s["matched_fraction"] == 1.0 and s["splits"] == 0, (info, s)
+
+
+@pytest.mark.parametrize("name", ["rings", "helix"])
+def test_rings_and_helices_are_not_cut(name):
+    """Rings and helices, five seeds: none is cut. (Thin objects in air whose partial volume reads as a
+    middle class are still taken for an envelope: 0.67 of the rings and 0.8 of the helices match.)"""
+    found = 0
+    for seed in range(5):
+        s, info = _thin(name, seed)
+        assert s["splits"] == 0, (info, s)
+        found += len(s["matched"])
+    assert found >= {"rings": 8, "helix": 4}[name]
+
+
+@pytest.mark.xfail(strict=True, reason="the per-slice hole filling (fill_slices) takes a holed shell's inside "
+                   "(a brain inside a skull) for marrow behind a thin end cap and fills it")
+def test_a_holed_shell_is_one_object_without_its_inside():
+    s, info = _thin("shell", 0)
+    assert s["matched_fraction"] == 1.0, (info, s)
