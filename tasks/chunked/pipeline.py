@@ -31,6 +31,22 @@ from .reconstruction import closing_by_reconstruction
 from .reductions import histogram, sizes
 
 
+def _surround_histogram(grey: da.Array, edges: np.ndarray, ex: Executor, *, t_dense: float) -> np.ndarray:
+    """The histogram of :func:`.thresholds.surround_shell`'s voxels, chunk by chunk with its halo (a last
+    chunk thinner than the halo joins the one before it, as ``map_overlap`` needs)."""
+    depth = int(np.ceil(thresholds.SURROUND[1])) + 1
+    chunks = []
+    for c in grey.chunks:
+        c = list(c)
+        while len(c) > 1 and c[-1] < depth:
+            c[-2] += c.pop()
+        chunks.append(tuple(c))
+    grey = grey.rechunk(tuple(chunks))
+    shell = da.map_overlap(thresholds.surround_shell, grey, depth=depth, boundary="none", dtype=bool,
+                           t_dense=t_dense)
+    return histogram(grey, edges, ex, where=shell)
+
+
 def _slab_2d(volume, grey, *, t_env, t_obj, opts):
     """2D mode, one slab of whole slices: masks, markers, watershed, linked within the slab."""
     env = volume > t_env if t_env is not None else np.ones(volume.shape, dtype=bool)
@@ -139,7 +155,9 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
     else:
         grey = volume
     after = before if grey is volume else histogram(grey, edges, ex)
-    opts, n_phases = ws.resolve_phases(opts, after, edges)
+    t_dense = ws.surround_level(opts, after, edges)
+    shell_hist = None if t_dense is None else _surround_histogram(grey, edges, ex, t_dense=t_dense)
+    opts, n_phases = ws.resolve_phases(opts, after, edges, shell_hist)
     if n_phases == 2:
         grey, after = volume, before
     t_env = ws.envelope_threshold(None, opts, edges, before)

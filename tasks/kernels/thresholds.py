@@ -282,6 +282,44 @@ def pick(threshold: str | float, counts: np.ndarray, edges: np.ndarray, *, upper
     return float(threshold)
 
 
+# ------------------------------------------------------------------ what surrounds the objects
+
+#: voxels: the shell round the dense class that says what surrounds the objects: beyond the partial volume
+#: (about two blur widths, sigma up to 1.2 voxels) and near enough for a thin tissue sleeve to fill it
+SURROUND = (2.0, 3.0)
+#: ... and the fraction of it above the air's threshold that makes it a material. Measured on 44 volumes of
+#: the phantom families (segment_families*.py: 64^3 thin families, 96^3 tubes, bundles, parts, packings):
+#: objects in air 0-0.04, objects in tissue or in a part 0.30-1.0 (the lowest where a sleeve 3 voxels
+#: thick leaves air within the shell).
+SURROUND_FRACTION = 0.15
+
+
+def surround_shell(grey: np.ndarray, t_dense: float, *, shell: tuple[float, float] = SURROUND) -> np.ndarray:
+    """The voxels between ``shell[0]`` (exclusive) and ``shell[1]`` voxels from the nearest voxel of
+    ``grey > t_dense`` (bool, the same shape). Exact in a chunk grown by ``ceil(shell[1]) + 1`` voxels."""
+    from .distance import distance_map
+
+    dense = np.asarray(grey) > t_dense
+    d = distance_map(~dense, cap=float(shell[1]) + 1.0)
+    return (d > shell[0]) & (d <= shell[1]) & ~dense
+
+
+def surrounded_by_material(shell_hist: np.ndarray, closed: np.ndarray, edges: np.ndarray) -> bool:
+    """Whether what surrounds the dense class is a material: at least :data:`SURROUND_FRACTION` of
+    ``shell_hist`` (the histogram of :func:`surround_shell`'s voxels) lies above the lower of the three
+    classes' thresholds of ``closed`` (air | material | dense). True where the shell is empty.
+
+    A thin blurred object in air (a ring, a helix, a few grains of their own densities) can give its
+    histogram a second heavy peak, or a middle mode, as an envelope material does; but two voxels beyond
+    its partial volume lies air, where bones lie in tissue and an insert in its part.
+    """
+    counts = np.asarray(shell_hist, dtype=np.float64)
+    if counts.sum() == 0:
+        return True
+    above = 0.5 * (edges[:-1] + edges[1:]) > multi_otsu(closed, edges)[0]
+    return bool(counts[above].sum() >= SURROUND_FRACTION * counts.sum())
+
+
 # ------------------------------------------------------------------ Hounsfield units
 
 #: the physical scale of a CT volume in Hounsfield units: (lowest, highest, placed) per threshold. Air is
@@ -322,3 +360,22 @@ def hounsfield(kind: str, t: float, *, at_most: float | None = None) -> tuple[fl
     if at_most is not None and t > at_most:
         t = float(at_most)
     return t, source
+
+
+#: HU: soft tissue (fat to muscle and blood, with their noise)
+HU_TISSUE = (-200.0, 200.0)
+
+
+def hounsfield_phases(counts: np.ndarray, edges: np.ndarray, *, mass: float = PEAK_MASS) -> int:
+    """A volume's materials on the Hounsfield scale: 3 (air, soft tissue, bone) where at least ``mass`` of
+    the voxels above the air (-900 HU) are soft tissue (:data:`HU_TISSUE`), else 2 (a specimen in air).
+
+    >>> edges = np.linspace(-1000, 1000, 21)
+    >>> hounsfield_phases(np.r_[np.full(5, 100), np.full(5, 30), np.full(10, 1)], edges)
+    3
+    """
+    c = np.asarray(counts, dtype=np.float64)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    material = c[centres > -900.0].sum()
+    tissue = c[(centres >= HU_TISSUE[0]) & (centres <= HU_TISSUE[1])].sum()
+    return 3 if material > 0 and tissue >= mass * material else 2

@@ -261,9 +261,20 @@ def check_range(lo: float, hi: float, *, count_nan=None) -> None:
         raise ValueError(f"input: the volume is constant ({lo:.6g} everywhere); there is nothing to segment")
 
 
-def resolve_phases(opts: SegmentOptions, closed: np.ndarray, edges: np.ndarray) -> tuple[SegmentOptions, int]:
+def surround_level(opts: SegmentOptions, closed: np.ndarray, edges: np.ndarray) -> float | None:
+    """The dense class's threshold (the upper of ``closed``'s three classes) where :func:`resolve_phases`
+    needs to know what surrounds it (``phases = "auto"`` and the histogram says 3), else None."""
+    if opts.phases != "auto" or is_hounsfield(opts.units) or thresholds.phases(closed, edges) != 3:
+        return None
+    return float(thresholds.multi_otsu(closed, edges)[1])
+
+
+def resolve_phases(opts: SegmentOptions, closed: np.ndarray, edges: np.ndarray,
+                   shell_hist: np.ndarray | None = None) -> tuple[SegmentOptions, int]:
     """The options for the volume's number of materials (``phases``; ``"auto"``: :func:`.thresholds.phases`
-    of ``closed``, the histogram of the volume after the reconstruction).
+    of ``closed``, the histogram of the volume after the reconstruction, and where it says 3, the objects
+    must be surrounded by a material: :func:`.thresholds.surrounded_by_material` of ``shell_hist``, the
+    histogram of :func:`.thresholds.surround_shell` at the upper of ``closed``'s three-class thresholds).
 
     With three (air, an envelope material such as tissue or a part, the dense
     objects) the options stand. With two (grains in air) there is no envelope
@@ -274,7 +285,14 @@ def resolve_phases(opts: SegmentOptions, closed: np.ndarray, edges: np.ndarray) 
     marrow, the closing would only fill the pores between grains). Numbers given
     by the user stand either way.
     """
-    n = thresholds.phases(closed, edges) if opts.phases == "auto" else int(opts.phases)
+    if opts.phases != "auto":
+        n = int(opts.phases)
+    elif is_hounsfield(opts.units):  # the physical scale: soft tissue is a material of its own
+        n = thresholds.hounsfield_phases(closed, edges)
+    else:
+        n = thresholds.phases(closed, edges)
+        if n == 3 and shell_hist is not None and not thresholds.surrounded_by_material(shell_hist, closed, edges):
+            n = 2
     if n == 3:
         return opts, 3
     return replace(opts, texture_radius=0,
@@ -361,7 +379,10 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         closed = thresholds.histogram(grey, edges)
     else:
         grey, closed = v, before
-    opts, n_phases = resolve_phases(opts, closed, edges)
+    t_dense = surround_level(opts, closed, edges)
+    shell_hist = None if t_dense is None else thresholds.histogram(
+        grey, edges, where=thresholds.surround_shell(grey, t_dense))
+    opts, n_phases = resolve_phases(opts, closed, edges, shell_hist)
     if n_phases == 2:
         grey, closed = v, before
     t_env = envelope_threshold(v, opts, edges, before)

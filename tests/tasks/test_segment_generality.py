@@ -7,6 +7,7 @@ contrast. Scores come from one metric module (:mod:`ctflow.tasks.kernels.matchin
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from ctflow.tasks.kernels import matching, morphology, thresholds
 from ctflow.tasks.segment import segment_volume
@@ -142,15 +143,39 @@ def test_arches_and_branching_tubes_stay_one_object(name):
 
 
 @pytest.mark.parametrize("name", ["rings", "helix"])
-def test_rings_and_helices_are_not_cut(name):
-    """Rings and helices, five seeds: none is cut. (Thin objects in air whose partial volume reads as a
-    middle class are still taken for an envelope: 0.67 of the rings and 0.8 of the helices match.)"""
-    found = 0
+def test_rings_and_helices_are_one_object_each(name):
+    """Thin rings (two or three per volume) and helices, in air or in tissue, five seeds each: every one is
+    one object. In air their blurred partial volume gave some histograms a second heavy peak (three
+    phases by the histogram alone: the objects were then taken for an envelope); two voxels beyond it lies
+    air, which the phase test now reads."""
     for seed in range(5):
         s, info = _thin(name, seed)
-        assert s["splits"] == 0, (info, s)
-        found += len(s["matched"])
-    assert found >= {"rings": 8, "helix": 4}[name]
+        assert s["matched_fraction"] == 1.0 and s["splits"] == 0, (info, s)
+
+
+@pytest.mark.parametrize(("name", "seed", "phases"), [("rings", 0, 2), ("rings", 4, 2), ("helix", 0, 2),
+                                                      ("rings", 2, 3), ("u", 3, 3), ("y", 3, 3)])
+def test_what_surrounds_the_dense_class_decides_three_phases(name, seed, phases):
+    """Rings 0 and 4 and helix 0 lie in air (the histogram alone says 3); the others lie in tissue, y 3 in
+    a sleeve so thin that only 0.31 of the shell two to three voxels out is tissue."""
+    from ctflow.tasks.kernels import watershed as ws
+    from segment_families import THIN_FAMILIES
+
+    volume = THIN_FAMILIES[name](64, seed)[0]
+    assert ws.segment_array(volume)[1].extra["phases"] == phases
+
+
+def test_the_chunked_phase_test_equals_the_single_array(ex):
+    import dask.array as da
+    from ctflow.tasks import chunked
+    from ctflow.tasks.kernels import watershed as ws
+    from segment_families import THIN_FAMILIES
+
+    volume = THIN_FAMILIES["rings"](64, 0)[0]
+    ref, info = ws.segment_array(volume)
+    lab, cinfo = chunked.segment(da.from_array(volume, chunks=32), ex, ws.SegmentOptions())
+    assert cinfo.extra["phases"] == info.extra["phases"] == 2
+    assert (np.asarray(lab.compute()) == ref).mean() >= 0.999
 
 
 @pytest.mark.xfail(strict=True, reason="the per-slice hole filling (fill_slices) takes a holed shell's inside "
