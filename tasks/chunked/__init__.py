@@ -13,10 +13,18 @@ dask) so that the stage's result equals
   reconstruction with a one-voxel halo until no block changes: exact, because
   every value read lies between the true result and the start, and a round
   without changes is a fixed point. Blocks are whole chunks merged up to
-  :data:`.reconstruction.RECON_BLOCK_VOXELS` (at least one block per worker).
+  :data:`.reconstruction.RECON_BLOCK_VOXELS` (at least one block per worker,
+  as near cubes as the chunks allow: the rounds follow the grid's longest side).
   Each round is one compute; only the blocks next to a changed border run
-  again, on the worker that keeps their state in memory, and they only
-  propagate from the halo voxels that fell (read from their neighbours' faces);
+  again, on the worker that keeps their state in memory (or, beyond its
+  budget, their halo's values), and they only propagate from the halo voxels
+  that fell (read from their neighbours' faces);
+* the distance markers (:mod:`.distance`) are flooded per connected component:
+  a component inside one chunk by that chunk's task, the others in their
+  boxes; look-ups read a few times are read by the tasks from the chunk
+  labels (:class:`.labelling.LabelSource`) instead of being stored, and
+  halo'd passes run on merged blocks read straight from zarr
+  (:func:`.local.map_grown`);
 * the 3D markers (:mod:`.markers`) are found on slabs of whole slices and
   linked with tables summed over slabs and slab faces: exact;
 * connected components (:mod:`.labelling`) label each chunk in one pass that

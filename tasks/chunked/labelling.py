@@ -24,7 +24,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..kernels import morphology
 from ..kernels import watershed as ws
-from .executor import Executor, _block_regions, slabs_of
+from .executor import Executor, _block_regions, _chunk_starts, slabs_of
 
 CROSS_3D = ndi.generate_binary_structure(3, 1)
 
@@ -46,9 +46,9 @@ class Labelled:
     and ``summaries`` what the caller's ``summary`` returned per chunk.
     """
 
-    def __init__(self, local, offsets, n, sizes, planes, summaries):
+    def __init__(self, local, offsets, n, sizes, planes, summaries, path=None):
         self.local, self.offsets, self.n, self.sizes = local, offsets, n, sizes
-        self.planes, self.summaries = planes, summaries
+        self.planes, self.summaries, self.path = planes, summaries, path
 
     def lookup(self, table: np.ndarray, dtype=None) -> da.Array:
         """``table[label]`` for every voxel (``table[0]`` for the background), lazily."""
@@ -59,6 +59,40 @@ class Labelled:
     def numbered(self) -> da.Array:
         """The labels 1..n over the array (int64), lazily."""
         return self.lookup(np.arange(self.n + 1, dtype=np.int64))
+
+    def source(self, table: np.ndarray) -> LabelSource:
+        """``table[label]`` as tasks read it in boxes (:meth:`LabelSource.box`), without a pass that stores it."""
+        return LabelSource(self.path, self.offsets, self.local.chunks, np.asarray(table))
+
+
+class LabelSource:
+    """``table[label]`` of a :class:`Labelled`, read by a task in any box straight from the chunk labels' zarr.
+
+    What a task is sent is small (a path, the chunks' offsets, the table), so
+    a look-up that is read a few times need not be written as an array of its own.
+    """
+
+    def __init__(self, path: str, offsets: np.ndarray, chunks, table: np.ndarray):
+        self.path, self.offsets, self.chunks, self.table = path, offsets, chunks, table
+        self.dtype = table.dtype
+
+    def box(self, lo, hi) -> np.ndarray:
+        """``table[label]`` over the box [lo, hi) (read chunk by chunk, each numbered with its offset)."""
+        import zarr
+
+        arr = zarr.open_array(self.path, mode="r")
+        starts = _chunk_starts(self.chunks)
+        out = np.zeros(tuple(int(b - a) for a, b in zip(lo, hi, strict=True)), dtype=self.table.dtype)
+        ranges = [range(int(np.searchsorted(starts[a], lo[a], side="right") - 1),
+                        int(np.searchsorted(starts[a], hi[a] - 1, side="right"))) for a in range(3)]
+        for q in itertools.product(*ranges):
+            qlo = [max(lo[a], starts[a][q[a]]) for a in range(3)]
+            qhi = [min(hi[a], starts[a][q[a]] + self.chunks[a][q[a]]) for a in range(3)]
+            part = arr[tuple(slice(x, y) for x, y in zip(qlo, qhi, strict=True))]
+            off = int(self.offsets[q])
+            out[tuple(slice(x - l_, y - l_) for x, y, l_ in zip(qlo, qhi, lo, strict=True))] = \
+                self.table[np.where(part > 0, part.astype(np.int64) + off, 0)]
+        return out
 
 
 def _lookup_block(local, *, offsets, table, block_info=None):
@@ -112,7 +146,7 @@ def label_chunks(arr: da.Array, ex: Executor, *, label: Callable[[np.ndarray], n
     offsets = np.concatenate([[0], np.cumsum(k)[:-1]]).reshape(arr.numblocks)
     sizes_ = np.concatenate([[sum(int(c[0]) for c, _ in results)]] + [c[1:] for c, _ in results]).astype(np.int64)
     local = ex.adopt(path, arr.chunks)
-    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results])
+    return Labelled(local, offsets, int(k.sum()), sizes_, plane_paths, [s for _, s in results], path=path)
 
 
 def _plane_pairs_task(*, lower, upper, shifts):
@@ -246,14 +280,13 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[d
     Each chunk's pieces (face-connected voxels of one label) are numbered over
     the array, pieces of the same label that face each other across chunk
     faces are joined (union-find), and the joined pieces under ``min_size``
-    voxels go.
+    voxels go. ``regions`` is read once, by the labelling (it need not be
+    stored): what is kept is a look-up of the pieces, each of which knows its label.
 
     Returns
     -------
     (kept, sizes): the regions left (lazily) and the voxels of each label 0..max
     """
-    if ex.path_of(regions) is None:  # read twice below: computed once
-        regions = ex.persist("fragments", regions)
     pieces = label_chunks(regions, ex, label=_pieces_block, name="pieces", summary=_piece_labels)
     label_of = np.zeros(pieces.n + 1, dtype=np.int64)
     for off, (ids, labels) in zip(pieces.offsets.ravel(), pieces.summaries, strict=True):
@@ -266,8 +299,7 @@ def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[d
     keep[0] = False
     kept_sizes = np.bincount(label_of[keep], weights=pieces.sizes[keep], minlength=int(label_of.max()) + 1)
     kept_sizes[0] = pieces.sizes.sum() - kept_sizes[1:].sum()
-    kept = da.map_blocks(_keep_block, regions, pieces.lookup(keep), dtype=regions.dtype)
-    return kept, kept_sizes.astype(np.int64)
+    return pieces.lookup(np.where(keep, label_of, 0).astype(regions.dtype)), kept_sizes.astype(np.int64)
 
 
 def _pieces_block(regions):
@@ -281,6 +313,3 @@ def _piece_labels(regions, pieces):
     both = both[both[:, 0] > 0]
     return both[:, 0], both[:, 1]
 
-
-def _keep_block(regions, keep):
-    return np.where(keep, regions, 0)

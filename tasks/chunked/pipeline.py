@@ -14,7 +14,7 @@ from scipy import ndimage as ndi
 from ..kernels import morphology, thresholds
 from ..kernels import peel as pl
 from ..kernels import watershed as ws
-from .distance import distance_regions
+from .distance import _boxes_summary, distance_regions
 from .executor import Executor
 from .flooding import watershed
 from .labelling import (
@@ -28,7 +28,7 @@ from .labelling import (
 )
 from .markers import markers_3d
 from .reconstruction import closing_by_reconstruction
-from .reductions import histogram, sizes
+from .reductions import _histogram_sum, histogram, sizes
 
 
 def _surround_histogram(grey: da.Array, edges: np.ndarray, ex: Executor, *, t_dense: float) -> np.ndarray:
@@ -76,17 +76,17 @@ def _label_hist_block(regions, volume, *, edges, n):
 def peel_levels(kind: str, regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
                 ex: Executor, *, t_obj: float) -> np.ndarray:
     """Chunked :func:`.kernels.peel.peel_levels` (``kind``): the per-label histograms, of the objects'
-    insides (:func:`.kernels.peel.interior`, for ``"auto"``) and of the envelope outside the objects."""
+    insides (:func:`.kernels.peel.interior`, for ``"auto"``) and of the envelope outside the objects, in one
+    compute (the arrays they share are read once)."""
     nb = len(edges) - 1
     hists = [regions] if kind != "auto" else [regions, da.map_overlap(  # (a chunk thinner than the depth
         _interior_block, regions, env, depth=pl.PEEL_DEPTH, boundary="none", dtype=np.int64,  # is merged)
     ).rechunk(regions.chunks)]
-    hists = ex.compute([da.map_blocks(_label_hist_block, r, volume, edges=edges, n=n, dtype=np.int64,
-                                      new_axis=(3, 4), chunks=(1, 1, 1, n + 1, nb)).sum(axis=(0, 1, 2))
-                        for r in hists])
-    outside = histogram(volume, edges, ex, where=env & (regions == 0))
+    parts = [da.map_blocks(_label_hist_block, r, volume, edges=edges, n=n, dtype=np.int64,
+                           new_axis=(3, 4), chunks=(1, 1, 1, n + 1, nb)).sum(axis=(0, 1, 2)) for r in hists]
+    *hists, outside = ex.compute([*parts, _histogram_sum(volume, edges, env & (regions == 0))])
     hist = np.asarray(hists[0])
-    return pl.peel_levels(kind, hist, np.asarray(hists[-1]), outside, edges, t_obj)
+    return pl.peel_levels(kind, hist, np.asarray(hists[-1]), np.asarray(outside, dtype=np.int64), edges, t_obj)
 
 
 def _cored_block(parts, core, *, n):
@@ -95,9 +95,9 @@ def _cored_block(parts, core, *, n):
     return has[None, None, None]
 
 
-def _with_no_core(obj: da.Array, core: da.Array, ex: Executor) -> da.Array:
-    """Chunked :func:`.watershed.with_no_core` over the components of ``obj``."""
-    lab, lut, k = components(obj, ex, name="core-parts")
+def _with_no_core(obj_parts, core: da.Array, ex: Executor) -> da.Array:
+    """Chunked :func:`.watershed.with_no_core` over the components ``obj_parts`` of the objects."""
+    lab, lut, k = obj_parts
     parts = lab.lookup(lut)
     cored = da.map_blocks(_cored_block, parts, core, n=k, dtype=bool, new_axis=3, chunks=(1, 1, 1, k + 1))
     (has,) = ex.compute([cored.any(axis=(0, 1, 2))])
@@ -198,13 +198,14 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             obj = env_raw & (grey > (t_obj if t_ext is None else t_ext))
             if opts.fill_holes:
                 obj = fill_holes(obj, ex, mode=mode)
-        obj = ex.persist("objects", obj)
         if t_ext is not None and opts.fill_holes:  # then the cavities that the slices' rings close
-            obj = ex.persist("extent-filled", fill_holes(fill_slices(obj, env, ex), ex, mode=mode))
-        (count,) = ex.compute([(obj & (grey > t_obj)).sum()])
+            filled = fill_holes(fill_slices(ex.persist("objects", obj), env, ex), ex, mode=mode)
+            obj, _, (count,) = ex.store("extent-filled", filled, also=[(filled & (grey > t_obj)).sum()])
+        else:  # the count from the same compute as the mask's write
+            obj, _, (count,) = ex.store("objects", obj, also=[(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts) and opts.markers != "study":
-            core = None
+            core = obj_parts = None
             if n_phases == 2:  # the grains' core (:func:`.watershed.core_level`)
                 info.extra["t_core"] = t_core = ws.core_level(before, edges, t_obj)
                 core = obj & (volume > t_core)
@@ -213,11 +214,13 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 keep = np.bincount(lut, weights=parts.sizes, minlength=kc + 1) >= opts.marker_min_size
                 keep[0] = False
                 core = ex.persist("core-kept", parts.lookup(keep[lut]))
-                core = ex.persist("core-all", core | _with_no_core(obj, core, ex))
+                # the objects' components, read by the flood too (with their boxes)
+                obj_parts = components(obj, ex, name="object-parts", summary=_boxes_summary)
+                core = ex.persist("core-all", core | _with_no_core(obj_parts, core, ex))
             regions, info.n_markers, k = distance_regions(
                 obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
-                spacing=opts.spacing, core=core)
+                ridge_tolerance=opts.ridge_tolerance, spacing=opts.spacing, core=core, parts=obj_parts)
         elif ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)
@@ -227,9 +230,10 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 if opts.peel_level != "objects":
                     level = peel_levels(opts.peel_level, regions, volume, env, edges, k, ex, t_obj=t_obj)
                     info.extra["peel_levels"] = level[1:].tolist()
-                peeled = ex.persist("peeled", da.map_overlap(  # back in the regions' chunks (a chunk thinner
-                    _peel_block, regions, volume, env, depth=pl.PEEL_DEPTH, boundary="none",  # than the depth
-                    dtype=np.int64, level=level).rechunk(regions.chunks))  # is merged by map_overlap)
+                # labelled into pieces as it is made (never stored), back in the regions' chunks (a chunk
+                # thinner than the depth is merged by map_overlap)
+                peeled = da.map_overlap(_peel_block, regions, volume, env, depth=pl.PEEL_DEPTH, boundary="none",
+                                        dtype=np.int64, level=level).rechunk(regions.chunks)
                 regions, region_sizes = drop_fragments(peeled, ex, min_size=opts.min_size)
                 region_sizes = np.pad(region_sizes, (0, max(0, k + 1 - len(region_sizes))))[: k + 1]
         else:

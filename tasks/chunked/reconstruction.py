@@ -30,7 +30,8 @@ RECON_BLOCK_VOXELS = 1 << 22
 
 #: bytes of reconstruction state (blocks with their halos, marker and mask, float32) that one process
 #: keeps between rounds: about two blocks, so that it does not grow with the volume; beyond it the
-#: least recently used blocks are dropped and read back from zarr when they run again
+#: least recently used blocks keep only their halo's values (a few percent of the box) and are read back
+#: from zarr when they run again, propagating only from the halo voxels that fell since
 STATE_BYTES = 20 * RECON_BLOCK_VOXELS
 
 
@@ -64,12 +65,17 @@ def _read_box(paths, latest, lo, hi, starts, chunks):
 
 
 class _States:
-    """Per-process cache of the blocks under reconstruction: ``(run, block) -> (version, seen, ErosionState)``.
+    """Per-process cache of the blocks under reconstruction: ``(run, block) -> (version, seen, state, halo)``.
 
     A block's state stays on the worker that ran it (the next round's task is
     sent there), so a round reads only the neighbours' changed faces, not the
-    box. A task that finds no state, or an older version, reads the box back
-    from the buffers, which always hold every block's latest version.
+    box. Beyond the budget the least recently used blocks drop their
+    :class:`.morphology.ErosionState` (None) and keep ``halo``, their halo's
+    values as their state held them: a task then reads the box back from the
+    buffers (which always hold every block's latest version, its own centre
+    included), puts the halo back as it was, and lowers it to what the
+    neighbours hold now: the state it dropped, updated. A task that finds no
+    entry, or an older version, reads the box and propagates from its whole halo.
     """
 
     def __init__(self, budget: int):
@@ -91,11 +97,14 @@ class _States:
         with self._lock:
             self._items.pop(key, None)
             self._items[key] = item
-            total = sum(i[2].nbytes for i in self._items.values())
+            total = sum(i[2].nbytes for i in self._items.values() if i[2] is not None)
             for k in list(self._items):
                 if total <= self.budget or k == key:
                     break
-                total -= self._items.pop(k)[2].nbytes
+                version, seen, state, halo = self._items[k]
+                if state is not None:
+                    total -= state.nbytes
+                    self._items[k] = (version, seen, None, halo)
 
     def release(self, run: str) -> int:
         with self._lock:
@@ -148,16 +157,27 @@ def _write_faces(faces, version, loc, centre_values):
     faces[version % 2, loc[0], loc[1], loc[2]] = planes
 
 
-def _initial_box(mask_path, lo, hi, shape, *, radius, mode):
-    """The start of a box [lo, hi): the grey-scale dilation of the mask by ``radius`` (read with its own halo),
-    and the mask."""
+def _read_mask(mask_path, box, negate):
+    import zarr
+
+    v = zarr.open_array(mask_path, mode="r")[box]
+    return -v if negate else v  # negation is exact: -dist is the h-maxima's mask, never stored
+
+
+def _initial_box(mask_path, lo, hi, shape, *, radius, raise_by, negate, mode):
+    """The start of a box [lo, hi) made from the mask, and the mask: the mask's grey-scale dilation by
+    ``radius`` (read with its own halo), or the mask raised by ``raise_by``."""
+    if raise_by is not None:
+        mask = _read_mask(mask_path, tuple(slice(a, b) for a, b in zip(lo, hi, strict=True)), negate)
+        return (mask + mask.dtype.type(raise_by)).astype(mask.dtype), mask
     v, inner = _read_grown(mask_path, lo, hi, shape, morphology.halo(radius, mode))
+    v = -v if negate else v
     mask = v[inner]
     return np.maximum(morphology.grey_dilation(v, radius=radius, mode=mode)[inner], mask), mask
 
 
 def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, shape, depth, mode, first,
-                radius):
+                radius, raise_by=None, negate=False):
     """One block, one round: reconstruct it against its latest halo; write it and its faces if it changed.
 
     In the first round the box (block and halo) is read, or with ``radius``
@@ -187,12 +207,13 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
     faces_arr = zarr.open_array(faces, mode="r+")
     item = None if first else _STATES.get((run, loc), version)
     if item is None:
-        if first and radius is not None:
-            current, mask = _initial_box(mask_path, lo, hi, shape, radius=radius, mode=mode)
+        if first and (radius is not None or raise_by is not None):
+            current, mask = _initial_box(mask_path, lo, hi, shape, radius=radius, raise_by=raise_by,
+                                         negate=negate, mode=mode)
         else:
             latest = {q: v % 2 for q, v in versions.items()}
             current = _read_box(paths, latest, lo, hi, starts, chunks)
-            mask = zarr.open_array(mask_path, mode="r")[tuple(slice(x, y) for x, y in zip(lo, hi, strict=True))]
+            mask = _read_mask(mask_path, tuple(slice(x, y) for x, y in zip(lo, hi, strict=True)), negate)
         state = morphology.ErosionState(current, mask, mode=mode)
         before = current[centre]
         if first:
@@ -204,9 +225,21 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
             state.propagate()
         seen = {q: versions.get(q, 0) for q in around}
     else:
-        _, seen, state = item
-        before = state.result(centre)
-        fell = 0
+        _, seen, state, kept = item
+        if state is None:  # dropped for the budget: the box read back, its halo as the state had it
+            latest = {q: v % 2 for q, v in versions.items()}
+            now = _read_box(paths, latest, lo, hi, starts, chunks)
+            current = now.copy()
+            current[_halo_mask(now.shape, centre)] = kept
+            state = morphology.ErosionState(
+                current, _read_mask(mask_path, tuple(slice(x, y) for x, y in zip(lo, hi, strict=True)), negate),
+                mode=mode)
+            before = current[centre]
+            fell = state.lower(tuple(slice(None) for _ in now.shape), now)  # the halo's voxels that fell since
+            seen = {q: versions.get(q, 0) for q in around}
+        else:
+            before = state.result(centre)
+            fell = 0
         for q in around:
             v = versions.get(q, 0)
             if v > seen.get(q, 0):
@@ -227,8 +260,14 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
         zarr.open_array(paths[version % 2], mode="r+")[region] = after
     if changed:
         _write_faces(faces_arr, version, loc, after)
-    _STATES.put((run, loc), (version, seen, state))
+    _STATES.put((run, loc), (version, seen, state, state.result()[_halo_mask(state.shape, centre)]))
     return loc, changed, _moved_sides(moved, depth) if changed else (), _worker_address()
+
+
+def _halo_mask(shape, centre):
+    halo = np.ones(shape, dtype=bool)
+    halo[centre] = False
+    return halo
 
 
 def _moved_sides(moved, depth):
@@ -252,13 +291,31 @@ def _latest_block(*, paths, latest, factors, block_info=None):
     return zarr.open_array(paths[latest.get(loc, 0)], mode="r")[region]
 
 
-def recon_factors(chunks, *, block_voxels: int, min_blocks: int) -> tuple[int, int, int]:
-    """Chunks per reconstruction block along each axis: merged along x, then y, then z while a block
-    holds at most ``block_voxels`` and there are at least ``min_blocks`` blocks."""
+def recon_factors(chunks, *, block_voxels: int, min_blocks: int, order=(2, 1, 0),
+                  cubic: bool = False) -> tuple[int, int, int]:
+    """Chunks per reconstruction block along each axis: merged along x, then y, then z (or the axes in
+    ``order``) while a block holds at most ``block_voxels`` and there are at least ``min_blocks`` blocks.
+
+    With ``cubic`` each step merges along the axis where the block is thinnest instead, so that the blocks
+    are as near cubes as the chunks allow: a change crosses a block per round (diagonals included), so the
+    rounds follow the grid's longest side (8 for 512³ in blocks of 64 x 256 x 256, 16 in 32 x 256 x 512),
+    and a cube has the least halo.
+    """
     size = [c[0] for c in chunks]
     grid = [len(c) for c in chunks]
     f = [1, 1, 1]
-    for a in (2, 1, 0):
+    if cubic:
+        while True:
+            for a in sorted((a for a in range(3) if f[a] < grid[a]), key=lambda a: (size[a] * f[a], -a)):
+                g = list(f)
+                g[a] += 1
+                blocks = math.prod(-(-n // k) for n, k in zip(grid, g, strict=True))
+                if math.prod(s * k for s, k in zip(size, g, strict=True)) <= block_voxels and blocks >= min_blocks:
+                    f = g
+                    break
+            else:
+                return tuple(f)
+    for a in order:
         while f[a] < grid[a]:
             g = list(f)
             g[a] += 1
@@ -277,6 +334,12 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
     return _reconstruct(marker, mask, ex, mode=mode, radius=None, **kw)
 
 
+def lowered(dist: da.Array, ex: Executor, *, h: float, **kw) -> tuple[da.Array, int]:
+    """Chunked :func:`.kernels.distance.lowered` of the persisted ``dist``: the reconstruction by erosion of
+    ``h - dist`` over ``-dist``, both made by the first round's tasks from ``dist``'s zarr (never stored)."""
+    return _reconstruct(None, dist, ex, mode="3d", radius=None, raise_by=np.float32(h), negate=True, **kw)
+
+
 def closing_by_reconstruction(volume: da.Array, ex: Executor, *, radius: int, mode: str,
                               **kw) -> tuple[da.Array, int]:
     """``reconstruct_by_erosion(grey_dilation(volume, radius), volume)``, the dilation made by the first round's
@@ -284,7 +347,7 @@ def closing_by_reconstruction(volume: da.Array, ex: Executor, *, radius: int, mo
     return _reconstruct(None, volume, ex, mode=mode, radius=radius, **kw)
 
 
-def _reconstruct(marker, mask, ex, *, mode, radius, max_rounds: int = 10_000,
+def _reconstruct(marker, mask, ex, *, mode, radius, raise_by=None, negate=False, max_rounds: int = 10_000,
                  block_voxels: int = RECON_BLOCK_VOXELS, min_blocks: int | None = None):
     """Chunked grey-scale reconstruction by erosion: halo exchanges until nothing changes.
 
@@ -315,7 +378,7 @@ def _reconstruct(marker, mask, ex, *, mode, radius, max_rounds: int = 10_000,
     else:
         first = ex.persist("recon", da.maximum(marker, mask).astype(mask.dtype).rechunk(mask.chunks))
         paths = [ex.path_of(first), ex.create("recon-b", mask.shape, size, mask.dtype)]
-    factors = recon_factors(mask.chunks, block_voxels=block_voxels,
+    factors = recon_factors(mask.chunks, block_voxels=block_voxels, cubic=True,
                             min_blocks=ex.parallelism() if min_blocks is None else min_blocks)
     chunks = tuple(tuple(sum(c[i:i + f]) for i in range(0, len(c), f)) for c, f in zip(mask.chunks, factors, strict=True))
     grid = tuple(len(c) for c in chunks)
@@ -323,7 +386,8 @@ def _reconstruct(marker, mask, ex, *, mode, radius, max_rounds: int = 10_000,
     faces = ex.create("recon-faces", (2, *grid, 3, 2, side, side), (1, 1, 1, 1, 1, 1, side, side), mask.dtype)
     run = uuid.uuid4().hex
     common = dict(run=run, paths=paths, faces=faces, mask_path=mask_path, starts=_chunk_starts(chunks),
-                  chunks=chunks, shape=mask.shape, depth=morphology.halo(1, mode), mode=mode, radius=radius)
+                  chunks=chunks, shape=mask.shape, depth=morphology.halo(1, mode), mode=mode, radius=radius,
+                  raise_by=raise_by, negate=negate)
     versions: dict[tuple[int, ...], int] = {}
     homes: dict[tuple[int, ...], str] = {}
     active = list(np.ndindex(*grid))
