@@ -182,9 +182,11 @@ def toml_value(value: object) -> str:
     return json.dumps(value)
 
 
-def run_stage(workflow: Path, stage: str, sets: dict[str, object], workers: int, interval: float) -> dict:
-    """One ``ctflow run --only stage``: the engine's record of the stage and its workers' peak RSS."""
-    cmd = [*ctflow_command(), "run", str(workflow), "--only", stage, "--json"]
+def run_stage(workflow: Path, stage: str, sets: dict[str, object], workers: int, interval: float,
+              force: bool = False) -> dict:
+    """One ``ctflow run --only stage`` (``--force stage`` with ``force``): the engine's record of the stage and
+    its workers' peak RSS."""
+    cmd = [*ctflow_command(), "run", str(workflow), "--only", stage, "--json"] + (["--force", stage] if force else [])
     for k, v in sets.items():
         cmd += ["--set", f"{k}={toml_value(v)}"]
     env = {**os.environ, "CTFLOW_WORKERS": str(workers)}
@@ -203,7 +205,8 @@ def run_stage(workflow: Path, stage: str, sets: dict[str, object], workers: int,
     info = record.get(stage, {})
     others = [s for s, r in record.items() if s != stage and r.get("status") != "cached"]
     status = info.get("status", "failed")
-    error = info.get("error") or (err.strip().splitlines()[-1] if status != "computed" and err.strip() else None)
+    ok = ("computed", "cached")  # an upstream stage of a reused store comes from its cache
+    error = info.get("error") or (err.strip().splitlines()[-1] if status not in ok and err.strip() else None)
     if others:
         status, error = "mixed", f"upstream stages computed in the same call: {', '.join(others)}"
     return {"stage": stage, "status": status, "error": error, "seconds": info.get("seconds"), "wall": wall,
@@ -211,24 +214,28 @@ def run_stage(workflow: Path, stage: str, sets: dict[str, object], workers: int,
 
 
 def run_chain(workflow: Path, chain: list[str], n: int, workers: int, args, config) -> dict[str, dict]:
-    """Every stage of ``chain`` at ``n``³ in a fresh store, one ``ctflow run`` each."""
-    tmp = Path(tempfile.mkdtemp(prefix=f"ctflow-scale-{n}-", dir=args.tmp))
+    """Every stage of ``chain`` at ``n``³ in a fresh store, one ``ctflow run`` each; with ``--reuse DIR`` in the
+    store ``DIR/{n}-{workers}w``, kept, where the stages of ``--stages`` are recomputed and the others cached."""
+    reuse = getattr(args, "reuse", None)
+    tmp = Path(reuse) / f"{n}-{workers}w" if reuse else Path(tempfile.mkdtemp(prefix=f"ctflow-scale-{n}-", dir=args.tmp))
+    tmp.mkdir(parents=True, exist_ok=True)
     try:
         sets = {"workflow.store": str(tmp / "store"),
                 **size_overrides(config, n, scale_voxel_params=args.scale_voxel_params)}
         results: dict[str, dict] = {}
         for stage in chain:
-            r = run_stage(workflow, stage, sets, workers, args.interval)
+            r = run_stage(workflow, stage, sets, workers, args.interval, force=bool(reuse) and stage in args.stages)
             results[stage] = r
             seconds = f"{r['seconds']:.1f} s" if r["seconds"] is not None else "-"
             print(f"  {n}³ {workers}w {stage:<6} {r['status']:<8} {seconds:>9}  (call {r['wall']:.1f} s)  "
                   f"largest worker {r['peak_rss'] / MiB:.0f} MiB" + (f"  {r['error']}" if r["error"] else ""),
                   file=sys.stderr, flush=True)
-            if r["status"] != "computed":
+            if r["status"] not in ("computed", "cached"):
                 break
         return results
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not reuse:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def median_of(runs: list[dict[str, dict]], stage: str, field: str) -> float | None:
@@ -265,6 +272,10 @@ def main() -> None:
     ap.add_argument("--interval", type=float, default=0.2, help="seconds between memory samples")
     ap.add_argument("--tmp", default=None, help="where the temporary stores go (default: the system's)")
     ap.add_argument("--json", type=Path, default=None, help="also write every run's numbers here")
+    ap.add_argument("--reuse", default=None, metavar="DIR",
+                    help="keep each size's store in DIR/{n}-{w}w and reuse it: the upstream stages come from its "
+                         "cache, the stages of --stages are recomputed (to time the segment stage alone at 512³: "
+                         "--sizes 256 512 --workers 2 --stages seg --reuse DIR)")
     args = ap.parse_args()
 
     from ctflow import Workflow
@@ -353,7 +364,7 @@ def main() -> None:
                   + "".join(f"{fmt(t[ws[0]] / t[w] if t[w] and t[ws[0]] else None, '.2f'):>13}" for w in ws[1:]))
 
     failed = [(n, w, s, r[s]["error"]) for (n, w), rs in runs.items() for r in rs for s in r
-              if r[s]["status"] != "computed"]
+              if r[s]["status"] not in ("computed", "cached")]
     print()
     print(f"benchmark wall time {total / 60:.1f} min (with every call's interpreter and cluster start); "
           f"load average {os.getloadavg()[0]:.2f} at the end")
