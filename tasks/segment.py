@@ -274,6 +274,7 @@ def run(ctx: StageContext):
     from . import chunked
     from .chunked import tables
     from .kernels import labels as labelling
+    from .kernels import thresholds
     from .kernels import watershed as ws
 
     p: SegmentParams = ctx.params
@@ -343,8 +344,10 @@ def run(ctx: StageContext):
     placed = [k for k, v in sources.items() if v == "HU scale"]
     if placed:
         values = {"envelope": info.t_envelope, "objects": info.t_objects, "extent": info.extra.get("t_extent")}
-        metrics["warnings"] = [f"{k} threshold: the histogram's fell outside the Hounsfield scale's band; "
-                               f"placed at {values[k]:.0f} HU (give a number to override)" for k in placed]
+        bands = thresholds.HU_BANDS
+        metrics["warnings"] = [f"{k} threshold: the histogram's lay outside {bands[k][0]:.0f} to {bands[k][1]:.0f} "
+                               f"HU; placed at {values[k]:.0f} HU on the Hounsfield scale (give a number to "
+                               f"override)" for k in placed]
     for key, name in (("t_extent", "threshold_extent"), ("t_core", "threshold_core"), ("peel_levels", "peel_levels")):
         if info.extra.get(key) is not None:
             metrics[name] = info.extra[key]
