@@ -112,24 +112,6 @@ class PeakRSS:
         self._t.join()
 
 
-STAGE_WORKFLOW = """
-[workflow]
-name = "segment-bench"
-store = "store"
-chunks = [{chunks}]
-[stages.vol]
-task = "load"
-format = "tiff-volume"
-path = "volume.tif"
-spacing_mm = [1.0, 1.0, 1.0]
-
-[stages.seg]
-task = "segment"
-input = "vol"
-markers = "auto"
-in_memory_mib = {mib}
-"""
-
 SNOW = "porespy SNOW, 1 process"
 
 
@@ -151,6 +133,7 @@ def stage_against_snow(sizes, *, chunks, repeat: int) -> None:
     from distributed import Client, LocalCluster
     from peers import snow
     from segment_families import sphere_packing
+    from segment_generality import STAGE_WORKFLOW
 
     from ctflow import Workflow
 
@@ -167,7 +150,8 @@ def stage_against_snow(sizes, *, chunks, repeat: int) -> None:
                 flows = {}
                 for name, mib in (("ctflow as shipped", 32), ("ctflow chunked", 0)):
                     path = Path(tmp) / f"{mib}.toml"
-                    path.write_text(STAGE_WORKFLOW.format(chunks=", ".join(map(str, chunks)), mib=mib))
+                    path.write_text(STAGE_WORKFLOW.format(name="segment-bench", chunks=", ".join(map(str, chunks)),
+                                                          mib=mib))
                     flows[name] = Workflow.load(path)
                     _run(flows[name], address)  # the warm-up
                 times = {SNOW: [], **{name: [] for name in flows}}

@@ -119,11 +119,12 @@ def methods(args) -> list[tuple[str, object]]:
     return out
 
 
+#: the segment stage on a volume read from TIFF, as a user runs it (also benchmarks/segment.py's)
 STAGE_WORKFLOW = """
 [workflow]
-name = "generality-stage"
+name = "{name}"
 store = "store"
-chunks = [{chunk}, {chunk}, {chunk}]
+chunks = [{chunks}]
 [stages.vol]
 task = "load"
 format = "tiff-volume"
@@ -164,7 +165,8 @@ def stage_time(n: int, *, chunk: int, repeat: int) -> None:
         flows = {}
         for name, mib in (("ctflow auto, as shipped", 32), ("ctflow auto, chunked", 0)):
             path = Path(tmp) / f"{mib}.toml"
-            path.write_text(STAGE_WORKFLOW.format(chunk=chunk, mib=mib))
+            path.write_text(STAGE_WORKFLOW.format(name="generality-stage", chunks=f"{chunk}, {chunk}, {chunk}",
+                                                  mib=mib))
             flows[name] = Workflow.load(path)
             assert flows[name].run(address).ok
         rows = {"porespy SNOW, 1 process": [], **{name: [] for name in flows}}
