@@ -123,3 +123,17 @@ def test_each_bone_of_the_real_head_that_a_threshold_separates_has_an_object_of_
                    "each bone in its largest object)")
 def test_each_bone_of_the_real_head_is_one_object_covering_80_percent():
     assert all(f >= 0.8 for _, _, f in _head_pieces())
+
+
+@pytest.mark.xfail(strict=True, reason="the bones' threshold (1901, the upper of three classes inside the "
+                   "envelope) falls in the middle of the head's flat bone tail (1200-2500), above most of the "
+                   "cervical spine's voxels: 94 % of those above 1500 are envelope")
+def test_the_real_heads_cervical_spine_is_found():
+    from real_data import load_real_volume
+
+    head = load_real_volume()
+    vol = head["volume"].astype(np.float32)
+    labels, _ = ws.segment_array(vol, ws.SegmentOptions(spacing=head["spacing_mm"]))
+    spine = (slice(45, 93), slice(38, 60), slice(20, 42))  # behind the airway, below the skull base
+    bone = vol[spine] > 1500
+    assert (labels[spine][bone] >= 2).mean() >= 0.8
