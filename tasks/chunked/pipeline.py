@@ -7,6 +7,8 @@ linked across slab faces.
 
 from __future__ import annotations
 
+import functools
+
 import dask.array as da
 import numpy as np
 from scipy import ndimage as ndi
@@ -26,24 +28,20 @@ from .labelling import (
     label_chunks,
     union_lut,
 )
+from .local import map_grown
 from .markers import markers_3d
 from .reconstruction import closing_by_reconstruction
 from .reductions import _histogram_sum, histogram, sizes
 
 
 def _surround_histogram(grey: da.Array, edges: np.ndarray, ex: Executor, *, t_dense: float) -> np.ndarray:
-    """The histogram of :func:`.thresholds.surround_shell`'s voxels, chunk by chunk with its halo (a last
-    chunk thinner than the halo joins the one before it, as ``map_overlap`` needs)."""
+    """The histogram of :func:`.thresholds.surround_shell`'s voxels, the shell made block by block with its
+    halo (:func:`.local.map_grown`)."""
+    if ex.path_of(grey) is None:
+        grey = ex.persist("grey", grey)
     depth = int(np.ceil(thresholds.SURROUND[1])) + 1
-    chunks = []
-    for c in grey.chunks:
-        c = list(c)
-        while len(c) > 1 and c[-1] < depth:
-            c[-2] += c.pop()
-        chunks.append(tuple(c))
-    grey = grey.rechunk(tuple(chunks))
-    shell = da.map_overlap(thresholds.surround_shell, grey, depth=depth, boundary="none", dtype=bool,
-                           t_dense=t_dense)
+    shell = map_grown(ex, "surround", functools.partial(thresholds.surround_shell, t_dense=t_dense), [grey],
+                      depth=(depth,) * 3, dtype=bool)
     return histogram(grey, edges, ex, where=shell)
 
 
