@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from ctflow.tasks.kernels import matching, thresholds
@@ -92,12 +94,19 @@ def _bone_pieces(volume: np.ndarray, level: float, *, min_voxels: int = 200):
     return lab, [int(i) for i in np.argsort(-sizes) if sizes[i] >= min_voxels]
 
 
-def _head_pieces():
+@functools.cache
+def _segmented_head():
+    """VTK's head and its segmentation with the defaults: (volume, labels, info), made once for the tests."""
     from real_data import load_real_volume
 
     head = load_real_volume()
     vol = head["volume"].astype(np.float32)
     labels, info = ws.segment_array(vol, ws.SegmentOptions(spacing=head["spacing_mm"]))
+    return vol, labels, info
+
+
+def _head_pieces():
+    vol, labels, info = _segmented_head()
     lab, ids = _bone_pieces(vol, info.t_objects)  # the stage's own bone threshold, then components
     out = []
     for i in ids:
@@ -129,11 +138,7 @@ def test_each_bone_of_the_real_head_is_one_object_covering_80_percent():
                    "envelope) falls in the middle of the head's flat bone tail (1200-2500), above most of the "
                    "cervical spine's voxels: 94 % of those above 1500 are envelope")
 def test_the_real_heads_cervical_spine_is_found():
-    from real_data import load_real_volume
-
-    head = load_real_volume()
-    vol = head["volume"].astype(np.float32)
-    labels, _ = ws.segment_array(vol, ws.SegmentOptions(spacing=head["spacing_mm"]))
+    vol, labels, _ = _segmented_head()
     spine = (slice(45, 93), slice(38, 60), slice(20, 42))  # behind the airway, below the skull base
     bone = vol[spine] > 1500
     assert (labels[spine][bone] >= 2).mean() >= 0.8
