@@ -7,14 +7,18 @@ quad section -- or an annulus for tubes -- scaled to each station's contour and
 swept into hexahedra, boundary nodes projected to the closest points of the
 extracted surface's triangles, interior nodes moved with them (transfinite
 blending along each radial line) and relaxed. Where an object cannot be
-swept (it branches, a contour is not star-shaped about its centroid, the spine
-folds, or an element would fall below the quality floor) the stage fails with
-one line that says why and suggests ``method = "voxel"``.
+swept (it branches, a contour is not star-shaped about its centroid, or the
+spine folds) the stage fails with one line that says why and suggests
+``method = "voxel"``.
 
 ``method = "voxel"``: one C3D8 per voxel, or per ``coarsen``-cube block by
 majority; labels share nodes at their interfaces; hierarchical Taubin
 smoothing of outer surfaces and interfaces with local back-off, so that every
-element keeps ``min_scaled_jacobian`` (see :mod:`ctflow.tasks.kernels.voxelhex`).
+element keeps ``min_scaled_jacobian`` in mm (see :mod:`ctflow.tasks.kernels.voxelhex`).
+
+Both are repaired below the floor (:mod:`ctflow.tasks.kernels.hexrepair`); a mesh
+still below it fails in one line (count, worst, labels, box in mm, what to try), or
+with ``on_low_quality = "warn"`` is written with the line in its metrics' ``warnings``.
 
 Output ``mesh/hex``: one mesh ``hex`` (VTK hexahedra, points in mm ``(x, y, z)``
 like the surface: ``x = origin_x + sx * ix``) with cell data ``label``,
@@ -38,7 +42,8 @@ from ctflow import Params, StageContext, Task
 from ctflow.errors import StageError
 
 from ._lazy import lazy_module
-from .kernels import abaqus, hexquality, hextemplate, spine
+from .kernels import abaqus, hexquality, hexrepair, hextemplate, spine
+from .kernels.hexquality import boundary_faces, euler_characteristic
 
 voxelhex = lazy_module("ctflow.tasks.kernels.voxelhex")
 
@@ -50,22 +55,6 @@ class HexmeshError(StageError):
 
 
 # ----------------------------------------------------------------- helpers
-
-
-def boundary_faces(hexes: np.ndarray) -> np.ndarray:
-    """Faces used by exactly one hexahedron, ``(B, 4)`` node ids (outward)."""
-    f = np.asarray(hexes)[:, hexquality.FACES].reshape(-1, 4)
-    key = np.sort(f, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return f[cnt[inv.ravel()] == 1]
-
-
-def euler_characteristic(quads: np.ndarray) -> int:
-    """V - E + F of a quad surface ``(B, 4)``: 2 per sphere-like part, 0 per torus."""
-    if len(quads) == 0:
-        return 0
-    e = np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]], quads[:, [3, 0]]]), axis=1)
-    return int(len(np.unique(quads)) - len(np.unique(e, axis=0)) + len(quads))
 
 
 def _finish(points_mm: np.ndarray, hexes: np.ndarray, cell_label: np.ndarray, point_sets: dict) -> meshio.Mesh:  # noqa: F821
@@ -134,7 +123,9 @@ def voxel_mesh(
     iterations : smoothing passes
     pin : names of node sets that must not move (``"zmin"``, ``"end1"``, ...)
     flat_width : flat voxel faces at least this many elements wide stay flat (0: off)
-    min_scaled_jacobian : the floor that every element keeps after smoothing
+    min_scaled_jacobian : the floor that every element keeps after smoothing, in mm: the back-off measures
+        it on the scaled points, and :func:`~ctflow.tasks.kernels.hexrepair.repair` then backs off towards
+        the voxel grid (SJ 1) wherever an element is still below it
 
     Returns
     -------
@@ -171,12 +162,14 @@ def voxel_mesh(
     if unknown:
         raise ValueError(f"pin names unknown node sets {unknown}; known: {', '.join(sorted(sets))}")
     pinned = np.unique(np.concatenate([sets[p] for p in pin])) if pin else np.zeros(0, np.int64)
-    pts, _info = voxelhex.smooth_voxel_mesh(pts, hexes, quads, iterations=iterations, method=smoothing,
-                                            pinned=pinned, flat_width=flat_width,
-                                            min_scaled_jacobian=min_scaled_jacobian)
     sp = np.asarray(spacing, float)[::-1]
     org = np.asarray(origin, float)[::-1]
-    return _finish(org + pts * sp, hexes, cell_label, sets)
+    smoothed, _info = voxelhex.smooth_voxel_mesh(pts, hexes, quads, iterations=iterations, method=smoothing,
+                                                 pinned=pinned, flat_width=flat_width,
+                                                 min_scaled_jacobian=min_scaled_jacobian, spacing=sp)
+    points, _repaired = hexrepair.repair(org + smoothed * sp, hexes, floor=min_scaled_jacobian,
+                                         reference=org + pts * sp, fixed=np.isin(np.arange(len(pts)), pinned))
+    return _finish(points, hexes, cell_label, sets)
 
 
 # ----------------------------------------------------------------- template method
@@ -199,6 +192,7 @@ def template_mesh(
     core: float = 0.55,
     relax_iterations: int = 10,
     min_scaled_jacobian: float = 0.3,
+    on_low_quality: Literal["error", "warn"] = "error",
 ):
     """The study's template mesh of one tubular label: an O-grid swept along its spine.
 
@@ -213,7 +207,9 @@ def template_mesh(
         mean circumference
     core : half-width of the O-grid's square core, in section radii
     relax_iterations : smoothing passes of interior (and, along the surface, boundary) nodes
-    min_scaled_jacobian : the floor; a mesh that cannot meet it is an error
+    min_scaled_jacobian : the floor; elements below it are repaired (interior nodes moved,
+        :func:`~ctflow.tasks.kernels.hexrepair.repair`; the surface nodes stay on the surface)
+    on_low_quality : ``"error"``: a mesh that still misses the floor is an error; ``"warn"``: it is returned
 
     Returns
     -------
@@ -222,15 +218,20 @@ def template_mesh(
     Raises
     ------
     HexmeshError
-        one line: why the object cannot be swept, suggesting ``method = "voxel"``.
+        one line: why the object cannot be swept, or which elements miss the floor, suggesting
+        ``method = "voxel"``.
     """
     try:
-        return _template_mesh(np.asarray(labels), surface, spacing=spacing, label=int(label),
+        mesh = _template_mesh(np.asarray(labels), surface, spacing=spacing, label=int(label),
                               element_size=element_size, origin=origin, core=core,
                               relax_iterations=relax_iterations, floor=min_scaled_jacobian)
     except spine.SpineError as e:
         raise HexmeshError(f"label {label}: cannot sweep a template: {e}; use method = \"voxel\" "
                            "or split the label into tubular parts") from e
+    low = low_quality(mesh, floor=min_scaled_jacobian)
+    if low and on_low_quality == "error":
+        raise HexmeshError(f"label {label}: the swept template has {low}; {TEMPLATE_HINT}")
+    return mesh
 
 
 def _template_mesh(labels, surface, *, spacing, label, element_size, origin, core, relax_iterations, floor):
@@ -238,10 +239,24 @@ def _template_mesh(labels, surface, *, spacing, label, element_size, origin, cor
     if not mask.any():
         raise HexmeshError(f"label {label} is not in the labels (present: {np.unique(labels).tolist()})")
     verts, faces = _surface_arrays(surface)
+    # the template's own floor is off (-1): the floor is held here, after the repair
     points, hexes, sets = hextemplate.template_hexes(mask, verts, faces, spacing=spacing, origin=origin,
                                                      element_size=element_size, core=core,
-                                                     relax_iterations=relax_iterations, floor=floor)
+                                                     relax_iterations=relax_iterations, floor=-1.0)
+    fixed = np.isin(np.arange(len(points)), sets["surface"])  # the surface nodes stay on the surface
+    points, _repaired = hexrepair.repair(points, hexes, floor=floor, fixed=fixed)
     return _finish(points, hexes, np.full(len(hexes), label, np.int64), sets)
+
+
+TEMPLATE_HINT = "try a larger element_size, a lower min_scaled_jacobian or method = \"voxel\""
+VOXEL_HINT = "try fewer smoothing.iterations, fewer pin sets or a lower min_scaled_jacobian"
+
+
+def low_quality(mesh, *, floor: float) -> str | None:
+    """One line on the mesh's elements below ``floor`` (count, worst, labels, box in mm), or None."""
+    return hexrepair.low_quality_line(mesh.points, mesh.cells_dict["hexahedron"],
+                                      mesh.cell_data["scaled_jacobian"][0], floor=floor,
+                                      labels=mesh.cell_data["label"][0])
 
 
 # ----------------------------------------------------------------- the stage
@@ -261,7 +276,9 @@ class HexmeshParams(Params):
     smoothing: Smoothing = Smoothing()
     pin: list[str] = Field(default_factory=list, description="voxel: node sets that stay put")
     flat_width: int = Field(8, ge=0, description="voxel: flat faces this many elements wide stay flat")
-    min_scaled_jacobian: float = Field(0.3, gt=-1, lt=1, description="the quality floor")
+    min_scaled_jacobian: float = Field(0.3, gt=-1, lt=1, description="the quality floor (scaled Jacobian, in mm)")
+    on_low_quality: Literal["error", "warn"] = Field(
+        "error", description="a mesh that misses the floor after repair: fail, or write it with a warning")
 
 
 def _merge(meshes: list):
@@ -270,23 +287,19 @@ def _merge(meshes: list):
 
     if len(meshes) == 1:
         return meshes[0]
-    pts, hx, cd, ps, off_p = [], [], {k: [] for k in ("label", "scaled_jacobian", "edge_ratio", "skew")}, {}, 0
+    off_p = np.cumsum([0] + [len(m.points) for m in meshes])
+    off_c = np.cumsum([0] + [len(m.cells_dict["hexahedron"]) for m in meshes])
+    ps: dict[str, list] = {}
     cs: dict[str, list] = {}
-    off_c = 0
-    for m in meshes:
-        h = m.cells_dict["hexahedron"]
-        pts.append(m.points)
-        hx.append(h + off_p)
-        for k in cd:
-            cd[k].append(m.cell_data[k][0])
+    for m, op, oc in zip(meshes, off_p, off_c, strict=False):
         for k, v in m.point_sets.items():
-            ps.setdefault(k, []).append(np.asarray(v) + off_p)
+            ps.setdefault(k, []).append(np.asarray(v) + op)
         for k, v in m.cell_sets.items():
-            cs.setdefault(k, []).append(np.asarray(v[0]) + off_c)
-        off_p += len(m.points)
-        off_c += len(h)
-    return meshio.Mesh(np.concatenate(pts), [("hexahedron", np.concatenate(hx))],
-                       cell_data={k: [np.concatenate(v)] for k, v in cd.items()},
+            cs.setdefault(k, []).append(np.asarray(v[0]) + oc)
+    hexes = np.concatenate([m.cells_dict["hexahedron"] + op for m, op in zip(meshes, off_p, strict=False)])
+    return meshio.Mesh(np.concatenate([m.points for m in meshes]), [("hexahedron", hexes)],
+                       cell_data={k: [np.concatenate([m.cell_data[k][0] for m in meshes])]
+                                  for k in ("label", "scaled_jacobian", "edge_ratio", "skew")},
                        point_sets={k: np.concatenate(v) for k, v in ps.items()},
                        cell_sets={k: [np.concatenate(v)] for k, v in cs.items()})
 
@@ -320,17 +333,24 @@ def run(ctx: StageContext):
                                    f"{', '.join(sorted(surfaces))}")
             try:
                 meshes.append(template_mesh(labels, surfaces[name], spacing=spacing, origin=origin, label=lab,
-                                            element_size=p.element_size,
+                                            element_size=p.element_size, on_low_quality="warn",
                                             min_scaled_jacobian=p.min_scaled_jacobian))
             except HexmeshError as e:
                 raise HexmeshError(f"{where}: {e}") from e
         mesh = _merge(meshes)
+    low = low_quality(mesh, floor=p.min_scaled_jacobian)
+    hint = VOXEL_HINT if p.method == "voxel" else TEMPLATE_HINT
+    if low and p.on_low_quality == "error":
+        raise ctx.fail(f"{low} after repair; {hint}, or on_low_quality = \"warn\" to write it",
+                       key="min_scaled_jacobian")
     report = mesh_report(mesh, floor=p.min_scaled_jacobian)
     report.update({"method": p.method, "include": include, "spacing_mm": spacing, "origin_mm": origin,
                    "convention": "points in mm, (x, y, z) = origin + spacing * (ix, iy, iz); VTK hexahedra"})
     ctx.write_meshes({"hex": mesh}, report, ext=".vtu")
-    return {"elements": report["elements"], "nodes": report["nodes"],
-            "min_scaled_jacobian": report["scaled_jacobian"]["min"]}
+    sj = report["scaled_jacobian"]
+    return {"elements": report["elements"], "nodes": report["nodes"], "min_scaled_jacobian": sj["min"],
+            "scaled_jacobian_floor": sj["floor"], "elements_below_floor": sj["below_floor"],
+            **({"warnings": [f"{low} (on_low_quality = \"warn\"); {hint}"]} if low else {})}
 
 
 # ----------------------------------------------------------------- exports
@@ -363,7 +383,7 @@ def export_xdmf(entry_dir, out) -> list[Path]:
 
 task = Task(
     name="hexmesh",
-    version="1",
+    version="2",
     params=HexmeshParams,
     inputs={"labels": "zarr/labels", "surface": "mesh/surface"},
     optional_inputs=("surface",),
@@ -371,7 +391,7 @@ task = Task(
     run=run,
     libraries=("numpy", "scipy", "scikit-image", "numba", "meshio"),
     exporters={".inp": export_inp, ".xdmf": export_xdmf},
-    headline=("elements", "min_scaled_jacobian"),
+    headline=("elements", "min_scaled_jacobian", "scaled_jacobian_floor", "elements_below_floor"),
     opens={"ParaView (scaled Jacobian)": "meshes/hex.vtu"},
     uses_chunks=False,
     quality_fields=("scaled_jacobian",),

@@ -130,6 +130,22 @@ def quality(corners) -> dict[str, np.ndarray]:
             "skew": skew(corners), "volume": hex_volume(corners)}
 
 
+def boundary_faces(hexes: np.ndarray) -> np.ndarray:
+    """Faces used by exactly one hexahedron, ``(B, 4)`` node ids (outward)."""
+    f = np.asarray(hexes)[:, FACES].reshape(-1, 4)
+    key = np.sort(f, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return f[cnt[inv.ravel()] == 1]
+
+
+def euler_characteristic(quads: np.ndarray) -> int:
+    """V - E + F of a quad surface ``(B, 4)``: 2 per sphere-like part, 0 per torus."""
+    if len(quads) == 0:
+        return 0
+    e = np.sort(np.concatenate([quads[:, [0, 1]], quads[:, [1, 2]], quads[:, [2, 3]], quads[:, [3, 0]]]), axis=1)
+    return int(len(np.unique(quads)) - len(np.unique(e, axis=0)) + len(quads))
+
+
 def summary(sj: np.ndarray, *, floor: float, bins: int = 10) -> dict:
     """Sidecar figures of the scaled Jacobian: min, mean, histogram on [-1, 1], count below ``floor``."""
     sj = np.asarray(sj, float)

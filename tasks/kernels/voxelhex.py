@@ -14,7 +14,7 @@ lie in a thin slab) and their nodes are put on the fitted planes, edges on the
 planes' intersections and corners on their common points, so that machined
 faces stay flat and their edges sharp; those nodes then stay. Interior nodes
 are relaxed by Laplacian steps with the boundary fixed. Finally, every element
-whose scaled Jacobian is below the floor is repaired: its planar nodes are
+whose scaled Jacobian (in mm: ``spacing``) is below the floor is repaired: its planar nodes are
 lifted off their plane along the normal by gradient steps, as little as the
 floor needs, and its other nodes have their displacements shrunk, back to the
 voxel grid if need be, so the floor always holds (a voxel element has SJ 1).
@@ -429,6 +429,7 @@ def smooth_voxel_mesh(
     relax_iterations: int | None = None,
     min_scaled_jacobian: float = 0.3,
     backoff_steps: int = 30,
+    spacing: Sequence[float] = (1.0, 1.0, 1.0),
 ) -> tuple[np.ndarray, dict]:
     """Hierarchical boundary smoothing with interior relaxation and quality back-off.
 
@@ -442,7 +443,9 @@ def smooth_voxel_mesh(
     pinned : node ids that must not move
     flat_width : planar faces at least this many voxels across in both directions are flattened
         (:func:`planar_regions`); 0 disables it
-    min_scaled_jacobian : the floor that every element keeps
+    min_scaled_jacobian : the floor that every element keeps, measured on ``points * spacing``
+    spacing : (3,) mm per unit of ``points``' columns ``(x, y, z)``; the scaled Jacobian is not invariant
+        under unequal scaling (on 1.5 x 3.2 x 3.2 mm voxels a 45 degree corner becomes 25 degrees)
 
     Returns
     -------
@@ -511,11 +514,12 @@ def smooth_voxel_mesh(
     shrunk = np.zeros(n, np.int64)
     incidence = csr_matrix((np.ones(hexes.size, bool), (hexes.ravel(), np.repeat(np.arange(len(hexes)), 8))),
                            shape=(n, len(hexes)))
-    sj = scaled_jacobian(x[hexes])
+    mm = np.asarray(spacing, float).reshape(1, 3)
+    sj = scaled_jacobian((x * mm)[hexes])
     for r in range(100 * backoff_steps):
         if r:  # only elements with a node that moved
             touched = np.unique(incidence[nodes].indices)
-            sj[touched] = scaled_jacobian((x0 + disp)[hexes[touched]])
+            sj[touched] = scaled_jacobian(((x0 + disp) * mm)[hexes[touched]])
         bad = sj < min_scaled_jacobian
         if not bad.any():
             break
@@ -523,7 +527,7 @@ def smooth_voxel_mesh(
         nodes = np.unique(hexes[bad])
         shrunk[nodes] += 1
         lift = liftable & (shrunk < backoff_steps // 2)
-        disp += _lift(x0 + disp, hexes[bad], sj[bad], normal, lift, target=min_scaled_jacobian + 0.005)
+        disp += _lift(x0 + disp, hexes[bad], sj[bad], normal, lift, target=min_scaled_jacobian + 0.005, mm=mm)
         other = nodes[~lift[nodes]]
         disp[other] *= BACKOFF
         disp[shrunk >= backoff_steps] = 0.0
@@ -531,18 +535,18 @@ def smooth_voxel_mesh(
     return x0 + disp, info
 
 
-def _lift(x, hexes, sj, normal, lift, *, target, eps=1e-3, largest=0.02):
+def _lift(x, hexes, sj, normal, lift, *, target, mm, eps=1e-3, largest=0.02):
     """A gradient step on the scaled Jacobian of each bad element, moving its ``lift`` nodes along ``normal``.
 
     Each element asks its liftable nodes to move so that its SJ would reach
     ``target`` to first order (at most ``largest`` per node); a node in several
-    bad elements takes the mean of their asks.
+    bad elements takes the mean of their asks. The scaled Jacobian is measured on ``x * mm``.
     """
-    corners = x[hexes]
+    corners = x[hexes] * mm
     grads = np.zeros(hexes.shape)
     for j in range(8):
         moved = corners.copy()
-        moved[:, j] += eps * normal[hexes[:, j]]
+        moved[:, j] += eps * normal[hexes[:, j]] * mm
         grads[:, j] = (scaled_jacobian(moved) - sj) / eps
     movable = lift[hexes]
     grads *= movable
