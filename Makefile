@@ -28,6 +28,11 @@ test: install
 bench: install
 	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
+.PHONY: docs
+# the docs site into build/site/, warnings as errors; the stage reference is generated from the code (docs/hooks.py)
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
 lint: install
 	$(VENV)/bin/ruff check ctflow tasks tests benchmarks
 

@@ -194,4 +194,7 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/center.md from what main() prints
+
+    with recording("center", "The rotation centre: the finders against each other"):
+        main()

@@ -176,4 +176,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/engine.md from what main() prints
+
+    with recording("engine", "The engine: the cached path against Snakemake"):
+        main()

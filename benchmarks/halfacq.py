@@ -270,4 +270,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/halfacq.md from what main() prints
+
+    with recording("halfacq", "Half acquisitions: 360° scans with the axis near an edge"):
+        main()

@@ -453,4 +453,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/recon.md from what main() prints
+
+    with recording("recon", "Reconstruction: ctflow against ASTRA, algotom and RTK"):
+        main()

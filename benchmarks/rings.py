@@ -252,4 +252,7 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/rings.md from what main() prints
+
+    with recording("rings", "Ring removal: ctflow against algotom"):
+        main()

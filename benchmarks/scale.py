@@ -381,4 +381,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/scale.md from what main() prints
+
+    with recording("scale", "Out-of-core volumes: time and worker memory from 128³ to 512³"):
+        main()

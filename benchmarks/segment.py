@@ -259,4 +259,7 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/segment.md from what main() prints
+
+    with recording("segment", "Segmentation: the segment stage against porespy's SNOW and scikit-image"):
+        main()

@@ -272,4 +272,8 @@ def main(argv=None) -> None:
               f"{md} {statistics.median(r['s'] for r in rows):6.2f} {fewer:>6s}{note}")
 
 if __name__ == "__main__":
-    main()
+    # writes docs/benchmarks/segment_generality.md from what main() prints
+    from _report import recording
+
+    with recording("segment_generality", "Segmentation on volumes ctflow did not make"):
+        main()

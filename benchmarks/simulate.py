@@ -146,4 +146,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/simulate.md from what main() prints
+
+    with recording("simulate", "The simulator's projector"):
+        main()

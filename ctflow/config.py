@@ -62,8 +62,9 @@ class WorkflowSection(BaseModel):
         default=None,
         description="'local' (a LocalCluster), 'threads', 'sync' or tcp://HOST:PORT",
     )
-    cluster: ClusterSection = Field(default_factory=ClusterSection)
-    description: str = ""
+    cluster: ClusterSection = Field(default_factory=ClusterSection,
+                                    description="the cluster ctflow starts when no scheduler address is given")
+    description: str = Field("", description="a line about the workflow, shown in its report")
 
     @field_validator("chunks")
     @classmethod

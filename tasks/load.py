@@ -117,12 +117,14 @@ class GeometryParams(BaseModel):
 
     type: Literal["parallel", "fan", "cone"] | None = Field(None, description="default parallel")
     pixel_pitch_mm: tuple[float, float] | None = Field(None, description="detector [row, col] pitch; default [1, 1]")
-    source_origin_mm: float | None = Field(None, gt=0)
-    origin_detector_mm: float | None = Field(None, ge=0)
+    source_origin_mm: float | None = Field(None, gt=0, description="fan, cone: source to rotation axis, mm")
+    origin_detector_mm: float | None = Field(None, ge=0, description="fan, cone: rotation axis to detector, mm")
     center_col: float | None = Field(None, description="default (n_cols - 1) / 2")
     center_row: float | None = Field(None, description="default (n_rows - 1) / 2")
     voxel_size_mm: float | None = Field(None, gt=0, description="default: column pitch / magnification")
-    volume_shape: tuple[int, int, int] | None = None
+    volume_shape: tuple[int, int, int] | None = Field(None, description="the volume [z, y, x] that the reconstruct "
+                                                      "stage makes when it is given no shape; default "
+                                                      "[n_rows, n_cols, n_cols]")
     rotation: Literal["ccw", "cw"] | None = Field(None, description="the way increasing angles turn the sample, "
                                                   "seen from the detector's top: ccw (ctflow's, ASTRA's; default) "
                                                   "or cw")
@@ -140,14 +142,18 @@ class GeometryParams(BaseModel):
 class LoadParams(Params):
     """Where the data are and how to read them; paths are relative to the workflow file."""
 
-    format: Format
+    format: Format = Field(description="what the files are: projections (tiff, dxchange, npy, zarr, nxtomo, nikon, "
+                           "zeiss, bruker) or a reconstructed volume (dicom, tiff-volume, volume: NRRD, MetaImage, "
+                           "NIfTI)")
     path: str = Field(min_length=1, description="a file, a folder or a glob pattern")
     flats: str | None = Field(None, description="flat fields: a file, folder or glob")
     darks: str | None = Field(None, description="dark fields: a file, folder or glob")
     angles: list[float] | str | None = Field(None, description="a list, [start, stop], or a file")
-    angles_unit: Literal["deg", "rad"] = "deg"
-    angles_endpoint: bool = False
-    geometry: GeometryParams = GeometryParams()
+    angles_unit: Literal["deg", "rad"] = Field("deg", description="the unit of angles given in the workflow or "
+                                               "in an angles file")
+    angles_endpoint: bool = Field(False, description="angles = [start, stop]: the last projection is at stop")
+    geometry: GeometryParams = Field(GeometryParams(), description="the scan geometry; what is left out comes from "
+                                     "the scanner's file where it has one")
     spacing_mm: tuple[float, float, float] | None = Field(None, description="voxel [z, y, x] in mm (tiff-volume; "
                                                           "volume: overrides the file's)")
     units: str | None = Field(None, description="the volume's units (DICOM: HU)")

@@ -70,7 +70,9 @@ class Zingers(_Step):
 
 
 class Rings(_Step):
-    method: Literal["vo-all", "sorting", "wavelet-fft", "none"] = "vo-all"
+    method: Literal["vo-all", "sorting", "wavelet-fft", "none"] = Field(
+        "vo-all", description="'vo-all': Vo et al. 2018's combined method (large, small and dead stripes); "
+                              "'sorting': its sorting step alone; 'wavelet-fft': Münch's wavelet-Fourier filter")
     snr: float = Field(3.0, gt=0, description="stripe-to-noise detection ratio")
     large_size: int = Field(51, ge=3, description="median window for large stripes, columns")
     small_size: int = Field(21, ge=3, description="median window for small stripes, columns")
@@ -84,19 +86,21 @@ class Calibration(_Step):
 
 
 class BeamHardening(_Step):
-    method: Literal["polynomial", "none"] = "none"
+    method: Literal["polynomial", "none"] = Field("none", description="'polynomial': a water-type "
+                                                  "linearisation of the line integrals")
     order: int = Field(3, ge=2, le=6, description="the polynomial's order")
     source: Literal["spectrum", "calibration", "auto", "coefficients"] | None = Field(
         None, description="where the coefficients come from; by default the scan's spectrum when it "
                           "is polychromatic, else auto")
     material: str = Field("water", description="the material of the spectrum fit")
     coefficients: list[float] | None = Field(None, description="[a2, a3, ...] when source = 'coefficients'")
-    calibration: Calibration | None = None
+    calibration: Calibration | None = Field(None, description="the step wedge, when source = 'calibration'")
     auto_rows: int = Field(4, ge=1, description="detector rows the automatic fit uses")
 
 
 class Deconvolve(_Step):
-    method: Literal["wiener", "none"] = "none"
+    method: Literal["wiener", "none"] = Field("none", description="'wiener': Wiener deconvolution of each "
+                                              "projection by a Gaussian PSF")
     sigma: float = Field(1.0, gt=0, description="the Gaussian detector PSF's sigma in pixels")
     noise: float = Field(0.01, gt=0, description="noise-to-signal power ratio")
 
@@ -107,11 +111,16 @@ class PreprocessParams(Params):
         None, gt=0, description="the detector's maximum count: values at or above it are saturated; by default "
                                 "the scan's scanner.full_scale, else the largest value of the projections' integer "
                                 "type (65535 for uint16; give it for 12- or 14-bit data), else none")
-    bad_pixels: BadPixels | None = None
-    zingers: Zingers | None = None
-    rings: Rings = Rings(method="none")
-    beam_hardening: BeamHardening = BeamHardening()
-    deconvolve: Deconvolve = Deconvolve()
+    bad_pixels: BadPixels | None = Field(None, description="find dead, hot and unstable pixels from the flats "
+                                         "and darks, and in-paint them with the median of the good ones around; "
+                                         "none: off")
+    zingers: Zingers | None = Field(None, description="replace bright outliers with their local median "
+                                    "(a selective median); none: off")
+    rings: Rings = Field(Rings(method="none"), description="ring (stripe) removal on the sinograms")
+    beam_hardening: BeamHardening = Field(BeamHardening(), description="beam-hardening correction of the line "
+                                          "integrals")
+    deconvolve: Deconvolve = Field(Deconvolve(), description="detector blur removal, on the transmission "
+                                   "before -log")
     rows_per_chunk: int | None = Field(None, ge=1, description="detector rows per chunk")
 
 

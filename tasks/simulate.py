@@ -60,55 +60,66 @@ ANALYTIC = ("sphere", "cylinder", "tube", "torus", "shepp-logan")
 class SimulateParams(Params):
     """Parameters of the simulated scan. Lengths in mm, angles in degrees."""
 
-    phantom: Literal["hand", "industrial", "sphere", "cylinder", "tube", "torus", "shepp-logan"] = "hand"
+    phantom: Literal["hand", "industrial", "sphere", "cylinder", "tube", "torus", "shepp-logan"] = Field(
+        "hand", description="the object scanned: the study's hand, the industrial part, or an analytic phantom")
     shape: tuple[int, int, int] = Field((64, 64, 64), description="the phantom volume [z, y, x] in voxels")
     voxel_size: float = Field(0.15, gt=0, description="mm (the study's PCAT scanner: 0.15)")
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, description="the random seed of the phantom's texture and of every detector effect")
     # phantom options
     n_bones: int = Field(5, ge=4, le=5, description="hand: the number of finger bones")
     gap_voxels: float = Field(1.5, gt=0, le=10, description="hand: closest surface gap of two bones, voxels")
     wall_voxels: float = Field(1.5, gt=0, le=10, description="industrial: the thin wall, voxels")
     material: str = Field("aluminium", description="analytic phantoms' material")
-    radius_mm: float | None = Field(None, gt=0)
-    inner_radius_mm: float | None = Field(None, gt=0)
-    minor_radius_mm: float | None = Field(None, gt=0)
-    length_mm: float | None = Field(None, gt=0)
-    axis: Literal["x", "y", "z"] = "z"
+    radius_mm: float | None = Field(None, gt=0, description="analytic phantoms: the (outer) radius, mm; "
+                                    "default 0.6 of the volume's half-width (torus: 0.5)")
+    inner_radius_mm: float | None = Field(None, gt=0, description="tube: the bore's radius, mm; default 0.4 of "
+                                          "the volume's half-width")
+    minor_radius_mm: float | None = Field(None, gt=0, description="torus: the tube's radius, mm; default 0.2 of "
+                                          "the volume's half-width")
+    length_mm: float | None = Field(None, gt=0, description="cylinder, tube: the length, mm; default 1.4 times "
+                                    "the volume's half-width")
+    axis: Literal["x", "y", "z"] = Field("z", description="cylinder, tube, torus: the body's axis")
     center_mm: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="analytic phantoms' centre [z, y, x]")
     # geometry
-    geometry: Literal["parallel", "fan", "cone"] = "parallel"
+    geometry: Literal["parallel", "fan", "cone"] = Field("parallel", description="the beam")
     angles: int = Field(720, ge=1, le=100000, description="the number of projections")
     arc_deg: float | None = Field(None, gt=0, le=360, description="default 180 (parallel) or 360 (fan, cone)")
-    source_origin_mm: float | None = Field(None, gt=0)
-    origin_detector_mm: float | None = Field(None, ge=0)
+    source_origin_mm: float | None = Field(None, gt=0, description="fan, cone: source to rotation axis, mm; "
+                                           "default from half_fan_deg or half_cone_deg")
+    origin_detector_mm: float | None = Field(None, ge=0, description="fan, cone: rotation axis to detector, mm; "
+                                             "default source_origin_mm")
     half_fan_deg: float = Field(10.0, gt=0, lt=60, description="fan: sets the source distance when it is not given")
     half_cone_deg: float = Field(2.0, gt=0, lt=30, description="cone: sets the source distance when it is not given")
-    n_cols: int | None = Field(None, ge=1)
+    n_cols: int | None = Field(None, ge=1, description="detector columns; default: the volume's width "
+                               "(parallel), or what covers the phantom (fan, cone)")
     n_rows: int | None = Field(None, ge=1, description="cone only; parallel and fan have one row per slice")
     pixel_pitch_mm: tuple[float, float] | None = Field(None, description="[row, col]; default: voxel x magnification")
     center_offset_px: float = Field(0.0, description="rotation-axis offset from the detector centre, columns")
     # spectrum
-    spectrum: Literal["kramers", "mono"] = "kramers"
-    kvp: float = Field(60.0, ge=12, le=150)
-    filter_al_mm: float = Field(2.5, ge=0)
-    filter_cu_mm: float = Field(0.0, ge=0)
+    spectrum: Literal["kramers", "mono"] = Field("kramers", description="'kramers': a polychromatic tube "
+                                                 "spectrum (beam hardening included); 'mono': one energy")
+    kvp: float = Field(60.0, ge=12, le=150, description="kramers: the tube voltage, kV")
+    filter_al_mm: float = Field(2.5, ge=0, description="kramers: aluminium filtration, mm")
+    filter_cu_mm: float = Field(0.0, ge=0, description="kramers: copper filtration, mm")
     energy_kev: float = Field(40.0, ge=10, le=150, description="mono: the beam energy")
-    energy_bin_kev: float = Field(2.0, gt=0, le=20)
+    energy_bin_kev: float = Field(2.0, gt=0, le=20, description="kramers: the width of the spectrum's energy "
+                                  "bins, keV")
     # detector
     photons_per_pixel: float = Field(10000.0, gt=0, description="mean detected photons per open-beam pixel")
-    counts_per_photon: float = Field(1.0, gt=0)
-    noise: bool = True
+    counts_per_photon: float = Field(1.0, gt=0, description="detector counts per detected photon")
+    noise: bool = Field(True, description="Poisson photon noise and read noise; false: the expected counts")
     dark_level: float = Field(100.0, ge=0, description="counts")
     read_noise: float = Field(2.0, ge=0, description="counts, standard deviation")
-    gain_sigma: float = Field(0.01, ge=0, le=0.5)
-    ring_fraction: float = Field(0.002, ge=0, le=1)
-    ring_strength: float = Field(0.03, ge=0, le=0.5)
-    dead_fraction: float = Field(1e-4, ge=0, le=1)
-    hot_fraction: float = Field(1e-4, ge=0, le=1)
-    zinger_fraction: float = Field(1e-4, ge=0, le=1)
+    gain_sigma: float = Field(0.01, ge=0, le=0.5, description="relative standard deviation of the pixels' gain")
+    ring_fraction: float = Field(0.002, ge=0, le=1, description="fraction of pixels whose gain differs between "
+                                 "the flats and the projections (rings)")
+    ring_strength: float = Field(0.03, ge=0, le=0.5, description="relative gain change of those pixels, up or down")
+    dead_fraction: float = Field(1e-4, ge=0, le=1, description="fraction of dead pixels (no counts)")
+    hot_fraction: float = Field(1e-4, ge=0, le=1, description="fraction of hot (saturated) pixels")
+    zinger_fraction: float = Field(1e-4, ge=0, le=1, description="fraction of pixels per frame hit by a zinger")
     zinger_strength: float = Field(0.5, ge=0, le=1, description="a zinger adds up to this fraction of full scale")
-    n_flats: int = Field(10, ge=1)
-    n_darks: int = Field(10, ge=1)
+    n_flats: int = Field(10, ge=1, description="flat (open-beam) frames")
+    n_darks: int = Field(10, ge=1, description="dark (beam-off) frames")
 
     @model_validator(mode="after")
     def _check(self):
