@@ -105,7 +105,7 @@ def key_of(parts: dict[str, Any]) -> str:
 # so it is parsed again; an unchanged file never is. Module files are found
 # from their package's directory, without importing anything.
 
-CODE_CACHE_TAG = "ctflow.code-cache/2"  # 2: lazy_module("...") calls count as imports
+CODE_CACHE_TAG = "ctflow.code-cache/3"  # 2: lazy_module("...") calls count as imports; 3: descriptions are docs
 CODE_CACHE_FILE = "code-versions.json"
 
 
@@ -126,6 +126,26 @@ class _StripDocstrings(ast.NodeTransformer):
     visit_FunctionDef = _strip
     visit_AsyncFunctionDef = _strip
     visit_ClassDef = _strip
+
+    def visit_Call(self, node):
+        """A field's ``description="..."`` is documentation, as a docstring is: it never changes a result."""
+        self.generic_visit(node)
+        node.keywords = [k for k in node.keywords if not (k.arg == "description" and _is_text(k.value))]
+        return node
+
+    def visit_AnnAssign(self, node):
+        """``x: T = Field(d)`` is ``x: T = d`` (and ``Field()`` no default), so adding a description to a
+        plain default changes nothing either."""
+        self.generic_visit(node)
+        v = node.value
+        if (isinstance(v, ast.Call) and isinstance(v.func, ast.Name) and v.func.id == "Field"
+                and not v.keywords and len(v.args) <= 1):
+            node.value = v.args[0] if v.args else None
+        return node
+
+
+def _is_text(node) -> bool:
+    return (isinstance(node, ast.Constant) and isinstance(node.value, str)) or isinstance(node, ast.JoinedStr)
 
 
 def normalised_source(source: str) -> str:

@@ -171,3 +171,24 @@ def test_an_unwritable_cache_directory_is_skipped(package, tmp_path, monkeypatch
     monkeypatch.setenv("CTFLOW_CACHE_DIR", str(blocker / "cache"))
     monkeypatch.setattr(keys, "_CODE_CACHE", keys._CodeCache())
     assert keys.code_version("1", "kvpkg.stage").startswith("1+")
+
+
+def test_field_descriptions_do_not_change_the_code_version():
+    """A parameter's description is documentation: adding or editing one keeps every key; a default does not."""
+    plain = textwrap.dedent('''
+        from pydantic import Field
+        class P:
+            x: int = 6
+            y: int = Field(3, ge=1)
+            z: list = Field(default_factory=list)
+    ''')
+    described = textwrap.dedent('''
+        from pydantic import Field
+        class P:
+            x: int = Field(6, description="six")
+            y: int = Field(3, ge=1, description=f"at least {1}")
+            z: list = Field(default_factory=list, description="items")
+    ''')
+    assert keys.normalised_source(plain) == keys.normalised_source(described)
+    assert keys.normalised_source(plain) != keys.normalised_source(described.replace("Field(6,", "Field(7,"))
+    assert keys.normalised_source(plain) != keys.normalised_source(plain.replace("ge=1", "ge=2"))
