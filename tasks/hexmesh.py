@@ -263,7 +263,8 @@ def low_quality(mesh, *, floor: float) -> str | None:
 
 
 class Smoothing(Params):
-    method: Literal["taubin", "laplace", "none"] = "taubin"
+    method: Literal["taubin", "laplace", "none"] = Field(
+        "taubin", description="'taubin' (keeps the volume), 'laplace' (shrinks) or 'none' (the voxel grid)")
     iterations: int = Field(20, ge=0, le=1000, description="smoothing passes")
 
 
@@ -273,7 +274,7 @@ class HexmeshParams(Params):
     element_size: float | None = Field(None, gt=0, description="template: mm along the spine and around")
     section: Literal["ogrid"] = Field("ogrid", description="template: the cross-section (annulus for tubes)")
     coarsen: int = Field(1, ge=1, le=16, description="voxel: voxels per element edge")
-    smoothing: Smoothing = Smoothing()
+    smoothing: Smoothing = Field(Smoothing(), description="voxel: how the mesh's boundary nodes are smoothed")
     pin: list[str] = Field(default_factory=list, description="voxel: node sets that stay put")
     flat_width: int = Field(8, ge=0, description="voxel: flat faces this many elements wide stay flat")
     min_scaled_jacobian: float = Field(0.3, gt=-1, lt=1, description="the quality floor (scaled Jacobian, in mm)")

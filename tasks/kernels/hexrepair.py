@@ -38,7 +38,6 @@ in mm.
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import csr_matrix
 
 from .hexquality import CORNERS, EDGES, scaled_jacobian
 
@@ -100,6 +99,8 @@ def repair(
     sj = scaled_jacobian(x[hexes]) if len(hexes) else np.zeros(0)
     info = {"below_floor_before": int((sj < floor).sum()), "min_before": float(sj.min()) if sj.size else None,
             "rounds": 0, "moved_nodes": 0, "reset_nodes": 0}
+    from scipy.sparse import csr_matrix
+
     incidence = csr_matrix((np.ones(hexes.size), (hexes.ravel(), np.repeat(np.arange(len(hexes)), 8))),
                            shape=(n, len(hexes)))
     stuck = np.zeros(n, np.int64)
