@@ -8,6 +8,8 @@
     solver = "skfem"            # "skfem" | "calculix" | "both" (solve twice and compare)
     analysis = "static"         # "static" | "modal"
     modes = 6
+    element = "C3D8"            # or "C3D8I": incompatible modes, against shear locking in bending
+    unloaded_parts = "error"    # or "drop": solve without the parts that carry no load
 
     [stages.fe.materials]       # per element set (E, nu in MPa; rho in g/cm³), or from CT density
     default = { E = 17000.0, nu = 0.3 }
@@ -22,7 +24,11 @@ The artifact is a ``result`` mesh (``.vtu``, for ParaView) with point data
 ``displacement`` (mm) and cell data ``stress``, ``strain`` (XX, YY, ZZ, XY, YZ, XZ),
 ``von_mises`` (MPa) and ``youngs_modulus``; modal analysis adds ``mode_<k>``
 point data. The sidecar holds the summary; with ``solver = "both"`` it records
-the relative differences between the solvers. ``ctflow export <stage> x.inp``
+the relative differences between the solvers. Before the solve, every connected
+part must carry load between the fixed and the loaded nodes; after it, the
+stiffness must be finite, positive and above round-off (docs/design/fem-checks.md).
+Parts dropped with ``unloaded_parts = "drop"`` stay in the result mesh, with NaN
+results, and are named in the ``warnings`` of the metrics. ``ctflow export <stage> x.inp``
 writes the CalculiX deck.
 """
 
@@ -37,7 +43,6 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task, paths
 
 from ._lazy import lazy_module
-from .kernels import calculix
 from .kernels.femodel import DensityMapping, FEModelError, Load, Material, parse_materials
 
 fesolve = lazy_module("ctflow.tasks.kernels.fesolve")
@@ -57,16 +62,24 @@ DECK = "calculix/fem.inp"
 
 
 class FemParams(Params):
-    solver: Literal["skfem", "calculix", "both"] = "skfem"
-    analysis: Literal["static", "modal"] = "static"
+    solver: Literal["skfem", "calculix", "both"] = Field(
+        "skfem", description="the built-in solver, CalculiX (ccx), or both (solved twice and compared)")
+    analysis: Literal["static", "modal"] = Field("static", description="linear static, or natural frequencies")
     modes: int = Field(6, ge=1, le=100, description="modal: how many eigenfrequencies")
     materials: dict[str, Material | DensityMapping] = Field(
         default_factory=lambda: {"default": Material(E=17000.0, nu=0.3)},
         description="per element set ('default' for the rest), or 'density' from the CT volume")
-    load: Load = Field(default_factory=Load)
+    load: Load = Field(default_factory=Load, description="boundary conditions: fix, displace, force")
     rtol: float = Field(1e-10, gt=0, lt=1, description="CG's relative residual (built-in solver)")
     timeout: float = Field(600.0, gt=0, description="seconds before ccx is stopped")
     threads: int = Field(1, ge=1, description="ccx's OpenMP threads")
+    element: Literal["C3D8", "C3D8I"] = Field(
+        "C3D8", description="C3D8: the fully integrated trilinear hexahedron; C3D8I: the same with "
+                            "incompatible modes, against shear locking in bending")
+    unloaded_parts: Literal["error", "drop"] = Field(
+        "error", description="static: connected parts that carry no load between the fixed and the loaded "
+                             "nodes (only fixed, or only moved rigidly): 'error' refuses the model naming them, "
+                             "'drop' solves without them (NaN results, named in the warnings)")
 
 
 def _volume_for(ctx: StageContext, density: DensityMapping) -> fesolve.CTVolume:
@@ -105,7 +118,7 @@ def _result_mesh(mesh, result: fesolve.FEResult):
     point_data: dict[str, np.ndarray] = {}
     cell_data: dict[str, list[np.ndarray]] = {}
     model = result.model
-    cell_data["youngs_modulus"] = [model.E]
+    cell_data["youngs_modulus"] = [model.on_mesh(model.E)]
     for k, v in mesh.cell_data.items():
         if len(v) == 1 and len(v[0]) == len(cells):
             cell_data[k] = [np.asarray(v[0])]
@@ -144,14 +157,20 @@ def fem_stage(ctx: StageContext):
     with paths.local_dir(ctx.path / Path(DECK).parent) as workdir:
         try:
             result = fesolve.solve(mesh, materials=p.materials, load=p.load, solver=p.solver, analysis=p.analysis,
-                           modes=p.modes, volume=volume, rtol=p.rtol, timeout=p.timeout, threads=p.threads,
-                           workdir=workdir)
+                                   modes=p.modes, volume=volume, rtol=p.rtol, timeout=p.timeout, threads=p.threads,
+                                   workdir=workdir, element=p.element, unloaded_parts=p.unloaded_parts)
+            # keep the deck (for `ctflow export ... .inp`), not ccx's bulky result files
+            deck = workdir / Path(DECK).name
+            if not deck.exists():
+                fesolve.write_deck(result.model, deck, analysis=p.analysis, modes=p.modes, element=p.element)
+            if p.analysis == "static":  # the FEBio and LS-DYNA decks (`ctflow export ... .feb / .k`)
+                from .kernels import febio, lsdyna
+
+                for rel, write in ((FEB, febio.write_feb), (KEYFILE, lsdyna.write_k)):
+                    with paths.local_dir(ctx.path / Path(rel).parent) as out:
+                        write(result.model, out / Path(rel).name)
         except FEModelError as e:
-            raise ctx.fail(str(e)) from e
-        # keep the deck (for `ctflow export ... .inp`), not ccx's bulky result files
-        deck = workdir / Path(DECK).name
-        if not deck.exists():
-            calculix.write_deck(result.model, deck, analysis=p.analysis, modes=p.modes)
+            raise ctx.fail(str(e), key=e.key) from e
         for f in workdir.iterdir():
             if f.name != deck.name:
                 f.unlink()
@@ -164,7 +183,7 @@ def fem_stage(ctx: StageContext):
     ctx.write_meshes({"result": _result_mesh(mesh, result)}, {"summary": summary, "rows": rows, "deck": DECK},
                      ext=".vtu")
     metrics = {k: v for k, v in summary.items() if not isinstance(v, dict)}
-    metrics["elements"] = int(len(result.model.cells))
+    metrics["elements"] = int(len(result.model.cells))  # those solved
     metrics["nodes"] = int(len(result.model.points))
     return metrics
 
@@ -180,17 +199,42 @@ def export_deck(entry: Path, out: Path) -> list[Path]:
     return [Path(out)]
 
 
+FEB = "febio/fem.feb"
+KEYFILE = "lsdyna/fem.k"
+
+
+def _export_kept(entry: Path, out: Path, rel: str, what: str) -> list[Path]:
+    src = entry / rel
+    if not src.exists():
+        from ctflow.errors import ArtifactError
+
+        raise ArtifactError(f"{entry}: this fem result keeps no {what}; it is written for static analyses")
+    Path(out).write_bytes(src.read_bytes())
+    return [Path(out)]
+
+
+def export_feb(entry: Path, out: Path) -> list[Path]:
+    """``ctflow export <stage> model.feb``: the model as an FEBio 4.0 file (static analyses)."""
+    return _export_kept(entry, out, FEB, "FEBio model")
+
+
+def export_k(entry: Path, out: Path) -> list[Path]:
+    """``ctflow export <stage> model.k``: the model as an LS-DYNA keyword deck (static analyses)."""
+    return _export_kept(entry, out, KEYFILE, "LS-DYNA deck")
+
+
 task = Task(
     name="fem",
-    version="1",
+    version="2",
     params=FemParams,
     inputs={"input": "mesh/hex"},
     output="mesh/fe",
     run=fem_stage,
     libraries=("numpy", "scipy", "scikit-fem", "pyamg", "meshio"),
-    exporters={".inp": export_deck},
+    exporters={".inp": export_deck, ".feb": export_feb, ".k": export_k},
     headline=("stiffness_N_per_mm", "reaction_force_N", "max_von_mises_MPa", "max_displacement_mm"),
-    opens={"ParaView (displacement, stress, von Mises)": "meshes/result.vtu", "CalculiX deck": DECK},
+    opens={"ParaView (displacement, stress, von Mises)": "meshes/result.vtu", "CalculiX deck": DECK,
+           "FEBio model": FEB, "LS-DYNA deck": KEYFILE},
     uses_chunks=False,
     quality_fields=("scaled_jacobian",),  # carried over from the hex mesh
     stress_fields=("von_mises",),

@@ -4,11 +4,14 @@
 CT-density mapping, loads), solves it statically or for its modes, and gives an
 :class:`FEResult` (mm, N, MPa; stiffness in N/mm, frequencies in Hz). With
 ``solver = "both"`` it solves twice and :func:`compare` gives the relative
-differences.
+differences. The model is checked before the solve (:mod:`.femodel`: constraints and
+load paths) and each solver's answer after it (:func:`check_stiffness`): a stiffness
+that is not finite, not positive or at round-off is an :class:`FEModelError`, never a result.
 """
 
 from __future__ import annotations
 
+import inspect
 import shutil
 import tempfile
 import time
@@ -28,9 +31,15 @@ from .femodel import (
     build_model,
     parse_materials,
     reaction_and_stiffness,
+    stiffness_scale,
 )
 
-__all__ = ["CTVolume", "FEResult", "compare", "hexahedra", "solve"]
+__all__ = ["CTVolume", "FEResult", "check_stiffness", "compare", "hexahedra", "solve", "write_deck"]
+
+ELEMENTS = ("C3D8", "C3D8I")
+#: a stiffness below this fraction of E_max·A/L (:func:`~.femodel.stiffness_scale`) is round-off
+STIFFNESS_FLOOR = 1e-9
+SOLVER_NAMES = {"skfem": "the built-in solver", "calculix": "CalculiX"}
 
 
 @dataclass
@@ -62,6 +71,10 @@ class FEResult:
     modes : (k, P, 3), mode shapes scaled to a largest displacement of 1
     cell_fields : ``strain``, ``stress`` (C, 6), ``von_mises`` (C,)
     solver, iterations, residual, seconds
+    element : ``"C3D8"`` or ``"C3D8I"``
+
+    Point and cell arrays are on the mesh given to :func:`solve`; where parts that
+    carry no load were dropped (``unloaded_parts = "drop"``) they are NaN there.
     """
 
     solver: str
@@ -79,19 +92,22 @@ class FEResult:
     other: FEResult | None = None  # with solver="both": CalculiX's result beside the built-in one
     differences: dict[str, float] = field(default_factory=dict)
     model: FEModel | None = None
+    element: str = "C3D8"
 
     @property
     def max_displacement(self) -> float:
-        return float(np.linalg.norm(self.displacement, axis=1).max()) if self.displacement is not None else float("nan")
+        return float(np.nanmax(np.linalg.norm(self.displacement, axis=1))) if self.displacement is not None \
+            else float("nan")
 
     @property
     def max_von_mises(self) -> float:
         vm = self.cell_fields.get("von_mises")
-        return float(vm.max()) if vm is not None and vm.size else float("nan")
+        return float(np.nanmax(vm)) if vm is not None and vm.size else float("nan")
 
     def summary(self) -> dict[str, Any]:
         """The summary row: plain floats and lists, JSON-ready."""
-        out = {"solver": self.solver, "analysis": self.analysis, "seconds": round(self.seconds, 4)}
+        out = {"solver": self.solver, "analysis": self.analysis, "element": self.element,
+               "seconds": round(self.seconds, 4)}
         if self.analysis == "static":
             out.update(reaction_force_N=self.reaction_force, stiffness_N_per_mm=self.stiffness,
                        max_displacement_mm=self.max_displacement, max_von_mises_MPa=self.max_von_mises)
@@ -99,6 +115,12 @@ class FEResult:
             out["frequencies_Hz"] = [float(f) for f in self.frequencies]
         out["iterations"] = self.iterations
         out["residual"] = self.residual
+        dropped = self.model.dropped if self.model is not None else []
+        if dropped:
+            n = self.model.mesh_shape[0] - len(self.model.cells)
+            out["dropped_elements"] = n
+            out["warnings"] = [f"parts that carry no load were left out of the solve ({n} of "
+                               f"{self.model.mesh_shape[0]} elements; their results are NaN): {'; '.join(dropped)}"]
         return out
 
 
@@ -121,7 +143,8 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
           solver: Literal["skfem", "calculix", "both"] = "skfem",
           analysis: Literal["static", "modal"] = "static", modes: int = 6, volume: CTVolume | None = None,
           rtol: float = 1e-10, timeout: float = 600.0, threads: int = 1,
-          workdir: str | Path | None = None) -> FEResult:
+          workdir: str | Path | None = None, element: Literal["C3D8", "C3D8I"] = "C3D8",
+          unloaded_parts: Literal["error", "drop"] = "error") -> FEResult:
     """Solve a hexahedral mesh: linear static or modal, with either solver or both.
 
     Parameters
@@ -141,6 +164,10 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
     rtol : CG's relative residual (built-in solver)
     timeout, threads : for ccx
     workdir : where ccx's files go (a temporary directory if None)
+    element : ``"C3D8"`` (fully integrated trilinear hexahedron) or ``"C3D8I"``
+        (incompatible modes, against shear locking in bending)
+    unloaded_parts : parts that carry no load between the loaded and the fixed nodes:
+        ``"error"`` refuses the model, ``"drop"`` solves without them (their results NaN)
 
     Returns
     -------
@@ -152,8 +179,9 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
     Raises
     ------
     FEModelError
-        An unknown or empty set, an under-constrained model or a floating part
-        (before any solve), or a ccx failure.
+        An unknown or empty set, an under-constrained model, a floating part or one
+        that carries no load (before any solve); a ccx failure; a stiffness that is
+        not finite, not positive or at round-off (after it, :func:`check_stiffness`).
 
     Examples
     --------
@@ -170,6 +198,14 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
         raise FEModelError(f"solver = {solver!r}: pick one of 'skfem', 'calculix', 'both'")
     if analysis not in ("static", "modal"):
         raise FEModelError(f"analysis = {analysis!r}: pick 'static' or 'modal'")
+    if element not in ELEMENTS:
+        raise FEModelError(f"element = {element!r}: pick one of {', '.join(map(repr, ELEMENTS))}", key="element")
+    if solver in ("skfem", "both"):
+        _element_keyword(skfem_solver.solve_modal if analysis == "modal" else skfem_solver.solve_static, element,
+                         f"element = {element!r}: the built-in solver offers C3D8; use solver = 'calculix'")
+    if solver in ("calculix", "both"):
+        _element_keyword(calculix.write_deck, element,
+                         f"element = {element!r}: this CalculiX deck writer offers C3D8 only")
     points, cells, cell_sets = hexahedra(mesh)
     per_set, density = parse_materials(materials)
     E_map = rho_map = None
@@ -184,47 +220,111 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
         nu_map = density.nu
     model = build_model(points, cells, point_sets=dict(mesh.point_sets or {}), cell_sets=cell_sets,
                         materials=materials, load=load, analysis=analysis, element_modulus=E_map,
-                        element_density=rho_map, density_nu=nu_map)
+                        element_density=rho_map, density_nu=nu_map, unloaded_parts=unloaded_parts)
     if solver == "calculix" and calculix.ccx_path() is None or solver == "both" and calculix.ccx_path() is None:
         raise calculix.CalculixError(calculix.NOT_FOUND)
-    geometry = skfem_solver.hex_geometry(points, cells)
+    geometry = skfem_solver.hex_geometry(model.points, model.cells)
     results = []
     if solver in ("skfem", "both"):
-        results.append(_solve_skfem(model, geometry, analysis=analysis, modes=modes, rtol=rtol))
+        results.append(_solve_skfem(model, geometry, analysis=analysis, modes=modes, rtol=rtol, element=element))
     if solver in ("calculix", "both"):
         results.append(_solve_ccx(model, geometry, analysis=analysis, modes=modes, timeout=timeout,
-                                  threads=threads, workdir=workdir))
+                                  threads=threads, workdir=workdir, element=element))
     first = results[0]
     if len(results) == 2:
         first.other = results[1]
         first.solver = "both"
         first.differences = compare(results[0], results[1])
+    for r in results:
+        _on_mesh(r, model)
     return first
 
 
-def _solve_skfem(model, geometry, *, analysis, modes, rtol) -> FEResult:
+def _element_keyword(fn, element: str, refusal: str) -> dict[str, str]:
+    """``{"element": element}`` when ``fn`` takes the keyword; {} for C3D8 when it does not; else refuse."""
+    if "element" in inspect.signature(fn).parameters:
+        return {"element": element}
+    if element == "C3D8":
+        return {}
+    raise FEModelError(refusal, key="element")
+
+
+def write_deck(model: FEModel, path: str | Path, *, analysis: str = "static", modes: int = 6,
+               element: str = "C3D8") -> Path:
+    """The CalculiX deck of ``model`` (:func:`.calculix.write_deck`) with the element asked for."""
+    kw = _element_keyword(calculix.write_deck, element,
+                          f"element = {element!r}: this CalculiX deck writer offers C3D8 only")
+    return calculix.write_deck(model, Path(path), analysis=analysis, modes=modes, **kw)
+
+
+def check_stiffness(model: FEModel, reaction: float, stiffness: float, *, solver: str) -> None:
+    """Raise :class:`FEModelError` unless ``stiffness`` is finite, positive and above round-off.
+
+    The floor is :data:`STIFFNESS_FLOOR` × E_max·A/L (:func:`~.femodel.stiffness_scale`).
+    A load path that no part spans leaves a stiffness of round-off, some 1e-14 of that
+    scale with either solver, and a structure at 1e-9 of the prism E_max·A/L is not one.
+    With a prescribed displacement d this is the reaction floor 1e-9 × E·A·|d|/L.
+    """
+    if model.loaded_set is None:
+        return
+    name = SOLVER_NAMES.get(solver, solver)
+    unit = "mm" if model.load_kind == "displace" else "N"
+    what = (f"reaction {reaction:.4g} N for a {model.load_kind} of {model.load_value:g} {unit} "
+            f"on {model.loaded_set!r} along {'xyz'[model.loaded_axis]}")
+    if not (np.isfinite(stiffness) and np.isfinite(reaction)):
+        raise FEModelError(f"{name}: the stiffness is {stiffness} N/mm ({what}), not a number: "
+                           "the solve failed or the loaded set did not move", key="load")
+    E, area, length = stiffness_scale(model)
+    floor = STIFFNESS_FLOOR * E * area / length
+    if abs(stiffness) < floor:
+        raise FEModelError(
+            f"{name}: the stiffness {stiffness:.3g} N/mm ({what}) is round-off, below {STIFFNESS_FLOOR:g} × E·A/L "
+            f"= {floor:.3g} N/mm (E {E:.4g} MPa, A {area:.4g} mm², L {length:.4g} mm): nothing carries the load "
+            f"from {model.loaded_set!r} to the fixed nodes", key="load")
+    if stiffness <= 0:
+        raise FEModelError(
+            f"{name}: the stiffness {stiffness:.4g} N/mm is not positive ({what}): the loaded set pushes "
+            "along its own motion; check the load's sign and the other prescribed displacements", key="load")
+
+
+def _on_mesh(result: FEResult, model: FEModel) -> None:
+    """Map a result's arrays from the model's elements and nodes to the mesh's (NaN where dropped)."""
+    if model.mesh_cells is None:
+        return
+    result.displacement = model.on_mesh(result.displacement, per="point")
+    result.point_stress = model.on_mesh(result.point_stress, per="point")
+    result.modes = model.on_mesh(result.modes, per="point", axis=1)
+    result.cell_fields = {k: model.on_mesh(v) for k, v in result.cell_fields.items()}
+
+
+def _solve_skfem(model, geometry, *, analysis, modes, rtol, element="C3D8") -> FEResult:
     t0 = time.perf_counter()
+    refusal = f"element = {element!r}: the built-in solver offers C3D8; use solver = 'calculix'"
     if analysis == "modal":
-        sol = skfem_solver.solve_modal(model, modes=modes, geometry=geometry, rtol=rtol)
+        kw = _element_keyword(skfem_solver.solve_modal, element, refusal)
+        sol = skfem_solver.solve_modal(model, modes=modes, geometry=geometry, rtol=rtol, **kw)
         return FEResult(solver="skfem", analysis=analysis, frequencies=sol.frequencies, modes=sol.modes,
-                        seconds=time.perf_counter() - t0, model=model)
-    sol = skfem_solver.solve_static(model, rtol=rtol, geometry=geometry)
+                        seconds=time.perf_counter() - t0, model=model, element=element)
+    kw = _element_keyword(skfem_solver.solve_static, element, refusal)
+    sol = skfem_solver.solve_static(model, rtol=rtol, geometry=geometry, **kw)
     total = float(sol.reaction[model.loaded_dofs()].sum()) if model.loaded_set else None
     reaction, stiffness = reaction_and_stiffness(model, sol.displacement, total)
+    check_stiffness(model, reaction, stiffness, solver="skfem")
     fields = skfem_solver.element_fields(geometry, sol.displacement, E=model.E, nu=model.nu)
     return FEResult(solver="skfem", analysis=analysis, reaction_force=reaction, stiffness=stiffness,
                     displacement=sol.displacement, cell_fields=fields, iterations=sol.iterations,
-                    residual=sol.residual, seconds=time.perf_counter() - t0, model=model)
+                    residual=sol.residual, seconds=time.perf_counter() - t0, model=model, element=element)
 
 
-def _solve_ccx(model, geometry, *, analysis, modes, timeout, threads, workdir) -> FEResult:
+def _solve_ccx(model, geometry, *, analysis, modes, timeout, threads, workdir, element="C3D8") -> FEResult:
     t0 = time.perf_counter()
     tmp = None
     if workdir is None:
         tmp = tempfile.mkdtemp(prefix="ctflow-ccx-")
         workdir = tmp
     try:
-        deck = calculix.write_deck(model, Path(workdir) / f"{calculix.JOB}.inp", analysis=analysis, modes=modes)
+        deck = write_deck(model, Path(workdir) / f"{calculix.JOB}.inp", analysis=analysis, modes=modes,
+                          element=element)
         out = calculix.run_ccx(deck, timeout=timeout, threads=threads)
     finally:
         if tmp is not None:
@@ -235,17 +335,18 @@ def _solve_ccx(model, geometry, *, analysis, modes, timeout, threads, workdir) -
             peak = np.abs(shapes).reshape(len(shapes), -1).max(axis=1)
             shapes = shapes / np.where(peak > 0, peak, 1.0)[:, None, None]
         return FEResult(solver="calculix", analysis=analysis, frequencies=out.frequencies, modes=shapes,
-                        seconds=time.perf_counter() - t0, model=model)
+                        seconds=time.perf_counter() - t0, model=model, element=element)
     if out.displacement is None:
         raise calculix.CalculixError("ccx wrote no displacements (DISP) into its .frd file")
     total = float(out.reaction[model.loaded_axis]) if out.reaction is not None else None
     if model.load_kind == "displace" and total is None:
         raise calculix.CalculixError("ccx wrote no reaction totals into its .dat file")
     reaction, stiffness = reaction_and_stiffness(model, out.displacement, total)
+    check_stiffness(model, reaction, stiffness, solver="calculix")
     fields = skfem_solver.element_fields(geometry, out.displacement, E=model.E, nu=model.nu)
     return FEResult(solver="calculix", analysis=analysis, reaction_force=reaction, stiffness=stiffness,
                     displacement=out.displacement, cell_fields=fields, point_stress=out.stress,
-                    seconds=time.perf_counter() - t0, model=model)
+                    seconds=time.perf_counter() - t0, model=model, element=element)
 
 
 def compare(a: FEResult, b: FEResult) -> dict[str, float]:
