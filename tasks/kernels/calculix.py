@@ -3,7 +3,8 @@
 The deck is written here rather than through meshio's Abaqus writer, which ccx
 does not accept as is (it names hexahedra ``C3D8RH`` and writes coordinates wider
 than ccx's 20-character fields). Elements are ``C3D8`` (full integration, the
-same element as the built-in solver's), whose node order is VTK's. Nodes and
+same element as the built-in solver's) or ``C3D8I`` (incompatible modes, free of
+shear locking in bending); both have VTK's node order. Nodes and
 elements are numbered from 1 in mesh order. Elements of equal (E, ν, ρ) share
 one material; densities are written in t/mm³, consistent with mm, N and MPa.
 """
@@ -23,6 +24,7 @@ import numpy as np
 from .femodel import G_PER_CM3_TO_T_PER_MM3, FEModel, FEModelError
 
 JOB = "fem"
+ELEMENTS = ("C3D8", "C3D8I")
 NOT_FOUND = "ccx not found: install Debian's calculix-ccx (make install does it as root)"
 
 
@@ -45,7 +47,8 @@ def _id_lines(ids: np.ndarray, per_line: int = 16) -> str:
     return "\n".join(rows) + "\n"
 
 
-def write_deck(model: FEModel, path: Path, *, analysis: str = "static", modes: int = 6) -> Path:
+def write_deck(model: FEModel, path: Path, *, analysis: str = "static", modes: int = 6,
+               element: str = "C3D8") -> Path:
     """Write ``model`` as a CalculiX input deck.
 
     Parameters
@@ -54,19 +57,22 @@ def write_deck(model: FEModel, path: Path, *, analysis: str = "static", modes: i
     path : the ``.inp`` file to write
     analysis : ``"static"`` (one linear ``*STATIC`` step) or ``"modal"`` (``*FREQUENCY``)
     modes : how many eigenfrequencies, for modal analysis
+    element : ccx's hexahedron, ``"C3D8"`` (full integration) or ``"C3D8I"`` (incompatible modes)
 
     Returns
     -------
     path
     """
+    if element not in ELEMENTS:
+        raise FEModelError(f"element = {element!r}: pick one of {', '.join(ELEMENTS)}")
     path = Path(path)
     pts = model.points
     n = len(pts)
-    out: list[str] = ["*HEADING\nctflow fem: linear elastic C3D8 model (mm, N, MPa, t)\n"]
+    out: list[str] = [f"*HEADING\nctflow fem: linear elastic {element} model (mm, N, MPa, t)\n"]
     out.append("*NODE, NSET=NALL\n")
     ids = np.arange(1, n + 1)
     out.append("".join(f"{i:d}, {x:.12e}, {y:.12e}, {z:.12e}\n" for i, (x, y, z) in zip(ids, pts, strict=True)))
-    out.append("*ELEMENT, TYPE=C3D8, ELSET=EALL\n")
+    out.append(f"*ELEMENT, TYPE={element}, ELSET=EALL\n")
     conn = model.cells + 1
     eids = np.arange(1, len(conn) + 1)
     out.append("".join(f"{e:d}, " + ", ".join(map(str, c)) + "\n" for e, c in zip(eids, conn.tolist(), strict=True)))
