@@ -1,12 +1,17 @@
 """Bonemat-style CT-density materials: grey value -> density -> Young's modulus.
 
-Each element's grey value is the mean of the reconstructed volume, trilinearly
-interpolated at the element's 2×2×2 Gauss points (an approximation of the
-element-volume integral that Bonemat takes). A calibration (piecewise linear in
+Each element's grey value is the volume average of the reconstructed volume,
+trilinearly interpolated at the element's 2×2×2 Gauss points and weighted by
+the Jacobian's determinant there (exact for trilinear fields on any trilinear
+hexahedron). This is Bonemat's V2 (py_bonemat_abaqus's ``integration = HU``):
+the grey value is averaged, then mapped to E. Bonemat V3 maps each sample to E
+and averages that; with a convex power law it comes out higher (2–3 % on a
+CT with sharp features, see ``docs/design/fem-verification.md``). A calibration (piecewise linear in
 the grey value) gives the apparent density ρ in g/cm³, and the power law
 E = a·ρ^b the modulus in MPa. Moduli are then grouped into ``bins`` levels
-(Bonemat's "gap"), so that a CalculiX deck has a bounded number of materials
-and both solvers see the same values.
+(Bonemat's "gap"), and each element's density takes its level's mean too, so
+that a deck (CalculiX, FEBio, LS-DYNA) has at most ``bins`` materials and both
+solvers see the same values.
 """
 
 from __future__ import annotations
@@ -28,6 +33,18 @@ def gauss_points(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
     return np.einsum("qa,cai->cqi", N, points[cells])
 
 
+def gauss_jacobians(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """det J of trilinear hexahedra at their 2×2×2 Gauss points: (C, 8), mm³ per reference volume."""
+    g = np.array(np.meshgrid(GAUSS, GAUSS, GAUSS, indexing="ij")).reshape(3, -1).T  # (8, 3)
+    factors = 1 + g[:, None, :] * CORNERS[None, :, :]  # (8 gauss, 8 nodes, 3)
+    dN = np.empty_like(factors)
+    for k in range(3):
+        others = [j for j in range(3) if j != k]
+        dN[..., k] = CORNERS[None, :, k] * factors[..., others[0]] * factors[..., others[1]] / 8.0
+    J = np.einsum("qak,cai->cqik", dN, points[cells])  # (C, 8, 3, 3)
+    return np.linalg.det(J)
+
+
 def element_grey_values(volume: np.ndarray, points: np.ndarray, cells: np.ndarray, *,
                         spacing: Sequence[float], origin: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
     """Mean grey value of the volume in each hexahedron.
@@ -42,8 +59,8 @@ def element_grey_values(volume: np.ndarray, points: np.ndarray, cells: np.ndarra
 
     Returns
     -------
-    (C,) ndarray: the Gauss-point average of trilinear samples (edge voxels repeat
-    beyond the volume).
+    (C,) ndarray: the Gauss-point average of trilinear samples weighted by det J,
+    the element's volume average (edge voxels repeat beyond the volume).
     """
     from scipy.ndimage import map_coordinates
 
@@ -53,7 +70,8 @@ def element_grey_values(volume: np.ndarray, points: np.ndarray, cells: np.ndarra
     hi = np.minimum(np.ceil(zyx.max(axis=0)).astype(int) + 2, np.asarray(volume.shape))
     sub = np.asarray(volume[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], dtype=float)  # read the mesh's box only
     samples = map_coordinates(sub, (zyx - lo).T, order=1, mode="nearest")
-    return samples.reshape(len(cells), -1).mean(axis=1)
+    weights = np.abs(gauss_jacobians(np.asarray(points, float), np.asarray(cells)))
+    return np.average(samples.reshape(len(cells), -1), axis=1, weights=weights)
 
 
 def density_from_grey(grey: np.ndarray, calibration: Sequence[Sequence[float]], *,
@@ -77,16 +95,26 @@ def power_law_modulus(rho: np.ndarray, *, a: float, b: float, E_min: float = 1.0
     return np.maximum(a * np.power(rho, b), E_min)
 
 
+def bin_index(E: np.ndarray, *, bins: int) -> np.ndarray | None:
+    """Each modulus's level among ``bins`` equal-width levels from E.min() to E.max() (None: no binning)."""
+    if bins <= 0 or E.size == 0 or np.ptp(E) == 0:
+        return None
+    edges = np.linspace(E.min(), E.max(), bins + 1)
+    return np.clip(np.searchsorted(edges, E, side="right") - 1, 0, bins - 1)
+
+
+def bin_means(values: np.ndarray, idx: np.ndarray | None, *, bins: int) -> np.ndarray:
+    """Each element's value replaced by the mean of its level's (``idx`` from :func:`bin_index`)."""
+    if idx is None:
+        return values.copy()
+    sums = np.bincount(idx, weights=values, minlength=bins)
+    counts = np.bincount(idx, minlength=bins)
+    return (sums / np.maximum(counts, 1))[idx]
+
+
 def bin_moduli(E: np.ndarray, *, bins: int) -> np.ndarray:
     """Group moduli into ``bins`` equal-width levels; each element takes its level's mean."""
-    if bins <= 0 or E.size == 0 or np.ptp(E) == 0:
-        return E.copy()
-    edges = np.linspace(E.min(), E.max(), bins + 1)
-    idx = np.clip(np.searchsorted(edges, E, side="right") - 1, 0, bins - 1)
-    sums = np.bincount(idx, weights=E, minlength=bins)
-    counts = np.bincount(idx, minlength=bins)
-    means = sums / np.maximum(counts, 1)
-    return means[idx]
+    return bin_means(E, bin_index(E, bins=bins), bins=bins)
 
 
 def map_density(volume: np.ndarray, points: np.ndarray, cells: np.ndarray, *, spacing: Sequence[float],
@@ -95,5 +123,7 @@ def map_density(volume: np.ndarray, points: np.ndarray, cells: np.ndarray, *, sp
     """Element-wise (grey value, density g/cm³, E MPa) from a CT volume: see the module docstring."""
     grey = element_grey_values(volume, points, cells, spacing=spacing, origin=origin)
     rho = density_from_grey(grey, calibration, rho_min=rho_min)
-    E = bin_moduli(power_law_modulus(rho, a=a, b=b, E_min=E_min), bins=bins)
-    return grey, rho, E
+    E = power_law_modulus(rho, a=a, b=b, E_min=E_min)
+    # the density takes the modulus's level too, so that a deck has at most ``bins`` materials
+    idx = bin_index(E, bins=bins)
+    return grey, bin_means(rho, idx, bins=bins), bin_means(E, idx, bins=bins)
