@@ -29,7 +29,8 @@ part must carry load between the fixed and the loaded nodes; after it, the
 stiffness must be finite, positive and above round-off (docs/design/fem-checks.md).
 Parts dropped with ``unloaded_parts = "drop"`` stay in the result mesh, with NaN
 results, and are named in the ``warnings`` of the metrics. ``ctflow export <stage> x.inp``
-writes the CalculiX deck.
+(or ``x.feb``, ``x.k``) writes the CalculiX, FEBio 4.0 or LS-DYNA deck (the last two for
+static analyses; docs/design/fem-decks.md).
 """
 
 from __future__ import annotations
