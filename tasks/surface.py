@@ -24,6 +24,19 @@ triangle surface per label:
    from step to step; a label may also be given an expected genus. A failed
    check is a :class:`SurfaceCheckError` naming the label.
 
+``method = "contours"`` (for thick slices) replaces step 1: each slice's
+contours are linked into a surface by shape-based interpolation (per-slice
+signed distances, interpolated along z onto near-isotropic fine slices, whose
+zero crossing is triangulated), so that the surface passes through every
+slice's contours instead of stepping half a slice between them; see
+:mod:`~ctflow.tasks.kernels.contours`. ``interpolate_slices = true`` first
+interpolates the labels themselves to near-isotropic voxels
+(:func:`~ctflow.tasks.kernels.slice_interpolation.interpolate_labels`), for
+either method. Both run on the whole volume in one task, and both give the
+same artifact (and steps 2-4). Where linking the slices changed a label's
+Euler number from the input voxels', the sidecar and the metrics carry a
+warning.
+
 Coordinate convention (the ``hexmesh`` stage relies on it)
     Mesh points are in millimetres, in ``(x, y, z)`` order. Voxel
     ``labels[iz, iy, ix]`` is centred at::
@@ -67,6 +80,7 @@ from .kernels import smoothing as meshlab
 from .kernels.surfacing import SurfaceCheckError, finish_surface
 
 marching = lazy_module("ctflow.tasks.kernels.marching")
+contours = lazy_module("ctflow.tasks.kernels.contours")
 
 METHODS = ("taubin", "laplacian", "feature-preserving", "none")
 
@@ -76,7 +90,9 @@ class Smoothing(Params):
 
     model_config = ConfigDict(populate_by_name=True)
 
-    method: Literal["taubin", "laplacian", "feature-preserving", "none"] = "taubin"
+    method: Literal["taubin", "laplacian", "feature-preserving", "none"] = Field(
+        "taubin", description="taubin (keeps the volume), laplacian (shrinks), feature-preserving "
+                              "(keeps edges sharper than feature_angle) or none")
     iterations: int = Field(20, ge=0, le=1000, description="smoothing steps")
     lambda_: float = Field(0.5, alias="lambda", gt=0, lt=1, description="Taubin's shrink factor")
     mu: float = Field(-0.51, lt=0, gt=-1, description="Taubin's inflate factor; |mu| > lambda")
@@ -85,7 +101,14 @@ class Smoothing(Params):
 class SurfaceParams(Params):
     labels: Literal["all", "objects"] | list[int] = Field(
         "all", description='"all" (every label >= 1), "objects" (>= 2) or a list of label ids')
-    smoothing: Smoothing = Field(default_factory=Smoothing)
+    method: Literal["marching-cubes", "contours"] = Field(
+        "marching-cubes", description='"marching-cubes" (chunked, on the voxels) or "contours" (each '
+                                      "slice's contours linked by shape-based interpolation; for thick slices)")
+    interpolate_slices: bool = Field(
+        False, description="shape-based interpolation of the labels to near-isotropic voxels (per-slice "
+                           "signed distances along z) before either method; for slices thicker than the pixels")
+    smoothing: Smoothing = Field(default_factory=Smoothing,
+                                 description="how the raw surface is smoothed: a method name or a table")
     feature_angle: float = Field(60.0, gt=0, lt=180, description="degrees; feature-preserving only")
     decimate: float = Field(0.7, ge=0, lt=1, description="fraction of the vertices removed")
     genus: dict[int, int] = Field(default_factory=dict, description="expected genus per label")
@@ -146,6 +169,8 @@ def extract_surfaces(
     decimate: float = 0.7,
     feature_angle: float = 60.0,
     ids: Literal["all", "objects"] | Sequence[int] = "all",
+    method: Literal["marching-cubes", "contours"] = "marching-cubes",
+    interpolate_slices: bool = False,
     chunks: Sequence[int] | None = None,
     genus: Mapping[int, int] | None = None,
     truth: Mapping[int, Mapping[str, Any]] | None = None,
@@ -168,6 +193,11 @@ def extract_surfaces(
         Degrees, for ``feature-preserving``.
     ids : "all", "objects" or sequence of int
         Which labels (see the module docstring).
+    method : "marching-cubes" or "contours"
+        See the module docstring and :mod:`ctflow.tasks.kernels.contours`.
+    interpolate_slices : bool
+        Shape-based interpolation to near-isotropic voxels first
+        (:func:`ctflow.tasks.kernels.slice_interpolation.interpolate_labels`).
     chunks : (3,) ints, optional
         Extract chunk by chunk with this chunk shape (the result is the same).
     genus : mapping, optional
@@ -196,11 +226,12 @@ def extract_surfaces(
         raise ValueError(f"labels must be a (Z, Y, X) array; got shape {labels.shape}")
     params = SurfaceParams(labels=ids if isinstance(ids, str) else list(ids), smoothing=smoothing,
                            feature_angle=feature_angle, decimate=decimate, genus=dict(genus or {}),
-                           truth={int(k): dict(v) for k, v in (truth or {}).items()})
+                           truth={int(k): dict(v) for k, v in (truth or {}).items()}, method=method,
+                           interpolate_slices=interpolate_slices)
     wanted = None if isinstance(params.labels, str) else params.labels
-    results = [marching.extract_block(labels[reg], pad=pad, offset=off, labels=wanted)
-               for reg, pad, off in marching.block_regions(labels.shape, _chunks(labels.shape, chunks))]
-    welded = marching.merge_block_results(results, labels=wanted)
+    welded, spacing, origin, input_euler = contours.raw_surfaces(
+        labels, spacing=spacing, origin=origin, method=params.method,
+        interpolate_slices=params.interpolate_slices, ids=wanted, chunks=_chunks(labels.shape, chunks))
     selected = _check_selection(params, welded, "extract_surfaces")
     out = {}
     for lab in selected:
@@ -211,8 +242,20 @@ def extract_surfaces(
                                        truth=params.truth.get(lab))
         out[lab] = meshio.Mesh(pts, [("triangle", tri)])
         if report is not None:
-            report[lab] = rep
+            report[lab] = _topology_note(rep, input_euler.get(lab))
     return out
+
+
+def _topology_note(rep: dict[str, Any], input_euler: int | None) -> dict[str, Any]:
+    """Record the input voxels' Euler number and warn when linking slices changed it."""
+    if input_euler is None:
+        return rep
+    rep["input_voxel_euler"] = int(input_euler)
+    if int(input_euler) != rep["voxel_euler"]:
+        rep.setdefault("warnings", []).append(
+            f"linking the slices changed the object's Euler number from {input_euler} (the input voxels, "
+            f"6-connected) to {rep['voxel_euler']}: contours in consecutive slices joined or parted")
+    return rep
 
 
 def _check_selection(params: SurfaceParams, welded: Mapping[int, Any], where: str) -> list[int]:
@@ -278,16 +321,24 @@ def surface_stage(ctx: StageContext) -> dict[str, Any]:
     # blocks of whole stored chunks, at least MIN_BLOCK a side; each task reads
     # its block from the store itself
     source = str(inp.path / artifacts.ZARR_DIR / name)
-    blocks = marching.surface_tasks(source, arr.shape, marching.block_chunks(arr.shape, arr.chunks),
-                                    labels=wanted)
-    welded = marching.merge_block_results(ctx.compute(blocks, label="chunks"), labels=wanted)
+    input_euler: dict[int, int] = {}
+    grid_spacing, grid_origin = spacing, origin  # the surfaces' grid: finer in z after interpolation
+    if p.method == "marching-cubes" and not p.interpolate_slices:
+        blocks = marching.surface_tasks(source, arr.shape, marching.block_chunks(arr.shape, arr.chunks),
+                                        labels=wanted)
+        welded = marching.merge_block_results(ctx.compute(blocks, label="chunks"), labels=wanted)
+    else:  # the whole volume in one task: slices are linked along z
+        job = delayed(contours.stored_raw_surfaces, pure=True)(
+            source, spacing=spacing, origin=origin, method=p.method,
+            interpolate_slices=p.interpolate_slices, ids="objects" if p.labels == "objects" else wanted)
+        (welded, grid_spacing, grid_origin, input_euler), = ctx.compute([job], label=p.method)
     selected = _check_selection(p, welded, f"stage {ctx.stage!r}")
     truth = {**_upstream_truth(inp), **p.truth}
     jobs = []
     for lab in selected:
         v, f, n, e = welded[lab]
         jobs.append(delayed(finish_surface, pure=True)(
-            lab, v, f, n, e, spacing=spacing, origin=origin, smoothing=p.smoothing,
+            lab, v, f, n, e, spacing=grid_spacing, origin=grid_origin, smoothing=p.smoothing,
             feature_angle=p.feature_angle, decimate=p.decimate, expect_genus=p.genus.get(lab),
             truth=truth.get(lab)))
     del welded
@@ -300,12 +351,14 @@ def surface_stage(ctx: StageContext) -> dict[str, Any]:
     meshes, per_label = {}, {}
     for lab, (pts, tri, rep) in zip(selected, finished, strict=True):
         meshes[f"label-{lab}"] = meshio.Mesh(pts, [("triangle", tri)])
-        per_label[str(lab)] = rep
+        per_label[str(lab)] = _topology_note(rep, input_euler.get(lab))
+    warnings = [f"label {lab}: {w}" for lab, r in per_label.items() for w in r.get("warnings", [])]
     sidecar = {
         "convention": "points in mm, (x, y, z) = origin + spacing * (ix, iy, iz); outward normals",
         "spacing_mm": spacing, "origin_mm": origin,
         "smoothing": p.smoothing.model_dump(by_alias=True), "feature_angle": p.feature_angle,
-        "decimate": p.decimate, "labels": per_label,
+        "decimate": p.decimate, "method": p.method, "interpolate_slices": p.interpolate_slices,
+        "grid_spacing_mm": grid_spacing, "labels": per_label,
     }
     ctx.write_meshes(meshes, sidecar)
     return {
@@ -313,6 +366,7 @@ def surface_stage(ctx: StageContext) -> dict[str, Any]:
         "vertices": int(sum(r["vertices"] for r in per_label.values())),
         "faces": int(sum(r["faces"] for r in per_label.values())),
         "vertices_raw": int(sum(r["vertices_raw"] for r in per_label.values())),
+        **({"warnings": warnings} if warnings else {}),
     }
 
 
@@ -326,6 +380,6 @@ task = Task(
     libraries=("numpy", "scipy", "scikit-image", "numba", "meshio", "pymeshlab"),
     headline=("labels", "faces"),
     uses_chunks=False,
-    description="one closed, checked triangle surface per label: chunked marching cubes, "
-                "smoothing, decimation",
+    description="one closed, checked triangle surface per label: chunked marching cubes (or "
+                "slice contours linked by shape-based interpolation), smoothing, decimation",
 )
