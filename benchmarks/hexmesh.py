@@ -3,6 +3,14 @@
 Run: ``.venv/bin/python benchmarks/hexmesh.py``. automesh (Sandia's voxel mesher,
 ``pip install automesh==0.3.1``) is a benchmark peer only, never imported by ctflow;
 without it its rows are skipped. Prints one table; takes well under 5 minutes on 2 cores.
+
+``--volume``: the template mesh's volume against the voxels' own (count x voxel
+volume) and against pi R^2 L, on voxel cylinders R 8, 10, 12, 16 (L = 40) at
+element sizes 1, 1.5, 2, 3 voxels, spacing 1 and 0.5 mm, fitted to the raw
+marching-cubes surface and to the surface stage's default one (Taubin x20,
+cleaned, 70 % decimated); then a cylinder along x, anisotropic spacing, a
+taper, a bend, a tube and a capsule (rounded ends) against their voxels.
+About 3 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -144,7 +152,7 @@ def main():
     industrial(96)
     # template method
     print()
-    print(f"{'template phantom':42s} {'elements':>9s} {'time s':>7s} {'min SJ':>7s} {'dV %':>7s}")
+    print(f"{'template phantom':42s} {'elements':>9s} {'time s':>7s} {'min SJ':>7s} {'dV vox %':>9s}")
     for name, (r, ri, ln, bend, sp, h) in {
         "cylinder R 10 vox, L 30": (10, 0, 30, 0.0, 1.0, 1.2),
         "tube R 10/5 vox, L 30": (10, 5, 30, 0.0, 1.0, 1.2),
@@ -157,11 +165,101 @@ def main():
         m = hm.template_mesh(lab, (v, f), spacing=(sp, sp, sp), label=2, element_size=h)
         dt = time.perf_counter() - t
         hx = m.cells_dict["hexahedron"]
-        ref = np.pi * (r * r - ri * ri) * ln * sp ** 3 if bend == 0 else (lab == 2).sum() * sp ** 3
+        ref = (lab == 2).sum() * sp ** 3  # the voxels' own volume (a voxel disc is not pi R^2)
         vol = hq.hex_volume(m.points[hx]).sum()
         print(f"{name:42s} {len(hx):9d} {dt:7.2f} {m.cell_data['scaled_jacobian'][0].min():7.3f} "
-              f"{(vol - ref) / ref * 100:7.3f}")
+              f"{(vol - ref) / ref * 100:9.3f}")
+
+
+def _shaft(radius, length, *, pad=3, taper_to=None, bend=0.0, inner=0, rounded=False, axis="z"):
+    """Voxel labels 0/2 of a z-aligned shaft: cylinder, taper, bend, tube or capsule; ``axis="x"`` turns it."""
+    r_max = max(radius, taper_to or 0)
+    n = 2 * r_max + 2 * pad + 2 * int(np.ceil(bend))
+    nz = length + 2 * pad + (2 * radius if rounded else 0)
+    z, y, x = np.mgrid[:nz, :n, :n].astype(float)
+    z0 = pad + (radius if rounded else 0)
+    r = radius if taper_to is None else radius + (taper_to - radius) * (z - z0) / length
+    cx = (n - 1) / 2 + bend * np.sin(np.pi * (z - z0) / length)
+    zc = np.clip(z, z0, z0 + length) if rounded else z
+    d2 = (x - cx) ** 2 + (y - (n - 1) / 2) ** 2 + (z - zc) ** 2
+    inside = (d2 <= r * r) & (d2 >= inner ** 2)
+    if not rounded:
+        inside &= (z >= z0) & (z < z0 + length)
+    lab = np.where(inside, 2, 0).astype(np.uint32)
+    return np.ascontiguousarray(lab.transpose(2, 1, 0)) if axis == "x" else lab
+
+
+def _surface(lab, spacing, kind, euler):
+    """The label's surface, mm (x, y, z): raw marching cubes, or the surface stage's defaults on it."""
+    from ctflow.tasks.kernels import smoothing
+
+    v, f, _, _ = marching_cubes(np.pad((lab == 2).astype(np.float32), 1), 0.5)
+    v = (v - 1)[:, ::-1] * np.asarray(spacing, float)[::-1]
+    if kind == "stage":
+        v, f = smoothing.smooth(v, f, method="taubin", iterations=20)
+        v, f = smoothing.clean(v, f)
+        v, f = smoothing.decimate(v, f, fraction=0.7, euler=euler)
+    return v, f
+
+
+def _template_volume(lab, spacing, kind, h, *, euler=2):
+    """(volume mm^3, min SJ, elements) of one template mesh of label 2 at element size ``h`` voxels."""
+    v, f = _surface(lab, spacing, kind, euler)
+    m = hm.template_mesh(lab, (v, f), spacing=spacing, label=2, element_size=h * max(spacing))
+    hx = m.cells_dict["hexahedron"]
+    vol = hq.hex_volume(m.points[hx]).sum()
+    return vol, float(m.cell_data["scaled_jacobian"][0].min()), len(hx)
+
+
+def volume(sizes=(1.0, 1.5, 2.0, 3.0)):
+    """The template's volume bar: within 0.5 % of the voxels' volume, min SJ >= 0.5."""
+    head = "".join(f" {'h ' + format(h, 'g'):>16s}" for h in sizes)
+    print("template volume, % of the voxels' volume (min scaled Jacobian); elements h in voxels")
+    print(f"{'shape':30s} {'spacing mm':>12s} {'surface':>8s} {'vs pi R2 L':>10s}{head}")
+    worst, worst_sj = 0.0, 1.0
+    rows = [(f"cylinder R {r}, L 40", _shaft(r, 40), np.pi * r * r * 40) for r in (8, 10, 12, 16)]
+    for name, lab, analytic in rows:
+        for sp in ((1.0,) * 3, (0.5,) * 3):
+            for kind in ("marching", "stage"):
+                cells, nvox = [], (lab == 2).sum() * np.prod(sp)
+                for h in sizes:
+                    vol, sj, _ = _template_volume(lab, sp, kind, h)
+                    err = (vol / nvox - 1) * 100
+                    worst, worst_sj = max(worst, abs(err)), min(worst_sj, sj)
+                    cells.append(f" {err:+8.3f} ({sj:.2f})")
+                ana = (nvox / (analytic * np.prod(sp)) - 1) * 100
+                print(f"{name:30s} {sp[0]:12g} {kind:>8s} {ana:+9.2f}%{''.join(cells)}", flush=True)
+    print(f"worst |dV| over the cylinders {worst:.3f} % of the voxels' volume, min SJ {worst_sj:.3f} "
+          "(bar: 0.5 %, 0.5); 'vs pi R2 L': the voxels' own volume against the analytic one")
+    others = [
+        ("cylinder R 10 along x", _shaft(10, 40, axis="x"), (1.0, 1.0, 1.0)),
+        ("cylinder R 10, anisotropic", _shaft(10, 40), (1.0, 0.7, 0.7)),
+        ("taper R 12 -> 8, L 40", _shaft(12, 40, taper_to=8), (1.0, 1.0, 1.0)),
+        ("bent R 10, L 50, sway 5", _shaft(10, 50, bend=5.0), (1.0, 1.0, 1.0)),
+        ("tube R 10/5, L 40", _shaft(10, 40, inner=5), (1.0, 1.0, 1.0)),
+        ("capsule R 10, L 30 (caps)", _shaft(10, 30, rounded=True), (1.0, 1.0, 1.0)),
+    ]
+    print()
+    print(f"{'shape':30s} {'spacing mm':>12s} {'surface':>8s} {'':>10s}{head}")
+    for name, lab, sp in others:
+        cells, nvox = [], (lab == 2).sum() * np.prod(sp)
+        for h in sizes:
+            try:
+                vol, sj, _ = _template_volume(lab, sp, "stage", h, euler=0 if "tube" in name else 2)
+                cells.append(f" {(vol / nvox - 1) * 100:+8.3f} ({sj:.2f})")
+            except hm.HexmeshError as e:
+                cells.append(f" {'refused':>15s}")
+                print(f"  {name}, h {h}: {e}")
+        print(f"{name:30s} {'/'.join(format(s, 'g') for s in sp):>12s} {'stage':>8s} {'':>10s}{''.join(cells)}",
+              flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--volume", action="store_true", help="only the template's volume table")
+    if ap.parse_args().volume:
+        volume()
+    else:
+        main()

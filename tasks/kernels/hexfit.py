@@ -48,6 +48,9 @@ def closest_point_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.n
     return out
 
 
+LARGE_TRIANGLE = 4.0  # triangles wider than this many median radii are searched apart
+
+
 class TriangleSurface:
     """A triangle surface ready for closest-point queries.
 
@@ -66,16 +69,26 @@ class TriangleSurface:
             raise ValueError(f"faces must be a non-empty (F, 3) array; got {self.faces.shape}")
         tri = self.verts[self.faces]
         self._tri = tri
-        self._tree = cKDTree(tri.mean(axis=1))
-        # the largest triangle "radius" bounds how far a closer triangle's centroid may be
-        self._rmax = float(np.linalg.norm(tri - tri.mean(axis=1, keepdims=True), axis=2).max())
+        centroids = tri.mean(axis=1)
+        self._tree = cKDTree(centroids)
+        # a triangle's "radius" bounds how far the centroid of a closer triangle may be. A decimated
+        # surface fans a few long slivers across its flat faces; they would widen every search, so
+        # those above LARGE_TRIANGLE median radii are checked apart (see :meth:`_closest_large`)
+        radius = np.linalg.norm(tri - centroids[:, None], axis=2).max(axis=1)
+        large = radius > LARGE_TRIANGLE * np.median(radius)
+        self._large = np.nonzero(large)[0]
+        self._rmax = float(radius[~large].max()) if (~large).any() else float(radius.max())
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(normal, axis=1, keepdims=True)
+        self._normal = np.divide(normal, norm, out=np.zeros_like(normal), where=norm > 0)
+        self._centroid, self._radius = centroids, radius
 
     def closest_points(self, points: np.ndarray, *, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
         """Closest points on the surface ``(P, 3)`` and their distances ``(P,)``."""
         p = np.asarray(points, float)
         out, best = self._closest(p, min(k, len(self.faces)))
-        # exact: a closer triangle has its centroid within best + rmax; where the k candidates do
-        # not cover that ball (large or sliver triangles of a decimated surface), look wider
+        # exact: a closer triangle that is not large has its centroid within best + rmax; where the
+        # k candidates do not cover that ball, look wider (the large triangles are checked apart)
         k = min(k, len(self.faces))
         dk, _ = self._tree.query(p, k=k)
         need = np.nonzero(dk.reshape(len(p), -1)[:, -1] < best + self._rmax)[0] if k < len(self.faces) else []
@@ -92,7 +105,33 @@ class TriangleSurface:
             sel = d[first] < best[pi[first]]
             best[pi[first][sel]] = d[first][sel]
             out[pi[first][sel]] = q[first][sel]
+        if len(self._large):
+            self._closest_large(p, out, best)
         return out, best
+
+    def _closest_large(self, p, out, best, *, block: int = 4096):
+        """``out``, ``best`` updated in place with the large triangles that are closer.
+
+        A triangle is no closer than the larger of its plane's distance and its
+        centroid's distance less its radius; only pairs below ``best`` are tried.
+        """
+        ids = self._large
+        c, r, n, a = self._centroid[ids], self._radius[ids], self._normal[ids], self._tri[ids, 0]
+        for i0 in range(0, len(p), block):
+            q = p[i0:i0 + block]
+            bound = np.maximum(np.linalg.norm(q[:, None] - c[None], axis=2) - r[None],
+                               np.abs(np.einsum("pfk,fk->pf", q[:, None] - a[None], n)))
+            pi, fi = np.nonzero(bound < best[i0:i0 + block, None])
+            if not len(pi):
+                continue
+            t = self._tri[ids[fi]]
+            x = closest_point_triangles(q[pi], t[:, 0], t[:, 1], t[:, 2])
+            d = np.linalg.norm(x - q[pi], axis=1)
+            order = np.lexsort((d, pi))
+            first = order[np.r_[True, pi[order][1:] != pi[order][:-1]]]
+            sel = d[first] < best[i0 + pi[first]]
+            best[i0 + pi[first][sel]] = d[first][sel]
+            out[i0 + pi[first][sel]] = x[first][sel]
 
     def _closest(self, p, k):
         dk, cand = self._tree.query(p, k=k)

@@ -32,7 +32,7 @@ def mc_surface(mask):
 def test_stations_of_an_aligned_cylinder_are_planes_normal_to_z():
     mask = voxel_cylinder(6, 20)
     v, _ = mc_surface(mask)
-    st = stations.spine_stations(mask, v, np.ones(3), element_size=1.0)
+    st = stations.spine_stations(mask, np.ones(3), element_size=1.0)
     assert np.allclose(st.tangents, [0, 0, 1]) and np.allclose(np.cross(st.normal_u, st.normal_v), st.tangents)
     # the stations run from one end face of the surface to the other, about an element apart
     assert st.centres[0, 2] == pytest.approx(v[:, 2].min()) and st.centres[-1, 2] == pytest.approx(v[:, 2].max())
@@ -46,7 +46,7 @@ def test_sections_of_a_cylinder_hold_its_disc():
     r = 6
     mask = voxel_cylinder(r, 20)
     v, _ = mc_surface(mask)
-    st = stations.spine_stations(mask, v, np.ones(3), element_size=1.0)
+    st = stations.spine_stations(mask, np.ones(3), element_size=1.0)
     secs, errors, areas = sections.cut_sections(mask, st, np.ones(3))
     first, last, valid = sections.sweepable_stretch(errors, areas, st)
     assert (first, last) == (0, len(st) - 1) and valid.all()
@@ -61,7 +61,7 @@ def test_flat_ends_need_no_cap_and_rounded_ends_get_one():
         mask = voxel_cylinder(6, 16, rounded=rounded)
         v, f = mc_surface(mask)
         surf = hexfit.TriangleSurface(v, f)
-        st = stations.spine_stations(mask, v, np.ones(3), element_size=1.0)
+        st = stations.spine_stations(mask, np.ones(3), element_size=1.0)
         secs, errors, areas = sections.cut_sections(mask, st, np.ones(3))
         first, last, _ = sections.sweepable_stretch(errors, areas, st)
         found = caps.choose_caps(secs, areas, st, first, last, surf)
@@ -86,7 +86,7 @@ def test_sweep_then_fit_puts_the_side_on_the_surface():
     mask = voxel_cylinder(6, 12)
     v, f = mc_surface(mask)
     surf = hexfit.TriangleSurface(v, f)
-    st = stations.spine_stations(mask, v, np.ones(3), element_size=1.0)
+    st = stations.spine_stations(mask, np.ones(3), element_size=1.0)
     secs, _, _ = sections.cut_sections(mask, st, np.ones(3))
     tpl = sweep.choose_template(secs, element_size=1.0, core=0.55)
     block = sweep.sweep_sections(tpl, secs, st, {}, surf, core=0.55)
@@ -126,25 +126,113 @@ def test_template_volume_bar_on_the_voxel_cylinder(inner, element_size):
     assert set(sets) == {"end0", "end1", "surface"}
 
 
-def test_side_rings_keep_the_section_area():
-    """A ring of n nodes on a circle bounds less than the circle; the rings are set so that it does not."""
-    mask = voxel_cylinder(6, 12)
+def _ring_area(p, ids):
+    ring = p[ids, :2]
+    return 0.5 * abs(np.sum(ring[:, 0] * np.roll(ring[:, 1], -1) - np.roll(ring[:, 0], -1) * ring[:, 1]))
+
+
+@pytest.mark.parametrize("inner, element_size", [(0, 1.5), (0, 3.0), (3, 2.0)])
+def test_side_rings_hold_the_voxels_section_area(inner, element_size):
+    """The fitted ring's polygon misses the voxel disc (chords, staircase); the rings are set so that it does not."""
+    mask = voxel_cylinder(8, 24)
+    n = mask.shape[1]
+    y, x = np.mgrid[:n, :n]
+    in_hole = (x - (n - 1) / 2) ** 2 + (y - (n - 1) / 2) ** 2 < inner ** 2
+    mask &= ~in_hole[None]
     v, f = mc_surface(mask)
     surf = hexfit.TriangleSurface(v, f)
-    st = stations.spine_stations(mask, v, np.ones(3), element_size=1.5)
+    st = stations.spine_stations(mask, np.ones(3), element_size=element_size)
     secs, _, _ = sections.cut_sections(mask, st, np.ones(3))
-    tpl = sweep.choose_template(secs, element_size=1.5, core=0.55)
+    tpl = sweep.choose_template(secs, element_size=element_size, core=0.55)
     block = sweep.sweep_sections(tpl, secs, st, {}, surf, core=0.55)
     x = fit.fit_to_surface(block, surf, voxel=1.0)
     kept = fit.keep_section_areas(x, block)
+    disc = float(mask[10].sum())
+    hole = float(in_hole.sum())  # the voxels of the hole
+    n_tpl = len(tpl["uv"])
+    for k in range(len(st)):
+        outer = k * n_tpl + tpl["outer"]
+        # fitted to the staircase, the polygon is off by more than the bar; kept, it holds the voxels exactly
+        assert _ring_area(kept, outer) == pytest.approx(disc + hole, rel=1e-9)
+        if inner:
+            assert _ring_area(kept, k * n_tpl + tpl["inner"]) == pytest.approx(hole, rel=1e-9)
+    assert abs(_ring_area(x, tpl["outer"]) / (disc + hole) - 1) > 0.005
+    # the ring layers inside move with the rings: the quality does not drop
+    assert hexquality.scaled_jacobian(kept[block.hexes]).min() >= 0.95 * hexquality.scaled_jacobian(
+        x[block.hexes]).min()
 
-    def ring_area(p, k):
-        ring = p[k * len(tpl["uv"]) + tpl["outer"], :2]
-        return 0.5 * abs(np.sum(ring[:, 0] * np.roll(ring[:, 1], -1) - np.roll(ring[:, 0], -1) * ring[:, 1]))
 
-    k = len(st) // 2
-    n, t = tpl["n_around"], 2 * np.pi / tpl["n_around"]
-    assert ring_area(kept, k) / ring_area(x, k) == pytest.approx(t / np.sin(t), rel=1e-9)
-    radius = np.hypot(*(x[k * len(tpl["uv"]) + tpl["outer"], :2] - 8.5).T).mean()
-    assert ring_area(kept, k) == pytest.approx(np.pi * radius ** 2, rel=2e-3) and n >= 16
+@pytest.mark.parametrize("offset", [0.0, 0.25, 0.5, 0.37])
+def test_voxel_areas_are_the_voxels_area_wherever_the_grid_lies(offset):
+    """Summed linear interpolation (not the 0.5-level count) is the voxel disc's area and its hole's, exactly."""
+    mask = voxel_cylinder(7, 4)
+    n = mask.shape[1]
+    y, x = np.mgrid[:n, :n]
+    hole = (x - (n - 1) / 2) ** 2 + (y - (n - 1) / 2) ** 2 < 3 ** 2
+    mask &= ~hole[None]
+    centre = np.array([(n - 1) / 2 + offset, (n - 1) / 2 - offset / 3, 5.0 + offset])
+    cut, _ = spine.sample_section(mask.astype(np.float32), np.ones(3), centre, np.array([1.0, 0, 0]),
+                                  np.array([0, 1.0, 0]), half_width=12.0, step=0.5)
+    area, hole_area = sections.voxel_areas(cut, step=0.5, holes=True)
+    assert area == pytest.approx(float(mask[5].sum()), rel=1e-9)
+    assert hole_area == pytest.approx(float(hole.sum()), rel=1e-9)
 
+
+def test_stations_end_at_the_voxels_ends_not_at_a_bulging_surface():
+    """A smoothed surface sticks out past a flat end; the stations (and so the mesh) stop at the voxels' faces."""
+    mask = voxel_cylinder(6, 20)
+    v, f = mc_surface(mask)
+    bulged = v.copy()
+    top = v[:, 2] > v[:, 2].max() - 1e-6
+    bulged[top, 2] += 0.12  # what 20 Taubin passes do to a flat end (0.10-0.12 voxel measured)
+    st = stations.spine_stations(mask, np.ones(3), element_size=1.5)
+    assert st.centres[0, 2] == pytest.approx(2.5) and st.centres[-1, 2] == pytest.approx(22.5)
+    points, hexes, _ = hextemplate.template_hexes(mask, bulged, f, spacing=(1, 1, 1), element_size=1.5)
+    assert hexquality.hex_volume(points[hexes]).sum() == pytest.approx(mask.sum(), rel=1e-3)
+
+
+def test_a_tapered_end_cut_flat_is_not_taken_for_a_rounded_one():
+    """R 12 narrowing to 8 over 40 voxels: the narrow end's section is 0.8 of the one a radius in, and flat."""
+    pad, length = 3, 40
+    n = 2 * 12 + 2 * pad
+    z, y, x = np.mgrid[:length + 2 * pad, :n, :n].astype(float)
+    r = 12 - 4 * (z - pad) / length
+    mask = ((x - (n - 1) / 2) ** 2 + (y - (n - 1) / 2) ** 2 <= r * r) & (z >= pad) & (z < pad + length)
+    v, f = mc_surface(mask)
+    surf = hexfit.TriangleSurface(v, f)
+    st = stations.spine_stations(mask, np.ones(3), element_size=3.0)
+    secs, errors, areas = sections.cut_sections(mask, st, np.ones(3))
+    first, last, _ = sections.sweepable_stretch(errors, areas, st)
+    assert caps.choose_caps(secs, areas, st, first, last, surf) == {}
+
+
+def test_enclosed_volume_of_a_box_from_its_base_centre():
+    """Five faces of a 2 x 3 x 4 box, seen from the centre of the sixth: the box's volume, exactly."""
+    box = np.array([[0, 0, 0], [2, 0, 0], [2, 3, 0], [0, 3, 0], [0, 0, 4], [2, 0, 4], [2, 3, 4], [0, 3, 4.0]])
+    faces = hexquality.FACES[1:]  # all but the base (0, 3, 2, 1), outward
+    assert fit.enclosed_volume(faces, box, np.array([1.0, 1.5, 0.0])) == pytest.approx(24.0, rel=1e-12)
+    bent = box.copy()
+    bent[6, 2] += 1.0  # a twisted (bilinear) top face: the patch integral is still exact
+    assert fit.enclosed_volume(faces, bent, np.array([1.0, 1.5, 0.0])) == pytest.approx(
+        hexquality.hex_volume(bent[None])[0], rel=1e-12)
+
+
+def test_closest_points_are_exact_on_a_decimated_surface():
+    """Long slivers fanned across a decimated flat end are searched apart: the same answer as brute force."""
+    from ctflow.tasks.kernels import smoothing
+
+    mask = voxel_cylinder(6, 16)
+    v, f = mc_surface(mask)
+    v, f = smoothing.smooth(v, f, method="taubin", iterations=20)
+    v, f = smoothing.decimate(*smoothing.clean(v, f), fraction=0.7, euler=2)
+    surf = hexfit.TriangleSurface(v, f)
+    assert len(surf._large) > 0
+    rng = np.random.default_rng(0)
+    q = v[rng.integers(0, len(v), 400)] + rng.normal(0, 1.5, (400, 3))
+    _, d = surf.closest_points(q)
+    tri = v[f]
+    brute = np.full(len(q), np.inf)
+    for t in tri:
+        x = hexfit.closest_point_triangles(q, *(np.broadcast_to(t[i], q.shape) for i in range(3)))
+        brute = np.minimum(brute, np.linalg.norm(x - q, axis=1))
+    assert np.allclose(d, brute, atol=1e-12)

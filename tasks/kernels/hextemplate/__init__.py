@@ -7,7 +7,9 @@ The steps, one module each, in the order they run:
 3. :mod:`.caps` -- which ends are rounded, where their caps begin (the butterfly itself is built in 4);
 4. :mod:`.sweep` -- the template sized to the sections, swept into hexahedra, closed by the caps;
 5. :mod:`.fit` -- boundary nodes onto the surface, interior nodes carried with them, relaxed,
-   the side rings set so that each section keeps its area;
+   then the volume kept: each station's rings set so that they enclose the voxels' own section
+   area, each cap so that it holds the voxels beyond its base (the mesh keeps the voxels'
+   volume, not the surface's; see ``docs/design/hexmesh-template.md``);
 6. :mod:`.quality` -- the floor of the scaled Jacobian.
 
 Every step raises :class:`ctflow.tasks.kernels.spine.SpineError` with one line
@@ -23,7 +25,7 @@ import numpy as np
 
 from .. import hexfit, spine
 from .caps import choose_caps
-from .fit import fit_to_surface, keep_section_areas, relax
+from .fit import fit_to_surface, keep_cap_volumes, keep_section_areas, relax
 from .quality import check_floor
 from .sections import cut_sections, sweepable_stretch
 from .stations import spine_stations
@@ -63,7 +65,7 @@ def template_hexes(mask: np.ndarray, verts: np.ndarray, faces: np.ndarray, *, sp
     origin_xyz = np.asarray(origin, float)[::-1]
     verts = np.asarray(verts, float) - origin_xyz
     surf = hexfit.TriangleSurface(verts, np.asarray(faces, np.int64))
-    stations = spine_stations(mask, verts, spacing_xyz, element_size=element_size)
+    stations = spine_stations(mask, spacing_xyz, element_size=element_size)
     sections, errors, areas = cut_sections(mask, stations, spacing_xyz)
     first, last, _ = sweepable_stretch(errors, areas, stations)
     caps = choose_caps(sections, areas, stations, first, last, surf)
@@ -76,8 +78,10 @@ def template_hexes(mask: np.ndarray, verts: np.ndarray, faces: np.ndarray, *, sp
     block = sweep_sections(tpl, sections, stations, caps, surf, core=core)
     x = fit_to_surface(block, surf, voxel=stations.voxel)
     on_surface = block.side | block.end
-    x = relax(x, block.hexes, on_surface, block.side & ~block.end, surf, iterations=relax_iterations)
+    x = relax(x, block.hexes, on_surface, block.side & ~block.end, surf, iterations=relax_iterations,
+              tangents=block.tangents)
     x = keep_section_areas(x, block)
+    x = keep_cap_volumes(x, block, mask, spacing_xyz)
     check_floor(x, block.hexes, floor=floor, origin_xyz=origin_xyz)
     sets = {"end0": block.end_sets[0], "end1": block.end_sets[1], "surface": np.nonzero(on_surface)[0]}
     return origin_xyz + x, block.hexes, sets

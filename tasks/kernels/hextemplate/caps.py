@@ -1,7 +1,8 @@
 """Step 4, the caps: where a rounded end begins, and the butterfly that closes it.
 
 An end whose last section keeps the area of the sections a radius further in
-is flat (cut by the scan, or the object's own flat face) and needs no cap.
+(the object's own taper allowed for) is flat (cut by the scan, or the
+object's own flat face) and needs no cap.
 Otherwise the sweep stops at the outermost station from which the tip is at
 least ``CAP_HEIGHT`` radii away, and a half-sphere butterfly (the O-grid's core
 extruded, its ring layers wrapped up the sides and over the top) is mapped
@@ -40,7 +41,7 @@ def ray_distance(origin: np.ndarray, dirs: np.ndarray, surf: hexfit.TriangleSurf
             u = np.einsum("dfk,fk->df", pv, s) * inv
             v = np.einsum("dk,fk->df", d, qv) * inv
             t = np.einsum("fk,fk->f", qv, edge2)[None] * inv
-        hit = (np.abs(det) > 1e-14) & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9) & (t > 1e-9)
+            hit = (np.abs(det) > 1e-14) & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9) & (t > 1e-9)
         out[i0:i0 + _RAY_BLOCK] = np.where(hit, t, np.inf).min(axis=1)
     if not np.all(np.isfinite(out)):
         raise spine.SpineError("a rounded end is not star-shaped about its cap's centre")
@@ -60,10 +61,7 @@ def choose_caps(sections: list[Section | None], areas: np.ndarray, stations: Sta
     for end, k_end in ((0, first), (1, last)):
         if (end == 0 and k_end == 0) or (end == 1 and k_end == len(stations) - 1):
             # the end station is valid: a flat end keeps the area of the sections a radius further in
-            d_in = np.abs(stations.arc - stations.arc[k_end])
-            further = d_in >= median_radius
-            k_in = int(np.argmax(further)) if further.any() else (last if end == 0 else first)
-            if areas[k_end] >= FLAT_END_FRACTION * areas[k_in]:
+            if _is_flat_end(areas, stations.arc, k_end, first, last, median_radius):
                 continue
         outward = -1.0 if end == 0 else 1.0
         order = range(k_end, last + 1) if end == 0 else range(k_end, first - 1, -1)
@@ -84,6 +82,27 @@ def choose_caps(sections: list[Section | None], areas: np.ndarray, stations: Sta
                                    f"{_MAX_TAPER * median_radius:.2f} mm and cannot be closed with a cap")
         caps[end] = {"k": chosen[0], "centre": chosen[1], "height": chosen[2], "dir": outward}
     return caps
+
+
+def _is_flat_end(areas: np.ndarray, arc: np.ndarray, k_end: int, first: int, last: int, radius: float) -> bool:
+    """Whether the end station ``k_end`` (``first`` or ``last``) closes a flat end, not a rounded one.
+
+    The end's section holds at least ``FLAT_END_FRACTION`` of the area of the
+    nearest section a radius further in, the object's own taper allowed for:
+    when the sections narrow towards this end, the ratio of that section's
+    area to the one a radius further in again (at most 1) lowers the bar, so
+    that a tapered shaft cut flat by the scan is not taken for a rounded end.
+    """
+    inward = np.arange(first, last + 1) if k_end == first else np.arange(last, first - 1, -1)
+    d_in = np.abs(arc[inward] - arc[k_end])
+
+    def station_at(distance):
+        further = np.nonzero(d_in >= distance)[0]
+        return int(inward[further[0]] if len(further) else inward[-1])
+
+    k_in, k_in2 = station_at(radius), station_at(2 * radius)
+    taper = min(1.0, float(areas[k_in] / areas[k_in2])) if areas[k_in2] > 0 else 1.0
+    return bool(areas[k_end] >= FLAT_END_FRACTION * taper * areas[k_in])
 
 
 def square_warp(xy: np.ndarray) -> np.ndarray:

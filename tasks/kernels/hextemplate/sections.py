@@ -15,7 +15,7 @@ import numpy as np
 from .. import spine
 from .stations import Stations
 
-__all__ = ["Section", "cut_sections", "sweepable_stretch"]
+__all__ = ["Section", "cut_sections", "sweepable_stretch", "voxel_areas"]
 
 MIN_AREA_FRACTION = 0.5  # sections below this fraction of the median area are end caps, not sweep stations
 _PROBE_ANGLES = 64  # rays on which a contour is checked to be star-shaped
@@ -29,12 +29,16 @@ class Section:
     outer : (P, 2) the outer contour
     inner : (Q, 2) the hole's contour, or None
     where : the words that place it in an error message
+    area : mm^2, the voxels' own area in the plane (the hole excluded), see :func:`voxel_areas`
+    hole_area : mm^2, the hole's area in the plane (0 without one)
     """
 
     centroid: np.ndarray
     outer: np.ndarray
     inner: np.ndarray | None
     where: str
+    area: float = 0.0
+    hole_area: float = 0.0
 
     def mean_radius(self, contour: np.ndarray | None = None) -> float:
         """The mean distance of a contour (default the outer one) from the centroid, mm."""
@@ -65,12 +69,54 @@ def cut_sections(mask: np.ndarray, stations: Stations, spacing_xyz: np.ndarray):
             spine.star_radius(outer, centroid, probe, where=where)
             if inner is not None:
                 spine.star_radius(inner, centroid, probe, where=where)
-            sections.append(Section(centroid, outer, inner, where))
+            area, hole_area = voxel_areas(cut, step=step, holes=inner is not None)
+            sections.append(Section(centroid, outer, inner, where, area, hole_area))
             errors.append(None)
         except spine.SpineError as err:
             sections.append(None)
             errors.append(err)
     return sections, errors, np.asarray(areas)
+
+
+def voxel_areas(cut: np.ndarray, *, step: float, holes: bool) -> tuple[float, float]:
+    """The voxels' area in a section plane and the hole's, mm^2, from the sampled mask.
+
+    Parameters
+    ----------
+    cut : (M, M) float, the mask linearly interpolated on a square grid ``step`` mm apart
+        (:func:`spine.sample_section`), 0 around its border
+    step : mm
+    holes : whether the section has a hole
+
+    The area is the sum of the interpolated values times ``step^2``, not the
+    count of samples above 0.5: linear interpolation weights are a partition of
+    unity, so on a plane normal to an array axis, with ``step`` a whole fraction
+    of the spacing, the sum is exactly the voxels' area (the slices either side
+    of the plane weighed by their distance), wherever the grid lies. The
+    0.5-level contour (and the marching-cubes surface) cuts each convex voxel
+    corner and so holds less: 0.08 % less at R = 10 voxels. The hole's area is
+    the same sum of ``1 - cut`` over the samples below 1 that do not reach the
+    border (4-connected); where the wall is too thin to part them from the
+    outside, the samples of the hole's 0.5-level region are counted instead.
+
+    Examples
+    --------
+    >>> cut = np.zeros((9, 9)); cut[2:7, 2:7] = 1.0; cut[4, 4] = 0.0
+    >>> voxel_areas(cut, step=0.5, holes=True)
+    (6.0, 0.25)
+    """
+    from scipy.ndimage import binary_fill_holes, label
+
+    area = float(cut.sum()) * step ** 2
+    if not holes:
+        return area, 0.0
+    lab, _ = label(cut < 1.0 - 1e-9)
+    border = np.unique(np.r_[lab[0], lab[-1], lab[:, 0], lab[:, -1]])
+    hole = (lab > 0) & ~np.isin(lab, border)
+    if not hole.any():
+        solid = cut > 0.5
+        hole = binary_fill_holes(solid) & ~solid
+    return area, float((1.0 - cut[hole]).sum()) * step ** 2
 
 
 def sweepable_stretch(errors: list, areas: np.ndarray, stations: Stations) -> tuple[int, int, np.ndarray]:

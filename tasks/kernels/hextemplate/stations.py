@@ -3,8 +3,10 @@
 Coordinates are mm relative to the volume's origin, ``(x, y, z)`` (see
 :mod:`ctflow.tasks.kernels.spine`). The spine runs through the centroids of
 slabs normal to the object's principal axis (two voxels thick), is extended
-straight to the surface's end caps, and is cut into ``layers`` equal steps of
-about one element size. An object nearly aligned with an array axis is cut in
+straight to the voxels' own ends (the planes that bound the voxel cubes, not
+the surface's extreme points: a smoothed surface bulges past a flat end, by
+0.1 voxel after the surface stage's Taubin passes), and is cut into
+``layers`` equal steps of about one element size. An object nearly aligned with an array axis is cut in
 planes normal to that axis (the study's per-slice sections, so that flat ends
 cut by the scan stay flat); any other in planes normal to the spine, with
 rotation-minimising frames.
@@ -86,14 +88,12 @@ def extended_points(line: spine.Spine, arc) -> tuple[np.ndarray, np.ndarray]:
     return p, line.tangents(inside)
 
 
-def spine_stations(mask: np.ndarray, verts: np.ndarray, spacing_xyz: np.ndarray, *,
-                   element_size: float | None) -> Stations:
+def spine_stations(mask: np.ndarray, spacing_xyz: np.ndarray, *, element_size: float | None) -> Stations:
     """The stations of a tubular object.
 
     Parameters
     ----------
     mask : (Z, Y, X) bool, the object
-    verts : (V, 3) mm ``(x, y, z)``, its extracted surface's vertices (relative to the origin)
     spacing_xyz : (3,) mm
     element_size : mm; default a 40th of the mean circumference
 
@@ -109,11 +109,11 @@ def spine_stations(mask: np.ndarray, verts: np.ndarray, spacing_xyz: np.ndarray,
     line = spine.fit_spine(centroids, tolerance=0.5 * float(spacing_xyz.min()))
     if np.min(line.tangents(np.linspace(0, line.length, 200)) @ axis) < 0.2:
         raise spine.SpineError("the spine folds back on itself")
-    # extend the spine to the surface's end caps
+    # extend the spine to the voxels' own ends: the furthest reach of their cubes along the end tangents
     p0, t0 = line.points(0.0), line.tangents(0.0)
     p1, t1 = line.points(line.length), line.tangents(line.length)
-    start = min(float(np.min((verts - p0) @ t0)), 0.0)
-    beyond = max(float(np.max((verts - p1) @ t1)), 0.0)
+    start = min(-_reach(voxel_centres, p0, -t0, spacing_xyz), 0.0)
+    beyond = max(_reach(voxel_centres, p1, t1, spacing_xyz), 0.0)
     total = line.length + beyond - start
     # the sampling window: the widest voxel's distance from the axis, the spine's sway, 3 voxels
     d = voxel_centres - centre
@@ -124,7 +124,8 @@ def spine_stations(mask: np.ndarray, verts: np.ndarray, spacing_xyz: np.ndarray,
     h = float(element_size) if element_size else 2 * np.pi * mean_radius / 40
     k_axis = int(np.argmax(np.abs(axis)))
     if abs(axis[k_axis]) > _ALIGNED:
-        arc, centres, samples, tangents, nu, nv = _axis_planes(line, verts, k_axis, start, total, h, voxel)
+        arc, centres, samples, tangents, nu, nv = _axis_planes(line, voxel_centres, spacing_xyz, k_axis, start,
+                                                               total, h, voxel)
     else:
         layers = max(2, int(round(total / h)))
         arc = start + np.linspace(0, total, layers + 1)
@@ -134,14 +135,20 @@ def spine_stations(mask: np.ndarray, verts: np.ndarray, spacing_xyz: np.ndarray,
     return Stations(arc, start, centres, samples, tangents, nu, nv, h, voxel, half_window)
 
 
-def _axis_planes(line, verts, k_axis, start, total, h, voxel):
+def _reach(points: np.ndarray, origin: np.ndarray, direction: np.ndarray, spacing_xyz: np.ndarray) -> float:
+    """How far beyond ``origin`` along the unit ``direction`` the voxel cubes centred at ``points`` reach, mm."""
+    return float(np.max((points - origin) @ direction)) + 0.5 * float(np.abs(direction) @ spacing_xyz)
+
+
+def _axis_planes(line, voxel_centres, spacing_xyz, k_axis, start, total, h, voxel):
     """Stations in planes normal to the array axis ``k_axis``, their centres on the extended spine."""
     e = np.eye(3)[k_axis]
     p_dense, _ = extended_points(line, np.linspace(start, start + total, 2001))
     w_dense = p_dense @ e
     if np.any(np.diff(w_dense) <= 0):
         raise spine.SpineError("the spine folds back on itself")
-    w0, w1 = float(verts[:, k_axis].min()), float(verts[:, k_axis].max())
+    half = 0.5 * float(spacing_xyz[k_axis])
+    w0, w1 = float(voxel_centres[:, k_axis].min()) - half, float(voxel_centres[:, k_axis].max()) + half
     layers = max(2, int(round((w1 - w0) / h)))
     w_st = np.linspace(w0, w1, layers + 1)
     samples = _centres_on_planes(np.clip(w_st, w0 + voxel, w1 - voxel), p_dense, w_dense, k_axis)

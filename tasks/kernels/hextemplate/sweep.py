@@ -68,6 +68,9 @@ class SweptBlock:
     cap_outer, cap_blend : (C,) each cap node's surface node and its weight
     cap_on_surface : (C,) bool
     end_sets : {0, 1: node ids of the end faces (the lid's outer layer for a cap)}
+    areas : (S, 2) mm^2, the area each station's outer ring should enclose (the voxels' section
+        and its hole) and the hole's (0 without one); see :func:`.sections.voxel_areas`
+    cap_parts : {end: {"nodes", "hexes": id ranges, "centre": (3,) mm, "outward": (3,) unit}} per cap
     """
 
     points: np.ndarray
@@ -82,6 +85,8 @@ class SweptBlock:
     cap_blend: np.ndarray
     cap_on_surface: np.ndarray
     end_sets: dict
+    areas: np.ndarray
+    cap_parts: dict
 
     @property
     def n_swept(self) -> int:
@@ -109,7 +114,7 @@ def sweep_sections(tpl: dict, sections: list[Section], stations: Stations, caps:
     end_sets = {0: np.nonzero(station_of == 0)[0], 1: np.nonzero(station_of == n_st - 1)[0]}
     points, hex_parts = [placed.reshape(-1, 3)], [hexes]
     cap_outer, cap_blend, cap_surface = [], [], []
-    n_nodes = n_st * n_tpl
+    n_nodes, n_hexes, cap_parts = n_st * n_tpl, len(hexes), {}
     for e, cap in caps.items():
         k = 0 if e == 0 else n_st - 1
         c_pts, c_hex, c_outer, c_blend, c_surface, c_top = butterfly_cap(
@@ -123,7 +128,11 @@ def sweep_sections(tpl: dict, sections: list[Section], stations: Stations, caps:
         cap_blend.append(c_blend)
         cap_surface.append(c_surface)
         end_sets[e] = c_top
+        cap_parts[e] = {"nodes": np.arange(n_nodes, n_nodes + len(c_pts)),
+                        "hexes": np.arange(n_hexes, n_hexes + len(c_hex)),
+                        "centre": np.asarray(cap["centre"], float), "outward": cap["dir"] * stations.tangents[k]}
         n_nodes += len(c_pts)
+        n_hexes += len(c_hex)
     n_cap = n_nodes - n_st * n_tpl
     cap_surface = np.concatenate(cap_surface) if caps else np.zeros(0, bool)
     return SweptBlock(
@@ -132,4 +141,5 @@ def sweep_sections(tpl: dict, sections: list[Section], stations: Stations, caps:
         tangents=np.r_[np.repeat(stations.tangents, n_tpl, axis=0), np.zeros((n_cap, 3))],
         cap_outer=np.concatenate(cap_outer) if caps else np.zeros(0, np.int64),
         cap_blend=np.concatenate(cap_blend) if caps else np.zeros(0),
-        cap_on_surface=cap_surface, end_sets=end_sets)
+        cap_on_surface=cap_surface, end_sets=end_sets,
+        areas=np.array([[s.area + s.hole_area, s.hole_area] for s in sections], float), cap_parts=cap_parts)
