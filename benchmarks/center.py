@@ -40,8 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "tasks"))
 from analytic import ellipse_projection  # noqa: E402
-from ctflow.tasks.kernels import center  # noqa: E402
-from ctflow.tasks.kernels.fbp import find_center as centroid_fit  # noqa: E402
+from ctflow.tasks.kernels.recon import center  # noqa: E402
+from ctflow.tasks.kernels.recon.fbp import find_center as centroid_fit  # noqa: E402
 
 POSITIONS = (0.5, 0.3, 0.15, 0.85)
 CONDITIONS = ("clean", "truncated", "counts")

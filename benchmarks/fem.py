@@ -57,7 +57,7 @@ def box_mesh(n_elements: int):
 
 
 def box_model(n_elements: int):
-    from ctflow.tasks.kernels import femodel, fesolve
+    from ctflow.tasks.kernels.fem import femodel, fesolve
 
     mesh = box_mesh(n_elements)
     points, cells, cell_sets = fesolve.hexahedra(mesh)
@@ -68,7 +68,7 @@ def box_model(n_elements: int):
 
 
 def one(n_elements: int, solver: str, *, element: str, rtol: float, threads: int, out: Path) -> dict:
-    from ctflow.tasks.kernels import calculix, skfem_solver
+    from ctflow.tasks.kernels.fem import calculix, skfem_solver
 
     t = time.perf_counter()
     model = box_model(n_elements)

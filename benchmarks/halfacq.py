@@ -43,8 +43,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "tasks"))
 from analytic import ellipse_image, ellipse_projection  # noqa: E402
-from ctflow.tasks.kernels.fbp import fbp_parallel, fdk  # noqa: E402
-from ctflow.tasks.kernels.halfacq import (  # noqa: E402
+from ctflow.tasks.kernels.recon.fbp import fbp_parallel, fdk  # noqa: E402
+from ctflow.tasks.kernels.recon.halfacq import (  # noqa: E402
     displaced_detector_weights,
     find_overlap,
     stitch_half_acquisition,

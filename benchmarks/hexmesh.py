@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from ctflow.tasks import hexmesh as hm
-from ctflow.tasks.kernels import hexquality as hq
+from ctflow.tasks.kernels.mesh import hexquality as hq
 from skimage.measure import marching_cubes
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "tasks"))
@@ -191,7 +191,7 @@ def _shaft(radius, length, *, pad=3, taper_to=None, bend=0.0, inner=0, rounded=F
 
 def _surface(lab, spacing, kind, euler):
     """The label's surface, mm (x, y, z): raw marching cubes, or the surface stage's defaults on it."""
-    from ctflow.tasks.kernels import smoothing
+    from ctflow.tasks.kernels.surface import smoothing
 
     v, f, _, _ = marching_cubes(np.pad((lab == 2).astype(np.float32), 1), 0.5)
     v = (v - 1)[:, ::-1] * np.asarray(spacing, float)[::-1]

@@ -30,7 +30,7 @@ Sections (``--sections``, all by default):
 * ``real``: the bundled real scans (data/real/: Diamond I13-2 scan 24737,
   TomoPy's tooth), each as given, with its detector cropped on one side (the
   axis far from the middle) and with every other angle: the rotation centre
-  by ctflow's ``center = "auto"`` (kernels/axis.py), algotom's
+  by ctflow's ``center = "auto"`` (kernels/recon/axis.py), algotom's
   ``find_center_vo`` (its default search, and told where to look) and
   algotom's 0/180 phase correlation; then the slice at ctflow's centre by
   ctflow ``fbp``, algotom's FBP and ASTRA's CPU FBP (the sinogram shifted so
@@ -65,8 +65,8 @@ from analytic import (  # noqa: E402
     parallel_sinogram,
     scaled,
 )
-from ctflow.tasks.kernels.fbp import fbp_fan, fbp_parallel, fdk  # noqa: E402
-from ctflow.tasks.kernels.gridrec import gridrec, gridrec_fan  # noqa: E402
+from ctflow.tasks.kernels.recon.fbp import fbp_fan, fbp_parallel, fdk  # noqa: E402
+from ctflow.tasks.kernels.recon.gridrec import gridrec, gridrec_fan  # noqa: E402
 from recon_peers import astra_fbp  # noqa: E402
 
 
@@ -361,7 +361,7 @@ def real(repeat: int) -> None:
     import astra  # noqa: F401
     from algotom.prep import calculation as calc
     from algotom.rec import reconstruction as arec
-    from ctflow.tasks.kernels import axis
+    from ctflow.tasks.kernels.recon import axis
     from real_data import disk_corr, load_real_scan, minus_log
     from scipy import ndimage
 

@@ -53,8 +53,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "tasks"))
 from analytic import ELLIPSES, parallel_sinogram, scaled  # noqa: E402
-from ctflow.tasks.kernels import rings  # noqa: E402
-from ctflow.tasks.kernels.fbp import fbp_parallel  # noqa: E402
+from ctflow.tasks.kernels.recon import rings  # noqa: E402
+from ctflow.tasks.kernels.recon.fbp import fbp_parallel  # noqa: E402
 
 FAMILIES = ("full", "partial", "dead", "large", "mixed")
 PHOTONS = 1e4

@@ -60,9 +60,9 @@ def phantom(n: int) -> np.ndarray:
 
 
 def skimage_pipeline(v: np.ndarray) -> np.ndarray:
-    from ctflow.tasks.kernels import peel as pl
-    from ctflow.tasks.kernels import thresholds
-    from ctflow.tasks.kernels import watershed as ws
+    from ctflow.tasks.kernels.segment import peel as pl
+    from ctflow.tasks.kernels.segment import thresholds
+    from ctflow.tasks.kernels.segment import watershed as ws
     from scipy import ndimage as ndi
     from skimage.morphology import ball, reconstruction
     from skimage.segmentation import watershed
@@ -129,7 +129,7 @@ def stage_against_snow(sizes, *, chunks, repeat: int) -> None:
     import tempfile
 
     import tifffile
-    from ctflow.tasks.kernels.matching import match_objects
+    from ctflow.tasks.kernels.segment.matching import match_objects
     from distributed import Client, LocalCluster
     from peers import snow
     from segment_families import sphere_packing
@@ -204,8 +204,8 @@ def main(argv=None) -> None:
         return
     import dask.array as da
     from ctflow.tasks import chunked
-    from ctflow.tasks.kernels import morphology
-    from ctflow.tasks.kernels import watershed as ws
+    from ctflow.tasks.kernels.segment import morphology
+    from ctflow.tasks.kernels.segment import watershed as ws
     from distributed import Client, LocalCluster
 
     v = phantom(args.n)

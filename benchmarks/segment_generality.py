@@ -15,7 +15,7 @@ row each). Each volume is segmented by
   default parameters otherwise (nothing is tuned per family);
 
 and scored against the truth objects (ids >= 2; 1 is an envelope, 0 air) with
-:func:`ctflow.tasks.kernels.matching.match_objects`: one-to-one matches at
+:func:`ctflow.tasks.kernels.segment.matching.match_objects`: one-to-one matches at
 IoU >= 0.5, merged labels, split objects, the matched pairs' smallest Dice.
 The rows of one volume are printed together, then a summary per family.
 Times are wall-clock seconds of one call, after a warm-up call (numba's
@@ -147,7 +147,7 @@ def stage_time(n: int, *, chunk: int, repeat: int) -> None:
     import tempfile
 
     import tifffile
-    from ctflow.tasks.kernels.matching import match_objects
+    from ctflow.tasks.kernels.segment.matching import match_objects
     from distributed import LocalCluster
     from peers import snow
     from segment_families import sphere_packing
@@ -217,7 +217,7 @@ def main(argv=None) -> None:
     if bad:
         ap.error(f"--markers: unknown strategy {bad[0]!r}; pick from {', '.join(CTFLOW_STRATEGIES)}")
 
-    from ctflow.tasks.kernels.matching import match_objects
+    from ctflow.tasks.kernels.segment.matching import match_objects
 
     runs = methods(args)
     head = (f"{'family':24s} {'seed':>4s} {'blur':>5s} {'noise':>5s} {'n_truth':>7s}  {'method':16s} "

@@ -28,7 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from ctflow.tasks.kernels import project
+from ctflow.tasks.kernels.acquire import project
 
 ROOT = Path(__file__).resolve().parents[1]
 

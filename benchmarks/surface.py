@@ -10,8 +10,8 @@ both contenders start from the store and do the same work:
   ``skimage.measure.marching_cubes(pad(labels == 2), LEVEL, method="lewiner")``
   in this process;
 * **ctflow**: what the ``surface`` stage runs --
-  :func:`~ctflow.tasks.kernels.marching.surface_tasks` on the blocks of
-  :func:`~ctflow.tasks.kernels.marching.block_chunks` (whole stored chunks,
+  :func:`~ctflow.tasks.kernels.surface.marching.surface_tasks` on the blocks of
+  :func:`~ctflow.tasks.kernels.surface.marching.block_chunks` (whole stored chunks,
   at least 128³), each task reading its own block (no halo) from the store, on a
   2-worker LocalCluster (1 thread each), then the seams triangulated and welded here. The
   result is checked to have the baseline's vertex and face counts.
@@ -97,7 +97,7 @@ PHASES = (0.41, 0.08, 0.66, 0.87)
 def itk_interpolated(labels, spacing, origin):
     """The peer: ITK's morphological contour interpolation onto the same fine slices, empty between."""
     import itk
-    from ctflow.tasks.kernels.slice_interpolation import refine_factor
+    from ctflow.tasks.kernels.surface.slice_interpolation import refine_factor
 
     n = refine_factor(spacing)
     fine = np.zeros(((labels.shape[0] - 1) * n + 1, *labels.shape[1:]), np.uint8)
@@ -244,8 +244,8 @@ def main() -> None:
     import tempfile
 
     import zarr
-    from ctflow.tasks.kernels import marching
-    from ctflow.tasks.kernels import smoothing as meshlab
+    from ctflow.tasks.kernels.surface import marching
+    from ctflow.tasks.kernels.surface import smoothing as meshlab
     from distributed import Client, LocalCluster
     from skimage.measure import marching_cubes
 

@@ -1,6 +1,6 @@
 """Modules imported on first use, so that loading a workflow (params, kinds, keys) imports no heavy library.
 
-``readers = lazy_module("ctflow.tasks.kernels.readers")`` binds a stand-in that
+``readers = lazy_module("ctflow.tasks.kernels.io.readers")`` binds a stand-in that
 imports the module the first time one of its attributes is read (the pattern
 of scientific Python's SPEC 1, as in scikit-image's lazy loading).
 """

@@ -44,9 +44,9 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task, paths
 
 from ._lazy import lazy_module
-from .kernels.femodel import DensityMapping, FEModelError, Load, Material, parse_materials
+from .kernels.fem.femodel import DensityMapping, FEModelError, Load, Material, parse_materials
 
-fesolve = lazy_module("ctflow.tasks.kernels.fesolve")
+fesolve = lazy_module("ctflow.tasks.kernels.fem.fesolve")
 #: the solver's API, re-exported (``fem.solve``), imported on first use
 SOLVER_API = ("CTVolume", "FEResult", "hexahedra", "solve")
 
@@ -165,7 +165,7 @@ def fem_stage(ctx: StageContext):
             if not deck.exists():
                 fesolve.write_deck(result.model, deck, analysis=p.analysis, modes=p.modes, element=p.element)
             if p.analysis == "static":  # the FEBio and LS-DYNA decks (`ctflow export ... .feb / .k`)
-                from .kernels import febio, lsdyna
+                from .kernels.fem import febio, lsdyna
 
                 for rel, write in ((FEB, febio.write_feb), (KEYFILE, lsdyna.write_k)):
                     with paths.local_dir(ctx.path / Path(rel).parent) as out:

@@ -14,9 +14,9 @@ spine folds) the stage fails with one line that says why and suggests
 ``method = "voxel"``: one C3D8 per voxel, or per ``coarsen``-cube block by
 majority; labels share nodes at their interfaces; hierarchical Taubin
 smoothing of outer surfaces and interfaces with local back-off, so that every
-element keeps ``min_scaled_jacobian`` in mm (see :mod:`ctflow.tasks.kernels.voxelhex`).
+element keeps ``min_scaled_jacobian`` in mm (see :mod:`ctflow.tasks.kernels.mesh.voxelhex`).
 
-Both are repaired below the floor (:mod:`ctflow.tasks.kernels.hexrepair`); a mesh
+Both are repaired below the floor (:mod:`ctflow.tasks.kernels.mesh.hexrepair`); a mesh
 still below it fails in one line (count, worst, labels, box in mm, what to try), or
 with ``on_low_quality = "warn"`` is written with the line in its metrics' ``warnings``.
 
@@ -42,10 +42,10 @@ from ctflow import Params, StageContext, Task
 from ctflow.errors import StageError
 
 from ._lazy import lazy_module
-from .kernels import abaqus, hexquality, hexrepair, hextemplate, spine
-from .kernels.hexquality import boundary_faces, euler_characteristic
+from .kernels.mesh import abaqus, hexquality, hexrepair, hextemplate, spine
+from .kernels.mesh.hexquality import boundary_faces, euler_characteristic
 
-voxelhex = lazy_module("ctflow.tasks.kernels.voxelhex")
+voxelhex = lazy_module("ctflow.tasks.kernels.mesh.voxelhex")
 
 __all__ = ["voxel_mesh", "template_mesh", "HexmeshError", "task"]
 
@@ -124,7 +124,7 @@ def voxel_mesh(
     pin : names of node sets that must not move (``"zmin"``, ``"end1"``, ...)
     flat_width : flat voxel faces at least this many elements wide stay flat (0: off)
     min_scaled_jacobian : the floor that every element keeps after smoothing, in mm: the back-off measures
-        it on the scaled points, and :func:`~ctflow.tasks.kernels.hexrepair.repair` then backs off towards
+        it on the scaled points, and :func:`~ctflow.tasks.kernels.mesh.hexrepair.repair` then backs off towards
         the voxel grid (SJ 1) wherever an element is still below it
 
     Returns
@@ -208,7 +208,7 @@ def template_mesh(
     core : half-width of the O-grid's square core, in section radii
     relax_iterations : smoothing passes of interior (and, along the surface, boundary) nodes
     min_scaled_jacobian : the floor; elements below it are repaired (interior nodes moved,
-        :func:`~ctflow.tasks.kernels.hexrepair.repair`; the surface nodes stay on the surface)
+        :func:`~ctflow.tasks.kernels.mesh.hexrepair.repair`; the surface nodes stay on the surface)
     on_low_quality : ``"error"``: a mesh that still misses the floor is an error; ``"warn"``: it is returned
 
     Returns

@@ -85,12 +85,18 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from ctflow import Params, StageContext, Task
 
 from ._lazy import lazy_module
-from .kernels import dicomseries, scanfiles
-from .kernels.scanfiles import SUFFIX_FORMATS, detect_format, geometry_attrs, normalise, out_dtype
+from .kernels.io import dicomseries, scanfiles
+from .kernels.io.scanfiles import (
+    SUFFIX_FORMATS,
+    detect_format,
+    geometry_attrs,
+    normalise,
+    out_dtype,
+)
 
-readers = lazy_module("ctflow.tasks.kernels.readers")
-volumes = lazy_module("ctflow.tasks.kernels.readers_volume")
-enhanced = lazy_module("ctflow.tasks.kernels.readers_dicom")
+readers = lazy_module("ctflow.tasks.kernels.io.readers")
+volumes = lazy_module("ctflow.tasks.kernels.io.readers_volume")
+enhanced = lazy_module("ctflow.tasks.kernels.io.readers_dicom")
 
 __all__ = ["GEOMETRY_DEFAULTS", "PROJECTION_FORMATS", "SCANNER_FORMATS", "SUFFIX_FORMATS", "VOLUME_FORMATS",
            "GeometryParams", "LoadParams", "describe_file", "detect_format", "fingerprint", "load_dicom",

@@ -5,18 +5,18 @@ detector rows (with a halo of rows for the 2-D detector filters):
 
 1. ``normalize``: ``(P - D) / (F - D)`` with the mean flat and dark (over
    their finite frames). Bad values are clipped or replaced and counted
-   (:func:`~ctflow.tasks.kernels.correct.normalize`): NaN or infinite values,
+   (:func:`~ctflow.tasks.kernels.recon.correct.normalize`): NaN or infinite values,
    pixels whose flat is at or below the dark (or saturated), saturated values
    (at ``saturation``, the detector's maximum count) and values at or below
    the dark; after the bad pixels and zingers, transmissions above one by
    more than the flats' noise explains
-   (:func:`~ctflow.tasks.kernels.correct.clip_transmission`).
+   (:func:`~ctflow.tasks.kernels.recon.correct.clip_transmission`).
    The metrics give the counts under ``bad_data`` and, when any is not zero,
    one ``warning`` line that the run's summary shows. Without ``normalize``
    the sinograms are taken as given, NaN and infinite values interpolated and
    counted. No NaN or infinite value reaches the output.
 2. ``bad_pixels``: a dead/hot pixel map from the flats and darks
-   (:func:`~ctflow.tasks.kernels.correct.bad_pixel_map`), in-painted with the
+   (:func:`~ctflow.tasks.kernels.recon.correct.bad_pixel_map`), in-painted with the
    median of the good neighbours.
 3. ``zingers``: selective median; a value is replaced by its local median when
    it exceeds it by more than ``threshold`` times the median (relative).
@@ -45,7 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from ctflow import Params, PlannedArray, StageContext, Task
 from ctflow.artifacts import ZARR_DIR
 
-from .kernels.prepare import count_names, prepare_block
+from .kernels.recon.prepare import count_names, prepare_block
 
 VERSION = "1"
 
@@ -141,7 +141,7 @@ def _block_task(proj, flat, dark, bad, ceiling, params, halo, coefficients, satu
 
 def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
     """(coefficients, record) for the polynomial; ``sample`` makes pre-BH rows on demand."""
-    from .kernels import correct
+    from .kernels.recon import correct
 
     source = bh.source
     scanner = attrs.get("scanner", {}) or {}
@@ -163,7 +163,7 @@ def _beam_hardening_fit(ctx, bh: BeamHardening, attrs, sample, theta, geometry):
         if spec.ndim != 2 or spec.shape[0] < 2:
             raise ctx.fail("needs a polychromatic 'spectrum' in the scan's scanner attributes; use "
                            "'calibration', 'auto' or 'coefficients'", key="beam_hardening.source")
-        from .kernels import spectrum as spectrum_tables
+        from .kernels.acquire import spectrum as spectrum_tables
 
         try:
             mu_e = spectrum_tables.mu(bh.material, spec[:, 0])
@@ -192,9 +192,9 @@ def _auto_fit(ctx, bh, sample, theta, geometry):
     """
     from skimage.filters import threshold_otsu
 
-    from .kernels import correct
-    from .kernels.backproject import project_parallel
-    from .kernels.fbp import fbp_parallel
+    from .kernels.recon import correct
+    from .kernels.recon.backproject import project_parallel
+    from .kernels.recon.fbp import fbp_parallel
 
     if geometry["type"] != "parallel":
         raise ctx.fail("'auto' needs a parallel-beam scan; use 'spectrum' or 'calibration'",
@@ -230,7 +230,7 @@ def run(ctx: StageContext) -> dict:
     import dask.array as da
     from dask import delayed
 
-    from .kernels import correct
+    from .kernels.recon import correct
 
     p: PreprocessParams = ctx.params
     src = ctx.input()

@@ -5,7 +5,7 @@ rebinning), ``gridrec`` (a NUFFT Fourier path: parallel beam, and fan beam
 by exact rebinning to parallel beam) and ``fdk`` (cone beam). The filter's
 ``cutoff`` is a fraction of the Nyquist frequency (ASTRA's ``FilterD``
 convention; the filter is zero above it), ``order`` the Butterworth window's; see
-:mod:`ctflow.tasks.kernels.filters`. ``center`` is a detector column in index
+:mod:`ctflow.tasks.kernels.recon.filters`. ``center`` is a detector column in index
 coordinates where ``(n_det - 1) / 2`` is geometric; ``None`` takes the scan's
 ``center_col`` and ``"auto"`` fits it from the data (parallel beam).
 
@@ -27,14 +27,14 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task
 
 from ._lazy import lazy_module
-from .kernels.filters import FILTERS, FilterSpec
+from .kernels.recon.filters import FILTERS, FilterSpec
 
 da = lazy_module("dask.array")
-coverage = lazy_module("ctflow.tasks.kernels.coverage")
-fbp = lazy_module("ctflow.tasks.kernels.fbp")
-fourier = lazy_module("ctflow.tasks.kernels.gridrec")
-halfacq = lazy_module("ctflow.tasks.kernels.halfacq")
-axis = lazy_module("ctflow.tasks.kernels.axis")
+coverage = lazy_module("ctflow.tasks.kernels.recon.coverage")
+fbp = lazy_module("ctflow.tasks.kernels.recon.fbp")
+fourier = lazy_module("ctflow.tasks.kernels.recon.gridrec")
+halfacq = lazy_module("ctflow.tasks.kernels.recon.halfacq")
+axis = lazy_module("ctflow.tasks.kernels.recon.axis")
 
 VERSION = "1"
 Algorithm = Literal["fbp", "gridrec", "fdk"]
@@ -328,7 +328,7 @@ def preview_centres(inputs, params: ReconstructParams, out) -> list:
 
     from ctflow.artifacts import open_zarr
 
-    from .kernels import axis_preview
+    from .kernels.recon import axis_preview
 
     out = Path(out)
     if out.suffix.lower() != ".png":

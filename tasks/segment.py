@@ -25,9 +25,9 @@
     split = [{ label = 2, seeds = [[10, 40, 40], [12, 80, 82]] }]
     keep_largest = 5
 
-The pipeline is described in :mod:`ctflow.tasks.kernels.watershed`; its
+The pipeline is described in :mod:`ctflow.tasks.kernels.segment.watershed`; its
 chunk-parallel form in :mod:`ctflow.tasks.chunked`; the corrections in
-:mod:`ctflow.tasks.kernels.labels`. The output
+:mod:`ctflow.tasks.kernels.segment.labels`. The output
 (``zarr/labels``) holds ``labels`` (uint32, 0 air, 1 envelope, 2+ objects by
 decreasing size), ``histograms/{before,after,edges}`` and the group attributes
 ``spacing_mm``, ``origin_mm``, ``thresholds`` and ``label_table``. When the
@@ -50,7 +50,7 @@ from pydantic import Field
 from ctflow import Params, StageContext, Task
 
 if TYPE_CHECKING:  # annotations only: imported where the work is done
-    from .kernels import watershed as ws
+    from .kernels.segment import watershed as ws
 
 VERSION = "3"
 
@@ -138,7 +138,7 @@ class SegmentParams(Params):
     corrections: Corrections = Field(default_factory=Corrections, description="drop, merge, split, keep_largest")
 
     def options(self, units: str | None = None) -> ws.SegmentOptions:
-        from .kernels import watershed as ws
+        from .kernels.segment import watershed as ws
 
         env = None if self.envelope_threshold == "none" else self.envelope_threshold
         return ws.SegmentOptions(mode=self.mode, method=self.method, texture_radius=self.texture_radius,
@@ -201,9 +201,9 @@ def segment_volume(volume: np.ndarray, *, spacing: tuple[float, float, float] | 
     >>> sorted(np.unique(labels).tolist())
     [0, 2]
     """
-    from .kernels import labels as labelling
-    from .kernels import morphology
-    from .kernels import watershed as ws
+    from .kernels.segment import labels as labelling
+    from .kernels.segment import morphology
+    from .kernels.segment import watershed as ws
 
     p = SegmentParams(**params, corrections=corrections or {})
     v = np.asarray(volume, dtype=np.float32)
@@ -246,7 +246,7 @@ def _scores(ctx: StageContext, labels_da, n_labels: int) -> dict:
 
 
 def _segment_whole(volume: np.ndarray, opts: ws.SegmentOptions, corrected: bool):
-    from .kernels import watershed as ws
+    from .kernels.segment import watershed as ws
 
     labels, info = ws.segment_array(volume, opts)
     info.extra["n_labels"] = max(int(labels.max()), 1)
@@ -273,9 +273,9 @@ def run(ctx: StageContext):
 
     from . import chunked
     from .chunked import tables
-    from .kernels import labels as labelling
-    from .kernels import thresholds
-    from .kernels import watershed as ws
+    from .kernels.segment import labels as labelling
+    from .kernels.segment import thresholds
+    from .kernels.segment import watershed as ws
 
     p: SegmentParams = ctx.params
     art = ctx.input()

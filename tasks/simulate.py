@@ -8,7 +8,7 @@ and 14-bit counts. Analytic phantoms are projected exactly; the hand and the
 industrial part are voxel phantoms projected with Joseph's method, chunk-
 parallel over detector rows (and over angles in cone beam).
 
-Geometry convention (see :mod:`ctflow.tasks.kernels.project`): the rotation
+Geometry convention (see :mod:`ctflow.tasks.kernels.acquire.project`): the rotation
 axis is the volume's z axis through its centre ``(n - 1) / 2``; detector rows
 run along +z and columns along ``u = (cos t, sin t, 0)``; the rays of angle
 ``t`` run along ``d = (-sin t, cos t, 0)``; the source (fan, cone) sits at
@@ -45,13 +45,13 @@ from ctflow import Params, PlannedArray, StageContext, Task
 from ctflow.artifacts import ngff_multiscale
 
 from ._lazy import lazy_module
-from .kernels import spectrum
-from .kernels.counts import FULL_SCALE
+from .kernels.acquire import spectrum
+from .kernels.acquire.counts import FULL_SCALE
 
 da = lazy_module("dask.array")
-detector = lazy_module("ctflow.tasks.kernels.detector")
-phantoms = lazy_module("ctflow.tasks.kernels.phantoms")
-raypaths = lazy_module("ctflow.tasks.kernels.raypaths")
+detector = lazy_module("ctflow.tasks.kernels.acquire.detector")
+phantoms = lazy_module("ctflow.tasks.kernels.acquire.phantoms")
+raypaths = lazy_module("ctflow.tasks.kernels.acquire.raypaths")
 
 VERSION = "1"
 ANALYTIC = ("sphere", "cylinder", "tube", "torus", "shepp-logan")

@@ -5,11 +5,11 @@ triangle surface per label:
 
 1. **marching cubes** (scikit-image's Lewiner variant) on each label's mask,
    chunk-parallel: one task per block of whole stored chunks (at least
-   :data:`~ctflow.tasks.kernels.marching.MIN_BLOCK` voxels a side), which reads
+   :data:`~ctflow.tasks.kernels.surface.marching.MIN_BLOCK` voxels a side), which reads
    its block and a one-voxel overlap on its low side straight from the store,
    welded at the seams into the surface that a single-volume extraction gives
    (the same vertices and faces, up to order; see
-   :mod:`ctflow.tasks.kernels.marching`). The volume counts as padded with
+   :mod:`ctflow.tasks.kernels.surface.marching`). The volume counts as padded with
    background, so objects that touch its faces are capped and closed;
 2. **smoothing**: ``taubin`` (keeps the volume; default, 20 steps),
    ``laplacian`` (shrinks; for comparison), ``feature-preserving`` (two-step
@@ -29,9 +29,9 @@ contours are linked into a surface by shape-based interpolation (per-slice
 signed distances, interpolated along z onto near-isotropic fine slices, whose
 zero crossing is triangulated), so that the surface passes through every
 slice's contours instead of stepping half a slice between them; see
-:mod:`~ctflow.tasks.kernels.contours`. ``interpolate_slices = true`` first
+:mod:`~ctflow.tasks.kernels.surface.contours`. ``interpolate_slices = true`` first
 interpolates the labels themselves to near-isotropic voxels
-(:func:`~ctflow.tasks.kernels.slice_interpolation.interpolate_labels`), for
+(:func:`~ctflow.tasks.kernels.surface.slice_interpolation.interpolate_labels`), for
 either method. Both run on the whole volume in one task, and both give the
 same artifact (and steps 2-4). Where linking the slices changed a label's
 Euler number from the input voxels', the sidecar and the metrics carry a
@@ -59,7 +59,7 @@ volume (mm³), area (mm²), Euler characteristic and genus per component,
 watertight/manifold/oriented flags, the Hausdorff distance (mean, max; mm)
 between the final and the raw surface, and, when the label's analytic shape is
 known (``truth`` here, or an upstream artifact's ``analytic_truth`` attribute,
-in the form of :mod:`ctflow.tasks.kernels.mesh`), the distance to the true
+in the form of :mod:`ctflow.tasks.kernels.surface.shapes`), the distance to the true
 surface and the volume and area errors.
 """
 
@@ -75,12 +75,12 @@ from ctflow import Params, StageContext, Task, artifacts
 from ctflow.errors import StageError
 
 from ._lazy import lazy_module
-from .kernels import mesh as shapes
-from .kernels import smoothing as meshlab
-from .kernels.surfacing import SurfaceCheckError, finish_surface
+from .kernels.surface import shapes as shapes
+from .kernels.surface import smoothing as meshlab
+from .kernels.surface.surfacing import SurfaceCheckError, finish_surface
 
-marching = lazy_module("ctflow.tasks.kernels.marching")
-contours = lazy_module("ctflow.tasks.kernels.contours")
+marching = lazy_module("ctflow.tasks.kernels.surface.marching")
+contours = lazy_module("ctflow.tasks.kernels.surface.contours")
 
 METHODS = ("taubin", "laplacian", "feature-preserving", "none")
 
@@ -194,16 +194,16 @@ def extract_surfaces(
     ids : "all", "objects" or sequence of int
         Which labels (see the module docstring).
     method : "marching-cubes" or "contours"
-        See the module docstring and :mod:`ctflow.tasks.kernels.contours`.
+        See the module docstring and :mod:`ctflow.tasks.kernels.surface.contours`.
     interpolate_slices : bool
         Shape-based interpolation to near-isotropic voxels first
-        (:func:`ctflow.tasks.kernels.slice_interpolation.interpolate_labels`).
+        (:func:`ctflow.tasks.kernels.surface.slice_interpolation.interpolate_labels`).
     chunks : (3,) ints, optional
         Extract chunk by chunk with this chunk shape (the result is the same).
     genus : mapping, optional
         Expected genus per label.
     truth : mapping, optional
-        Analytic shape per label (see :mod:`ctflow.tasks.kernels.mesh`), in mm.
+        Analytic shape per label (see :mod:`ctflow.tasks.kernels.surface.shapes`), in mm.
     report : dict, optional
         Filled with the sidecar entry of each label, keyed by label.
 

@@ -1,9 +1,9 @@
 """The chunk-parallel layer of the segment stage: the segmentation kernels on dask arrays, one module per part.
 
-It runs the NumPy kernels of :mod:`..kernels.morphology`,
-:mod:`..kernels.watershed` and :mod:`..kernels.labels` (which know nothing of
+It runs the NumPy kernels of :mod:`..kernels.segment.morphology`,
+:mod:`..kernels.segment.watershed` and :mod:`..kernels.segment.labels` (which know nothing of
 dask) so that the stage's result equals
-:func:`.kernels.watershed.segment_array`'s on one array:
+:func:`.kernels.segment.watershed.segment_array`'s on one array:
 
 * local operators (:mod:`.local`) run with ``map_overlap``, ``boundary="none"``
   and a halo derived from their footprint (:func:`.morphology.halo`): exact;

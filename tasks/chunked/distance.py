@@ -1,7 +1,7 @@
-"""Chunked distance-transform markers: :func:`distance_regions`, equal to :func:`.kernels.distance.distance_regions`.
+"""Chunked distance-transform markers: :func:`distance_regions`, equal to :func:`.kernels.segment.distance.distance_regions`.
 
 * the capped distance map is a ``map_overlap`` with the halo that the cap
-  needs (:func:`.kernels.distance.halo`): exact;
+  needs (:func:`.kernels.segment.distance.halo`): exact;
 * the h-maxima come from the chunked grey-scale reconstruction (exact, its
   start and mask made from the distance's zarr by its tasks), their tops are
   chunked connected components labelled with each top's highest dome in the
@@ -29,7 +29,7 @@ import dask.array as da
 import numpy as np
 from scipy import ndimage as ndi
 
-from ..kernels import distance as kd
+from ..kernels.segment import distance as kd
 from .executor import Executor, _block_regions, _chunk_starts
 from .labelling import Labelled, LabelSource, chunk_pairs, components, label_chunks, union_lut
 from .local import map_grown
@@ -98,7 +98,7 @@ def component_boxes(lab, lut: np.ndarray, k: int, chunks) -> np.ndarray:
 
 
 def _flood_batch(batch, *, dist: str, markers: LabelSource, comps: LabelSource, name: str, root: str) -> list:
-    """:func:`.kernels.distance.flood` in each component's box (``batch``: (c, lo, hi) rows).
+    """:func:`.kernels.segment.distance.flood` in each component's box (``batch``: (c, lo, hi) rows).
 
     A large box is written as a 3D array of its own; the small ones one after
     the other into one flat array, written once. A component with no marker
@@ -257,7 +257,7 @@ def distance_regions(obj: da.Array, ex: Executor, *, h: float, cap: float, merge
                      separation: float, relative_h: float = 0.1, ridge_tolerance: float = 1.0, spacing=None,
                      core: da.Array | None = None,
                      parts: tuple[Labelled, np.ndarray, int] | None = None) -> tuple[da.Array, int, int]:
-    """Chunked :func:`.kernels.distance.distance_regions` on the persisted objects' mask ``obj`` (the distance
+    """Chunked :func:`.kernels.segment.distance.distance_regions` on the persisted objects' mask ``obj`` (the distance
     map taken on ``core & obj`` where a persisted core is given). ``parts``: :func:`.labelling.components`
     of ``obj`` with :func:`_boxes_summary`, when the caller has them.
 

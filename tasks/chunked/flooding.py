@@ -13,8 +13,8 @@ import dask
 import dask.array as da
 import numpy as np
 
-from ..kernels import morphology
-from ..kernels import watershed as ws
+from ..kernels.segment import morphology
+from ..kernels.segment import watershed as ws
 from .executor import Executor, _box, _chunk_starts, _read_grown
 
 

@@ -22,8 +22,8 @@ from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ..kernels import morphology
-from ..kernels import watershed as ws
+from ..kernels.segment import morphology
+from ..kernels.segment import watershed as ws
 from .executor import Executor, _block_regions, _chunk_starts, slabs_of
 
 CROSS_3D = ndi.generate_binary_structure(3, 1)
@@ -264,7 +264,7 @@ def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
 
 
 def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
-    """Chunked :func:`.kernels.watershed.fill_slices` on slabs of whole slices (both arrays persisted by ``ex``).
+    """Chunked :func:`.kernels.segment.watershed.fill_slices` on slabs of whole slices (both arrays persisted by ``ex``).
 
     The slabs are read straight from the scratch zarrs and the result goes
     back to the chunks of ``extent`` through the disk; a slab holds at most
@@ -275,7 +275,7 @@ def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
 
 
 def drop_fragments(regions: da.Array, ex: Executor, *, min_size: int) -> tuple[da.Array, np.ndarray]:
-    """Chunked :func:`.kernels.peel.drop_fragments`: exact.
+    """Chunked :func:`.kernels.segment.peel.drop_fragments`: exact.
 
     Each chunk's pieces (face-connected voxels of one label) are numbered over
     the array, pieces of the same label that face each other across chunk

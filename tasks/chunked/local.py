@@ -1,4 +1,4 @@
-"""Chunked local operators: the :mod:`..kernels.morphology` kernels under ``map_overlap``, exact.
+"""Chunked local operators: the :mod:`..kernels.segment.morphology` kernels under ``map_overlap``, exact.
 
 Each runs with ``boundary="none"`` and a halo derived from its footprint
 (:func:`.morphology.halo`), so every voxel sees the neighbourhood it has in one
@@ -15,7 +15,7 @@ import dask.array as da
 import numpy as np
 from scipy import ndimage as ndi
 
-from ..kernels import morphology
+from ..kernels.segment import morphology
 from .executor import Executor, _block_regions, _read_grown
 from .reconstruction import recon_factors
 

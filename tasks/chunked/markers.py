@@ -7,8 +7,8 @@ import functools
 import dask.array as da
 import numpy as np
 
-from ..kernels import slicelinks as sl
-from ..kernels import watershed as ws
+from ..kernels.segment import slicelinks as sl
+from ..kernels.segment import watershed as ws
 from .executor import Executor, slabs_of
 from .labelling import label_chunks
 from .local import erosion
@@ -25,7 +25,7 @@ def _slab_tables(objects, regions):
 
 
 def markers_3d(obj: da.Array, ex: Executor, opts: ws.SegmentOptions) -> tuple[da.Array, int, int]:
-    """Chunked :func:`.kernels.watershed.markers_3d`: exact.
+    """Chunked :func:`.kernels.segment.watershed.markers_3d`: exact.
 
     The slice regions are found on slabs of whole slices (the in-plane
     distance transform is global within a slice); their tables (overlaps,

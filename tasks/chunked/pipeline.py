@@ -1,4 +1,4 @@
-"""The chunked segmentation pipeline: :func:`segment`, equal to :func:`.kernels.watershed.segment_array`.
+"""The chunked segmentation pipeline: :func:`segment`, equal to :func:`.kernels.segment.watershed.segment_array`.
 
 The steps are those of the single-array pipeline, each in its chunked form
 from the modules beside this one; the 2D mode works on slabs of whole slices,
@@ -13,9 +13,9 @@ import dask.array as da
 import numpy as np
 from scipy import ndimage as ndi
 
-from ..kernels import morphology, thresholds
-from ..kernels import peel as pl
-from ..kernels import watershed as ws
+from ..kernels.segment import morphology, thresholds
+from ..kernels.segment import peel as pl
+from ..kernels.segment import watershed as ws
 from .distance import _boxes_summary, distance_regions
 from .executor import Executor
 from .flooding import watershed
@@ -73,8 +73,8 @@ def _label_hist_block(regions, volume, *, edges, n):
 
 def peel_levels(kind: str, regions: da.Array, volume: da.Array, env: da.Array, edges: np.ndarray, n: int,
                 ex: Executor, *, t_obj: float) -> np.ndarray:
-    """Chunked :func:`.kernels.peel.peel_levels` (``kind``): the per-label histograms, of the objects'
-    insides (:func:`.kernels.peel.interior`, for ``"auto"``) and of the envelope outside the objects, in one
+    """Chunked :func:`.kernels.segment.peel.peel_levels` (``kind``): the per-label histograms, of the objects'
+    insides (:func:`.kernels.segment.peel.interior`, for ``"auto"``) and of the envelope outside the objects, in one
     compute (the arrays they share are read once)."""
     nb = len(edges) - 1
     hists = [regions] if kind != "auto" else [regions, da.map_overlap(  # (a chunk thinner than the depth

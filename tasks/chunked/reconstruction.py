@@ -21,7 +21,7 @@ import dask
 import dask.array as da
 import numpy as np
 
-from ..kernels import morphology
+from ..kernels.segment import morphology
 from .executor import Executor, _box, _chunk_starts, _read_grown
 
 #: voxels of one block of the chunked reconstruction, at most: whole chunks are merged into blocks
@@ -335,7 +335,7 @@ def reconstruct_by_erosion(marker: da.Array, mask: da.Array, ex: Executor, *, mo
 
 
 def lowered(dist: da.Array, ex: Executor, *, h: float, **kw) -> tuple[da.Array, int]:
-    """Chunked :func:`.kernels.distance.lowered` of the persisted ``dist``: the reconstruction by erosion of
+    """Chunked :func:`.kernels.segment.distance.lowered` of the persisted ``dist``: the reconstruction by erosion of
     ``h - dist`` over ``-dist``, both made by the first round's tasks from ``dist``'s zarr (never stored)."""
     return _reconstruct(None, dist, ex, mode="3d", radius=None, raise_by=np.float32(h), negate=True, **kw)
 

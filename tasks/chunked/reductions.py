@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import dask.array as da
 import numpy as np
 
-from ..kernels import thresholds
+from ..kernels.segment import thresholds
 from .executor import Executor
 
 

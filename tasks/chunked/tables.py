@@ -1,7 +1,7 @@
 """A label image's records, computed chunk by chunk: its geometry in mm, its label table, its scores.
 
 The per-block statistics and contingency counts are the plain kernels of
-:mod:`..kernels.labels`, combined over the chunks, so the table and the scores
+:mod:`..kernels.segment.labels`, combined over the chunks, so the table and the scores
 equal those of one array. ``compute`` is ``compute(collections, label=...) ->
 results``, one result each (the stage passes ``ctx.compute``).
 """
@@ -13,7 +13,7 @@ from collections.abc import Callable
 import dask.array as da
 import numpy as np
 
-from ..kernels import labels as labelling
+from ..kernels.segment import labels as labelling
 
 
 def geometry(group, shape) -> tuple[list[float], list[float]]:
@@ -42,7 +42,7 @@ def _stats_block(labels, volume, *, n, block_info=None):
 
 
 def label_stats(labels_da: da.Array, volume: da.Array, *, n: int, compute: Callable[..., list]) -> dict:
-    """:func:`.kernels.labels.block_stats` of the labels 0..n (over ``volume``, 1/mm), combined over the chunks."""
+    """:func:`.kernels.segment.labels.block_stats` of the labels 0..n (over ``volume``, 1/mm), combined over the chunks."""
     parts = labels_da.map_blocks(_stats_block, volume, n=n, dtype=object, chunks=(1, 1, 1))
     (arr,) = compute([parts], label="label table")
     return labelling.combine_stats(list(np.asarray(arr).ravel()))
@@ -53,7 +53,7 @@ def _contingency_block(truth, labels, *, n_truth, n_labels):
 
 
 def scores(truth: da.Array, labels_da: da.Array, *, n_labels: int, compute: Callable[..., list]) -> dict:
-    """:func:`.kernels.labels.score` of the labels 0..n_labels against the ``truth`` labels (a contingency
+    """:func:`.kernels.segment.labels.score` of the labels 0..n_labels against the ``truth`` labels (a contingency
     table summed over chunks), with ``scored``: True; or ``scored``: False and ``why`` when the shapes differ."""
     if truth.shape != labels_da.shape:
         return {"scored": False, "why": f"truth/labels {truth.shape} and labels {labels_da.shape} differ in shape"}

@@ -45,7 +45,7 @@ def imports_of(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
         else:
             continue
         for t in targets:
-            while t and t not in modules:  # "ctflow.tasks.kernels.spine.Spine" -> the module
+            while t and t not in modules:  # "ctflow.tasks.kernels.mesh.spine.Spine" -> the module
                 t = t.rpartition(".")[0]
             if t and t != name:
                 found.add(t)
@@ -77,7 +77,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 def test_the_import_graph_has_no_cycle():
     modules = project_modules()
     assert {"ctflow.store", "ctflow.localstore", "ctflow.objstore", "ctflow.tasks.hexmesh",
-            "ctflow.tasks.kernels.hextemplate.sweep"} <= set(modules)
+            "ctflow.tasks.kernels.mesh.hextemplate.sweep"} <= set(modules)
     graph = {n: imports_of(n, p, modules) for n, p in modules.items()}
     assert "ctflow.store" in graph["ctflow.objstore"]  # the graph sees what it should
     cycle = find_cycle(graph)
@@ -111,3 +111,43 @@ def test_modules_stay_small():
     stages = {p.name: n for p in repo.glob("tasks/*.py") if not p.name.startswith("_")
               if (n := len(p.read_text().splitlines())) > 400}
     assert not stages, stages
+
+
+#: the kernels' rooms, in the order the pipeline runs (scikit-image's layout by domain)
+KERNEL_ROOMS = ("io", "acquire", "recon", "segment", "surface", "mesh", "fem")
+
+
+def test_the_kernels_are_grouped_by_domain():
+    """tasks/kernels/ holds only its rooms; each room says what it offers and names every module it holds."""
+    kernels = ROOT / "tasks" / "kernels"
+    loose = sorted(p.name for p in kernels.glob("*.py") if p.name != "__init__.py")
+    assert not loose, f"modules at the top of tasks/kernels/: {loose}; put each in one of {KERNEL_ROOMS}"
+    rooms = sorted(p.name for p in kernels.iterdir() if (p / "__init__.py").exists())
+    assert sorted(rooms) == sorted(KERNEL_ROOMS)
+    for room in rooms:
+        doc = ast.get_docstring(ast.parse((kernels / room / "__init__.py").read_text())) or ""
+        held = sorted(p.stem for p in (kernels / room).glob("*.py") if p.stem != "__init__")
+        held += sorted(p.name for p in (kernels / room).iterdir() if (p / "__init__.py").exists())
+        assert doc, f"tasks/kernels/{room}/__init__.py has no docstring"
+        assert [m for m in held if f"``{m}``" not in doc] == [], f"{room}'s docstring does not name all its modules"
+
+
+def test_the_rooms_import_no_circle():
+    """Between the kernels' rooms (and the stages and the chunked wrappers) the imports run one way."""
+    modules = project_modules()
+
+    def room(name):
+        parts = name.split(".")
+        if parts[:3] == ["ctflow", "tasks", "kernels"] and len(parts) > 3:
+            return "kernels." + parts[3]
+        return ".".join(parts[:3]) if parts[:2] == ["ctflow", "tasks"] else parts[0]
+
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        here = room(name)
+        graph.setdefault(here, set()).update(r for m in imports_of(name, path, modules) if (r := room(m)) != here)
+    for r in list(graph):
+        for m in graph[r]:
+            graph.setdefault(m, set())
+    cycle = find_cycle(graph)
+    assert cycle is None, "rooms import each other in a circle: " + " -> ".join(cycle)

@@ -40,7 +40,7 @@ def test_init_refuses_to_overwrite_without_force(cli, tmp_path):
 
 
 def test_the_package_data_is_the_repositorys(tmp_path):
-    from ctflow.tasks.kernels import spectrum
+    from ctflow.tasks.kernels.acquire import spectrum
 
     assert spectrum.TABLE.is_file() and spectrum.TABLE.read_bytes() == (
         REPO / "data" / "attenuation" / "nist_xray_mass_attenuation.csv").read_bytes()

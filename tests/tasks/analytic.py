@@ -1,6 +1,6 @@
 """Exact line integrals of ellipses and spheres, in ctflow's reconstruction geometry.
 
-Geometry (see ``ctflow.tasks.kernels.backproject``): pixel ``(i, j)`` of an
+Geometry (see ``ctflow.tasks.kernels.recon.backproject``): pixel ``(i, j)`` of an
 ``(n, n)`` slice is at ``x = j - (n - 1) / 2``, ``y = (n - 1) / 2 - i`` (row 0 at the
 largest y, as in ASTRA); the
 parallel projection at angle ``theta`` integrates along ``(-sin, cos)`` and

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from ctflow.tasks.kernels import phantoms
+from ctflow.tasks.kernels.acquire import phantoms
 
 
 def labels(n: int, *, seed: int = 0):

@@ -39,7 +39,7 @@ registry ``THIN_FAMILIES`` (a family's name -> ``make(n, seed)``):
 * :func:`shell_blob` (``"shell_blob"``): a spherical cap and an ellipsoid that
   touches it, two objects, in tissue.
 
-All of them are independent of :mod:`ctflow.tasks.kernels.phantoms` and of
+All of them are independent of :mod:`ctflow.tasks.kernels.acquire.phantoms` and of
 the simulate stage, so the segment stage is measured on input that its own
 simulator did not make.
 """

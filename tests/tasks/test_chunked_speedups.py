@@ -7,8 +7,8 @@ import numpy as np
 from ctflow.tasks import chunked
 from ctflow.tasks.chunked import distance as cd
 from ctflow.tasks.chunked import local, reconstruction
-from ctflow.tasks.kernels import distance as kd
-from ctflow.tasks.kernels import watershed as ws
+from ctflow.tasks.kernels.segment import distance as kd
+from ctflow.tasks.kernels.segment import watershed as ws
 from scipy import ndimage as ndi
 
 
@@ -83,7 +83,7 @@ def _values_table(lab):
 
 
 def test_drop_fragments_of_a_lazy_array_equals_the_kernel(ex):
-    from ctflow.tasks.kernels import peel as pl
+    from ctflow.tasks.kernels.segment import peel as pl
 
     rng = np.random.default_rng(5)
     regions = ndi.label(_blobs(seed=6, level=0.5), structure=ws.FULL_3D)[0]
@@ -98,7 +98,7 @@ def test_drop_fragments_of_a_lazy_array_equals_the_kernel(ex):
 def test_a_reconstruction_over_its_state_budget_equals_the_kernel(hand, ex, monkeypatch):
     """With no budget every block drops its state after its round and keeps only its halo's values: the
     next round reads the box back and propagates from the halo voxels that fell since, exactly."""
-    from ctflow.tasks.kernels import morphology
+    from ctflow.tasks.kernels.segment import morphology
 
     v, _ = hand
     ref = morphology.reconstruct_by_erosion(morphology.grey_dilation(v, radius=3), v)

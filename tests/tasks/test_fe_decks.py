@@ -19,7 +19,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import calculix, febio, femodel, lsdyna, materials
+from ctflow.tasks.kernels.fem import calculix, febio, femodel, lsdyna, materials
 from femtasks.meshes import box_mask, voxel_hexmesh
 
 from ctflow import Workflow

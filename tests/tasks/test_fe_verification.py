@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import calculix, femodel, fesolve, hex8i, materials, skfem_solver
+from ctflow.tasks.kernels.fem import calculix, femodel, fesolve, hex8i, materials, skfem_solver
 from femtasks.meshes import box_mask, voxel_hexmesh
 
 ELEMENTS = ("C3D8", "C3D8I")

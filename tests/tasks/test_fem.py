@@ -12,7 +12,7 @@ import textwrap
 import numpy as np
 import pytest
 from ctflow.tasks import fem
-from ctflow.tasks.kernels import calculix
+from ctflow.tasks.kernels.fem import calculix
 from femtasks.meshes import box_mask, cylinder_mask, voxel_hexmesh
 
 from ctflow import Workflow
@@ -313,7 +313,7 @@ def test_chain_template_mesh_cylinder_stiffness(tmp_path, cli):
     m = wf.artifact("mesh")
     ends = m.points[m.point_sets["end1"], 2].mean() - m.points[m.point_sets["end0"], 2].mean()
     k = wf.meta("fe")["metrics"]["stiffness_N_per_mm"]
-    from ctflow.tasks.kernels import hexquality
+    from ctflow.tasks.kernels.mesh import hexquality
 
     area_mesh = hexquality.hex_volume(m.points[m.cells_dict["hexahedron"]]).sum() / abs(ends)
     ratio_mesh = abs(k) / (1000.0 * area_mesh / abs(ends))

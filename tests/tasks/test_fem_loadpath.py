@@ -12,7 +12,7 @@ import textwrap
 import numpy as np
 import pytest
 from ctflow.tasks import fem
-from ctflow.tasks.kernels import calculix, femodel, fesolve
+from ctflow.tasks.kernels.fem import calculix, femodel, fesolve
 from femtasks.meshes import voxel_hexmesh
 
 from ctflow import Workflow

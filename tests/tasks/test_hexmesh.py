@@ -9,7 +9,7 @@ import textwrap
 import numpy as np
 import pytest
 from ctflow.tasks import hexmesh as hm
-from ctflow.tasks.kernels import hexfit, hexquality, voxelhex
+from ctflow.tasks.kernels.mesh import hexfit, hexquality, voxelhex
 from industrial_faces import flatness
 from industrial_faces import labels as industrial_labels
 
@@ -330,7 +330,7 @@ def test_stage_template_after_the_surface_stage(tmp_path):
         import json, os, sys
         import numpy as np
         from ctflow import Workflow
-        from ctflow.tasks.kernels import hexquality
+        from ctflow.tasks.kernels.mesh import hexquality
         wf = Workflow.load({str(tmp_path / "workflow.toml")!r})
         res = wf.run(scheduler="sync")
         out = {{"ok": res.ok, "error": str(res.stages["surf"].error) + str(res.stages["mesh"].error)}}
@@ -401,7 +401,7 @@ def test_template_finger_bone_of_the_hand_phantom(tmp_path):
         import json, os, sys
         import numpy as np
         from ctflow import Workflow
-        from ctflow.tasks.kernels import hexfit, hexquality
+        from ctflow.tasks.kernels.mesh import hexfit, hexquality
         scan = Workflow.load({str(tmp_path / "scan.toml")!r})
         assert scan.run(scheduler="sync").ok
         lab = scan.artifact("scan")["truth/labels"][...]

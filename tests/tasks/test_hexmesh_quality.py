@@ -15,7 +15,7 @@ import textwrap
 import numpy as np
 import pytest
 from ctflow.tasks import hexmesh as hm
-from ctflow.tasks.kernels import hexquality, hexrepair, voxelhex
+from ctflow.tasks.kernels.mesh import hexquality, hexrepair, voxelhex
 
 from ctflow import Workflow
 from ctflow.summary import lines as summary_lines

@@ -1,11 +1,11 @@
-"""The rotation axis a reconstruction uses (kernels/axis.py): rows sampled, half acquisitions told apart,
+"""The rotation axis a reconstruction uses (kernels/recon/axis.py): rows sampled, half acquisitions told apart,
 and a centre in doubt said so."""
 
 from __future__ import annotations
 
 import numpy as np
 from analytic import ELLIPSES, parallel_sinogram, scaled
-from ctflow.tasks.kernels import axis
+from ctflow.tasks.kernels.recon import axis
 
 
 def _reader(sinos):

@@ -1,4 +1,4 @@
-"""The rotation centre (tasks/kernels/center.py) on exact line integrals with a known axis.
+"""The rotation centre (tasks/kernels/recon/center.py) on exact line integrals with a known axis.
 
 Phantoms are random ellipses (exact projections, ``analytic.ellipse_projection``) placed about
 an axis at a known, fractional detector column; "counts" scans add Poisson noise and a flat
@@ -12,15 +12,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from analytic import ellipse_projection
-from ctflow.tasks.kernels import project
-from ctflow.tasks.kernels.center import (
+from ctflow.tasks.kernels.acquire import project
+from ctflow.tasks.kernels.acquire.phantoms import body
+from ctflow.tasks.kernels.recon.center import (
     find_center,
     find_center_pair,
     find_center_vo,
     opposite_views,
 )
-from ctflow.tasks.kernels.center_cone import find_center_cone
-from ctflow.tasks.kernels.phantoms import body
+from ctflow.tasks.kernels.recon.center_cone import find_center_cone
 
 N = 256
 HALF = np.arange(180) * np.pi / 180  # 180 deg, one step short of pi
@@ -212,7 +212,7 @@ def test_real_scans_match_algotom(crop):
 
 def test_the_centroid_fit_is_off_on_a_real_scan():
     """The centroid fit that find_center replaces is 4.4 px off on scan 24737 (the flat field varies)."""
-    from ctflow.tasks.kernels.fbp import find_center as centroid_fit
+    from ctflow.tasks.kernels.recon.fbp import find_center as centroid_fit
     from real_data import real_sinogram, reference
 
     sino, theta = real_sinogram("i13_24737")

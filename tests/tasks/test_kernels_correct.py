@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import correct
+from ctflow.tasks.kernels.recon import correct
 
 DARK, OPEN = 100.0, 1000.0
 

@@ -6,9 +6,9 @@ import dask.array as da
 import numpy as np
 import pytest
 from ctflow.tasks import chunked
-from ctflow.tasks.kernels import distance as kd
-from ctflow.tasks.kernels import matching, thresholds
-from ctflow.tasks.kernels import watershed as ws
+from ctflow.tasks.kernels.segment import distance as kd
+from ctflow.tasks.kernels.segment import matching, thresholds
+from ctflow.tasks.kernels.segment import watershed as ws
 from ctflow.tasks.segment import segment_volume
 from scipy import ndimage as ndi
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import calculix, femodel, materials, skfem_solver
+from ctflow.tasks.kernels.fem import calculix, femodel, materials, skfem_solver
 from femtasks.meshes import box_mask, floating_mask, voxel_hexmesh
 
 

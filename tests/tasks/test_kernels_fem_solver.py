@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse.linalg as sla
-from ctflow.tasks.kernels import calculix, femodel, skfem_solver
+from ctflow.tasks.kernels.fem import calculix, femodel, skfem_solver
 
 
 def _grid(shape, size):

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels.filters import (
+from ctflow.tasks.kernels.recon.filters import (
     FILTERS,
     FilterSpec,
     fbp_filter,

@@ -11,9 +11,9 @@ import doctest
 import numpy as np
 import pytest
 from analytic import ELLIPSES, ellipse_image, ellipse_projection, scaled
-from ctflow.tasks.kernels import halfacq
-from ctflow.tasks.kernels.fbp import fbp_parallel, fdk
-from ctflow.tasks.kernels.halfacq import (
+from ctflow.tasks.kernels.recon import halfacq
+from ctflow.tasks.kernels.recon.fbp import fbp_parallel, fdk
+from ctflow.tasks.kernels.recon.halfacq import (
     axis_side,
     blend_weights,
     displaced_detector_weights,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import abaqus, hexfit, hexquality, ogrid, spine
+from ctflow.tasks.kernels.mesh import abaqus, hexfit, hexquality, ogrid, spine
 
 # automesh's / Verdict's reference elements (one-based connectivity 1 2 4 3 5 6 8 7)
 VALENCE3 = [[0, 0, 0], [1, 0, 0], [-0.5, 0.866025, 0], [0.5, 0.866025, 0],

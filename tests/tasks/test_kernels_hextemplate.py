@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import hexfit, hexquality, hextemplate, spine
-from ctflow.tasks.kernels.hextemplate import caps, fit, quality, sections, stations, sweep
+from ctflow.tasks.kernels.mesh import hexfit, hexquality, hextemplate, spine
+from ctflow.tasks.kernels.mesh.hextemplate import caps, fit, quality, sections, stations, sweep
 
 
 def voxel_cylinder(radius, length, *, pad=3, rounded=False):
@@ -219,7 +219,7 @@ def test_enclosed_volume_of_a_box_from_its_base_centre():
 
 def test_closest_points_are_exact_on_a_decimated_surface():
     """Long slivers fanned across a decimated flat end are searched apart: the same answer as brute force."""
-    from ctflow.tasks.kernels import smoothing
+    from ctflow.tasks.kernels.surface import smoothing
 
     mask = voxel_cylinder(6, 16)
     v, f = mc_surface(mask)

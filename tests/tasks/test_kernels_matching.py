@@ -1,4 +1,4 @@
-"""Object matching (tasks/kernels/matching.py) on tiny arrays with known answers."""
+"""Object matching (tasks/kernels/segment/matching.py) on tiny arrays with known answers."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import doctest
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import labels as labelling
-from ctflow.tasks.kernels import matching
-from ctflow.tasks.kernels.matching import match_objects, match_table
+from ctflow.tasks.kernels.segment import labels as labelling
+from ctflow.tasks.kernels.segment import matching
+from ctflow.tasks.kernels.segment.matching import match_objects, match_table
 
 
 def two_boxes(shape=(8, 8, 16)):

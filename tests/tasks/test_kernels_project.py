@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import phantoms, project
+from ctflow.tasks.kernels.acquire import phantoms, project
 
 
 @pytest.mark.parametrize("kind", [project.PARALLEL, project.FAN, project.CONE])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from analytic import ELLIPSES, parallel_sinogram, scaled
-from ctflow.tasks.kernels import rings
+from ctflow.tasks.kernels.recon import rings
 
 THETA = np.linspace(0, np.pi, 360, endpoint=False)
 

@@ -6,10 +6,10 @@ import dask.array as da
 import numpy as np
 import pytest
 from ctflow.tasks import chunked
-from ctflow.tasks.kernels import labels as labelling
-from ctflow.tasks.kernels import morphology, thresholds
-from ctflow.tasks.kernels import peel as pl
-from ctflow.tasks.kernels import watershed as ws
+from ctflow.tasks.kernels.segment import labels as labelling
+from ctflow.tasks.kernels.segment import morphology, thresholds
+from ctflow.tasks.kernels.segment import peel as pl
+from ctflow.tasks.kernels.segment import watershed as ws
 from scipy import ndimage as ndi
 from segment_phantoms import bone_tube, hand_like, part_like
 from skimage.morphology import reconstruction

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import marching, mcubes, topology
-from ctflow.tasks.kernels import mesh as shapes
+from ctflow.tasks.kernels.surface import marching, mcubes, topology
+from ctflow.tasks.kernels.surface import shapes as shapes
 from scipy import ndimage
 from skimage.measure import euler_number
 

@@ -1,8 +1,7 @@
 """CT-density materials: the element average is a volume average, and a deck gets at most ``bins`` materials."""
 
 import numpy as np
-
-from ctflow.tasks.kernels import materials
+from ctflow.tasks.kernels.fem import materials
 
 CUBE = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], float)
 HEX = np.array([[0, 1, 3, 2, 4, 5, 7, 6]])  # VTK order of CUBE's corners

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from analytic import parallel_sinogram
-from ctflow.tasks.kernels import correct, rings
+from ctflow.tasks.kernels.recon import correct, rings
 from ctflow.tasks.reconstruct import reconstruct_slice
 
 THETA = np.linspace(0, np.pi, 180, endpoint=False)

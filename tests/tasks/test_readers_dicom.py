@@ -82,7 +82,7 @@ def test_a_frame_without_its_position_is_named(run_stage, tmp_path):
 
 
 def test_slabs_decode_only_their_frames(tmp_path):
-    from ctflow.tasks.kernels import readers_dicom
+    from ctflow.tasks.kernels.io import readers_dicom
 
     raw = write_enhanced_ct(tmp_path / "ct.dcm")
     got = readers_dicom.read_frames(str(tmp_path / "ct.dcm"), (3, 1, 0), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0), 1, 3)

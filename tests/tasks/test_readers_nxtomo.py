@@ -84,7 +84,7 @@ def test_a_synchrotron_source_is_a_parallel_beam_and_the_workflow_overrides_the_
 
 
 def test_projections_are_read_lazily_a_block_at_a_time(tmp_path):
-    from ctflow.tasks.kernels import readers_nxtomo
+    from ctflow.tasks.kernels.io import readers_nxtomo
 
     data, _ = write_nxtomo(tmp_path / "scan.nx")
     scan = readers_nxtomo.open_scan(tmp_path / "scan.nx")

@@ -47,7 +47,7 @@ def test_each_suffix_gives_the_array_spacing_and_origin(run_stage, tmp_path, suf
 
 
 def test_slabs_are_read_one_at_a_time(tmp_path):
-    from ctflow.tasks.kernels import readers_volume
+    from ctflow.tasks.kernels.io import readers_volume
 
     vol = _volume()
     _write(tmp_path / "v.mha", vol)

@@ -10,8 +10,8 @@ from analytic import (
     parallel_sinogram,
     scaled,
 )
-from ctflow.tasks.kernels.backproject import parker_weights
-from ctflow.tasks.kernels.fbp import fbp_fan, fdk, find_center
+from ctflow.tasks.kernels.recon.backproject import parker_weights
+from ctflow.tasks.kernels.recon.fbp import fbp_fan, fdk, find_center
 from ctflow.tasks.reconstruct import reconstruct_slice
 
 # RMSE of ASTRA 2.5's CPU FBP (ram-lak, linear projector) on the phantom of
@@ -58,7 +58,7 @@ def test_gridrec_within_1_05_of_fbp_for_every_window(window, cutoff):
 
 
 def test_gridrec_threads_give_the_same_image():
-    from ctflow.tasks.kernels.gridrec import gridrec
+    from ctflow.tasks.kernels.recon.gridrec import gridrec
 
     theta, sino, _, _ = _phantom(64, 90)
     stack = np.stack([sino, 0.5 * sino, sino[:, ::-1]], axis=1)  # three slices: one batch of the plan
@@ -190,7 +190,7 @@ def _fan_stack(n, n_slices, r_src, r_det, theta):
 
 @pytest.mark.parametrize("arc", ["full", "short"])
 def test_fan_row_path_equals_the_block_path(arc):
-    from ctflow.tasks.kernels.backproject import FAN_FUSED_BELOW
+    from ctflow.tasks.kernels.recon.backproject import FAN_FUSED_BELOW
 
     n, r_src, r_det = 80, 220.0, 180.0
     half_fan = np.arctan((n / 2) / (r_src + r_det))
@@ -224,8 +224,8 @@ def test_fan_row_path_threads_give_the_same_image():
 
 @pytest.mark.parametrize("arc", ["full", "short"])
 def test_fan_gridrec_within_1_1_of_the_direct_fan_fbp(arc):
-    from ctflow.tasks.kernels.filters import FilterSpec
-    from ctflow.tasks.kernels.gridrec import gridrec_fan
+    from ctflow.tasks.kernels.recon.filters import FilterSpec
+    from ctflow.tasks.kernels.recon.gridrec import gridrec_fan
 
     n, r_src, r_det = 128, 185.0, 185.0  # a 9.8 degree half fan, as in hand.toml
     pixel = r_src / (r_src + r_det)
@@ -243,7 +243,7 @@ def test_fan_gridrec_within_1_1_of_the_direct_fan_fbp(arc):
 
 
 def test_rebinning_is_exact_on_a_centred_disc():
-    from ctflow.tasks.kernels.rebin import fan_to_parallel
+    from ctflow.tasks.kernels.recon.rebin import fan_to_parallel
 
     # a centred disc's parallel projection is the same at every angle: the
     # rebinned sinogram must be that chord, whatever the fan angle of the ray
@@ -259,7 +259,7 @@ def test_rebinning_is_exact_on_a_centred_disc():
 
 
 def test_rebinning_refuses_uneven_angles():
-    from ctflow.tasks.kernels.rebin import fan_to_parallel
+    from ctflow.tasks.kernels.recon.rebin import fan_to_parallel
 
     theta = np.linspace(0, 2 * np.pi, 60, endpoint=False)
     theta[7] += 0.01

@@ -2,14 +2,14 @@
 
 The families (:mod:`segment_families`) are built independently of the
 simulator; each seed draws its own blur (sigma 0.6-1.2 voxels), noise and
-contrast. Scores come from one metric module (:mod:`ctflow.tasks.kernels.matching`).
+contrast. Scores come from one metric module (:mod:`ctflow.tasks.kernels.segment.matching`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import matching, morphology, thresholds
+from ctflow.tasks.kernels.segment import matching, morphology, thresholds
 from ctflow.tasks.segment import segment_volume
 
 
@@ -158,7 +158,7 @@ def test_rings_and_helices_are_one_object_each(name):
 def test_what_surrounds_the_dense_class_decides_three_phases(name, seed, phases):
     """Rings 0 and 4 and helix 0 lie in air (the histogram alone says 3); the others lie in tissue, y 3 in
     a sleeve so thin that only 0.31 of the shell two to three voxels out is tissue."""
-    from ctflow.tasks.kernels import watershed as ws
+    from ctflow.tasks.kernels.segment import watershed as ws
     from segment_families import THIN_FAMILIES
 
     volume = THIN_FAMILIES[name](64, seed)[0]
@@ -168,7 +168,7 @@ def test_what_surrounds_the_dense_class_decides_three_phases(name, seed, phases)
 def test_the_chunked_phase_test_equals_the_single_array(ex):
     import dask.array as da
     from ctflow.tasks import chunked
-    from ctflow.tasks.kernels import watershed as ws
+    from ctflow.tasks.kernels.segment import watershed as ws
     from segment_families import THIN_FAMILIES
 
     volume = THIN_FAMILIES["rings"](64, 0)[0]

@@ -6,8 +6,8 @@ import functools
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import matching, thresholds
-from ctflow.tasks.kernels import watershed as ws
+from ctflow.tasks.kernels.segment import matching, thresholds
+from ctflow.tasks.kernels.segment import watershed as ws
 from scipy import ndimage as ndi
 
 from ctflow.workflow import Workflow

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import spectrum
+from ctflow.tasks.kernels.acquire import spectrum
 from scipy import ndimage
 
 NOISELESS = {"noise": False, "gain_sigma": 0.0, "ring_fraction": 0.0, "dead_fraction": 0.0, "hot_fraction": 0.0,
@@ -175,7 +175,7 @@ def test_scan_layout_and_metadata(run_stage):
 
 
 def test_hand_is_the_studys_case():
-    from ctflow.tasks.kernels import phantoms
+    from ctflow.tasks.kernels.acquire import phantoms
 
     ph = phantoms.hand((96, 96, 96), 0.15, seed=3, n_bones=5, gap_voxels=1.5)
     frac, labels, mats = ph.rasterise(0, 96)

@@ -7,8 +7,8 @@ import os
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import smoothing as meshlab
-from ctflow.tasks.kernels import topology
+from ctflow.tasks.kernels.surface import smoothing as meshlab
+from ctflow.tasks.kernels.surface import topology
 from test_kernels_surface import sphere, torus
 
 from ctflow import Workflow

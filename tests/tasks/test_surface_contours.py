@@ -13,8 +13,8 @@ import os
 
 import numpy as np
 import pytest
-from ctflow.tasks.kernels import smoothing as meshlab
-from ctflow.tasks.kernels import topology
+from ctflow.tasks.kernels.surface import smoothing as meshlab
+from ctflow.tasks.kernels.surface import topology
 
 from ctflow import Workflow
 
@@ -236,7 +236,7 @@ def test_stage_contours_into_the_hexmesh_template(tmp_path, interpolate):
     assert s2["input_voxel_euler"] == 0 and "warnings" not in s2
     # the labelled volume (0.125 mm³ voxels), within 2%
     assert s2["volume_mm3"] == pytest.approx((lab == 2).sum() * 0.125, rel=0.02)
-    from ctflow.tasks.kernels import hexquality
+    from ctflow.tasks.kernels.mesh import hexquality
 
     m = wf.artifact("mesh")
     assert m.cell_data["scaled_jacobian"][0].min() >= 0.5

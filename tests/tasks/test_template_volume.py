@@ -15,7 +15,8 @@ import functools
 import numpy as np
 import pytest
 from ctflow.tasks import hexmesh as hm
-from ctflow.tasks.kernels import hexquality, smoothing
+from ctflow.tasks.kernels.mesh import hexquality
+from ctflow.tasks.kernels.surface import smoothing
 from skimage.measure import marching_cubes
 
 BAR = 0.005  # the template mesh's volume within 0.5 % of the voxels'

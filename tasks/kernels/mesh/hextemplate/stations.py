@@ -1,7 +1,7 @@
 """Step 1, the stations: a spine through the object and the places along it where sections are cut.
 
 Coordinates are mm relative to the volume's origin, ``(x, y, z)`` (see
-:mod:`ctflow.tasks.kernels.spine`). The spine runs through the centroids of
+:mod:`ctflow.tasks.kernels.mesh.spine`). The spine runs through the centroids of
 slabs normal to the object's principal axis (two voxels thick), is extended
 straight to the voxels' own ends (the planes that bound the voxel cubes, not
 the surface's extreme points: a smoothed surface bulges past a flat end, by

@@ -47,7 +47,7 @@ def prepare_block(projections, flat, dark, bad, *, params, halo: tuple[int, int]
     coefficients : sequence of float, optional
         Beam-hardening coefficients ``[a2, ...]`` to apply; none to skip.
     saturation : float, optional
-        The detector's maximum count (:func:`~ctflow.tasks.kernels.correct.normalize`).
+        The detector's maximum count (:func:`~ctflow.tasks.kernels.recon.correct.normalize`).
     ceiling : (n_rows + halo rows, n_cols) ndarray, optional
         The largest transmission kept per pixel; one by default.
 
@@ -56,7 +56,7 @@ def prepare_block(projections, flat, dark, bad, *, params, halo: tuple[int, int]
     sinograms : (n_angles, n_rows, n_cols) float32 ndarray
         Finite everywhere.
     counts : dict of (n_rows,) int64 ndarrays
-        Per row: the kinds of bad values (:data:`~ctflow.tasks.kernels.correct.BAD_VALUES`),
+        Per row: the kinds of bad values (:data:`~ctflow.tasks.kernels.recon.correct.BAD_VALUES`),
         ``non_finite_output`` (NaN or infinite values after the corrections, interpolated),
         ``zingers`` and ``bad_pixels``.
     """

@@ -156,7 +156,7 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
         ``{set name or "default": {E, nu, rho}}`` (MPa, 1, g/cm³), optionally
         ``density = {calibration, a, b, ...}`` (needs ``volume``).
     load : mapping
-        ``{fix, displace, force}``: see :class:`~ctflow.tasks.kernels.femodel.Load`.
+        ``{fix, displace, force}``: see :class:`~ctflow.tasks.kernels.fem.femodel.Load`.
     solver : ``"skfem"`` (built-in), ``"calculix"`` (ccx) or ``"both"``
     analysis : ``"static"`` or ``"modal"``
     modes : eigenfrequencies to find (modal)

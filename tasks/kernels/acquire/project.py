@@ -1,7 +1,7 @@
 """Forward projectors (numba): exact line integrals of analytic bodies, and Joseph's
 ray-driven projector for voxel volumes, in parallel, fan and cone beam.
 
-Geometry (the same as :mod:`ctflow.tasks.kernels.backproject`)
+Geometry (the same as :mod:`ctflow.tasks.kernels.recon.backproject`)
 ---------------------------------------------------------------
 * World coordinates are mm. The rotation axis is the volume's z axis through
   its centre: voxel ``(k, i, j)`` of a ``(nz, ny, nx)`` volume of voxel size

@@ -12,7 +12,7 @@ The steps, one module each, in the order they run:
    volume, not the surface's; see ``docs/design/hexmesh-template.md``);
 6. :mod:`.quality` -- the floor of the scaled Jacobian.
 
-Every step raises :class:`ctflow.tasks.kernels.spine.SpineError` with one line
+Every step raises :class:`ctflow.tasks.kernels.mesh.spine.SpineError` with one line
 that says why the object cannot be swept. Coordinates are mm ``(x, y, z)``
 relative to the volume's origin.
 """

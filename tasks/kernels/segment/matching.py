@@ -1,7 +1,7 @@
 """Object-level scores of a label volume against truth objects: matches, merges, splits.
 
 Everything is computed from one contingency table (voxel counts of each
-(truth id, label id) pair, :func:`ctflow.tasks.kernels.labels.contingency_block`),
+(truth id, label id) pair, :func:`ctflow.tasks.kernels.segment.labels.contingency_block`),
 so a chunked caller sums the blocks' tables and calls :func:`match_table`
 once; :func:`match_objects` is the in-memory shortcut.
 
@@ -70,7 +70,7 @@ def match_table(table: np.ndarray, *, iou: float = 0.5, piece: float = 0.1,
     ----------
     table : (T+1, S+1) int ndarray
         Voxel counts: ``table[t, s]`` voxels have truth id ``t`` and label
-        ``s`` (as :func:`~ctflow.tasks.kernels.labels.contingency_block`
+        ``s`` (as :func:`~ctflow.tasks.kernels.segment.labels.contingency_block`
         returns; summed over blocks for a chunked volume).
     iou : float in [0.5, 1]
         The intersection over union that a match needs.

@@ -15,7 +15,7 @@ import numpy as np
 
 from ctflow.errors import StageError
 
-from . import mesh as shapes
+from . import shapes as shapes
 from . import smoothing as meshlab
 from . import topology
 

@@ -95,7 +95,7 @@ def write_feb(model: FEModel, path: str | Path, *, analysis: str = "static",
     Examples
     --------
     >>> import tempfile
-    >>> from ctflow.tasks.kernels.femodel import build_model
+    >>> from ctflow.tasks.kernels.fem.femodel import build_model
     >>> pts = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], float)
     >>> model = build_model(pts, np.array([[0, 1, 3, 2, 4, 5, 7, 6]]), point_sets={"bottom": [0, 1, 2, 3],
     ...     "top": [4, 5, 6, 7]}, cell_sets={}, materials={"default": {"E": 100.0}},

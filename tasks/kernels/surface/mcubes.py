@@ -2,14 +2,14 @@
 
 scikit-image's Lewiner marching cubes triangulates each cube from its eight
 corner values alone. On a binary mask at the iso-level
-:data:`~ctflow.tasks.kernels.marching.LEVEL` (just above 0.5) a cube's values
+:data:`~ctflow.tasks.kernels.surface.marching.LEVEL` (just above 0.5) a cube's values
 are one of 256 corner configurations, so its triangles are one of 256 fixed
 lists: :func:`case_table` builds that table once by running scikit-image on
 each configuration (every vertex lands on a grid-edge midpoint), and
 :func:`march_label` applies it to every cube of a block with numba. The
 result is scikit-image's surface, triangle for triangle, without building a
 float mask per label, and with the Euler-number terms of the same cubes
-(:func:`~ctflow.tasks.kernels.marching.voxel_euler8`) summed in the same
+(:func:`~ctflow.tasks.kernels.surface.marching.voxel_euler8`) summed in the same
 pass.
 
 Vertices are numbered once per grid edge, through per-plane index arrays

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .._lazy import lazy_module
+from ..._lazy import lazy_module
 
-readers = lazy_module("ctflow.tasks.kernels.readers")
-enhanced = lazy_module("ctflow.tasks.kernels.readers_dicom")
+readers = lazy_module("ctflow.tasks.kernels.io.readers")
+enhanced = lazy_module("ctflow.tasks.kernels.io.readers_dicom")
 
 
 def slice_spacing(pos: np.ndarray, names: list[str], where: str) -> float:

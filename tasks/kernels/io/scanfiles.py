@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .._lazy import lazy_module
+from ..._lazy import lazy_module
 
-readers = lazy_module("ctflow.tasks.kernels.readers")
-nxtomo = lazy_module("ctflow.tasks.kernels.readers_nxtomo")
-nikon = lazy_module("ctflow.tasks.kernels.readers_nikon")
-zeiss = lazy_module("ctflow.tasks.kernels.readers_zeiss")
-bruker = lazy_module("ctflow.tasks.kernels.readers_bruker")
+readers = lazy_module("ctflow.tasks.kernels.io.readers")
+nxtomo = lazy_module("ctflow.tasks.kernels.io.readers_nxtomo")
+nikon = lazy_module("ctflow.tasks.kernels.io.readers_nikon")
+zeiss = lazy_module("ctflow.tasks.kernels.io.readers_zeiss")
+bruker = lazy_module("ctflow.tasks.kernels.io.readers_bruker")
 
 #: the reader module of each scanner format, whose ``open_scan(path)`` gives a Scan
 SCANNER_READERS = {"nxtomo": nxtomo, "nikon": nikon, "zeiss": zeiss, "bruker": bruker}
@@ -177,7 +177,7 @@ def _stack(spec: str, base: Path, what: str):
 
 
 def open_scan(fmt: str, path: str, flats: str | None, darks: str | None, base: Path, *, angles_given: bool):
-    """The format's :class:`~ctflow.tasks.kernels.readers.Scan`, the workflow's ``flats`` and ``darks`` put over it.
+    """The format's :class:`~ctflow.tasks.kernels.io.readers.Scan`, the workflow's ``flats`` and ``darks`` put over it.
 
     ``path``, ``flats`` and ``darks`` are the workflow's specs (relative to ``base``); ``angles_given``
     says whether the workflow gives the angles (then the data's are not read).
