@@ -59,18 +59,13 @@ reverse order, with its projections (read lazily), so that they still
 increase. Centres are given in the file's own pixel order. The geometry
 attribute's ``as_loaded`` says what was done.
 
-Angles (projections only) come from ``angles = [a0, a1, ...]`` (one per
-projection), ``angles = [start, stop]`` (the count taken from the data, stop
-excluded unless ``angles_endpoint = true``), a text or ``.npy`` file, or the
-data itself (DXchange, zarr); ``angles_unit`` is ``"deg"`` (default) or
-``"rad"``. They are stored in radians and must increase. The geometry is given
-in the workflow (``geometry = {type = "parallel", pixel_pitch_mm = [..], ...}``)
-and stored in the group's ``geometry`` attribute with the same fields as the
-``simulate`` stage's.
-
-Projections are stored as uint16 when the source holds unsigned integers of
-at most 16 bits, else as float32. Bad input fails with one line that names the
-file, says what is wrong and what would be accepted.
+Angles (projections only): ``angles = [a0, a1, ...]`` (one per projection),
+``[start, stop]`` (count from the data, stop excluded unless ``angles_endpoint``),
+a text or ``.npy`` file, or the data itself (DXchange, zarr), in ``angles_unit``
+``"deg"`` or ``"rad"``; stored in radians, increasing. The ``geometry`` table has
+the ``simulate`` stage's fields. Projections are stored as uint16 when the source
+holds unsigned integers of at most 16 bits, else float32. Bad input fails with one
+line that names the file, says what is wrong and what would be accepted.
 """
 
 from __future__ import annotations

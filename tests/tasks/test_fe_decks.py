@@ -16,6 +16,7 @@ import importlib
 import os
 import textwrap
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -165,6 +166,31 @@ def read_feb(path) -> dict:
     sets = {s.name: np.array([int(v) - 1 for v in s.text.split(",")]) for s in feb_mesh.node_sets}
     return {"points": points, "cells": cells, "E": props[:, 0], "nu": props[:, 1],
             "rho": props[:, 2] / T_PER_MM3, "sets": sets, "root": root, **defined}
+
+
+def read_feb_xml(path) -> dict:
+    """The same reading as :func:`read_feb` through the standard library's XML parser alone, after the
+    format's rule check: pyfebio's pydantic-xml models take minutes on a model of thousands of elements."""
+    root = ET.parse(path).getroot()
+    defined = check_feb_rules(root)
+    nodes = root.find("Mesh/Nodes")
+    points = np.array([[float(v) for v in n.text.split(",")] for n in nodes])
+    maps = {name: values for name, (_, values) in defined["maps"].items()}
+    mats = {m.get("name"): m for m in root.findall("Material/material")}
+    domain_mat = {d.get("name"): d.get("mat") for d in root.findall("MeshDomains/SolidDomain")}
+    blocks = root.findall("Mesh/Elements")
+    n_elems = sum(len(b) for b in blocks)
+    cells = np.zeros((n_elems, 8), int)
+    props = np.full((n_elems, 3), np.nan)
+    for b in blocks:
+        ids = np.array([int(e.get("id")) for e in b]) - 1
+        cells[ids] = [[int(v) - 1 for v in e.text.split(",")] for e in b]
+        mat = mats[domain_mat[b.get("name")]]
+        for col, tag in enumerate(("E", "v", "density")):
+            p = mat.find(tag)
+            props[ids, col] = maps[p.text] if p.get("type") == "map" else float(p.text)
+    return {"points": points, "cells": cells, "E": props[:, 0], "nu": props[:, 1],
+            "rho": props[:, 2] / T_PER_MM3, "root": root, **defined}
 
 
 def _hex_volumes_febio(points, cells):
@@ -444,3 +470,66 @@ def test_stage_keeps_decks_and_the_cli_exports_them(tmp_path, cli):
     (wf.artifact_path("fe") / "febio" / "fem.feb").unlink()
     proc = cli("export", tmp_path / "workflow.toml", "fe", "-o", tmp_path / "again.feb", cwd=tmp_path)
     assert proc.returncode != 0 and "keeps no FEBio model" in proc.stderr
+
+
+SHIPPED = Path(__file__).parents[2] / "workflows"
+
+
+@pytest.mark.parametrize("name", ["quick.toml", "real-i13.toml"])
+def test_shipped_workflows_decks_round_trip(tmp_path, cli, name):
+    """The shipped workflows as they are (their store moved to a temporary folder), solved, then exported as
+    .feb, .k and .inp through the CLI: every deck, read by a reader that is not ctflow's, holds the result
+    mesh's nodes and elements and every element's modulus."""
+    import meshio
+
+    path = tmp_path / name
+    text = (SHIPPED / name).read_text().replace('store = ".ctflow"', f'store = "{tmp_path / "store"}"')
+    path.write_text(text.replace('"../data/', f'"{SHIPPED.parent / "data"}/'))
+    proc = cli("run", path, cwd=tmp_path)  # a fresh process, as a user runs it (pymeshlab included)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = Workflow.load(path).artifact("fe")
+    E_cell = result.cell_data["youngs_modulus"][0]
+    for ext in (".feb", ".k", ".inp"):
+        proc = cli("export", path, "fe", "-o", tmp_path / f"model{ext}", cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+    feb = read_feb_xml(tmp_path / "model.feb")
+    np.testing.assert_allclose(feb["points"], result.points, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(feb["cells"], result.cells[0].data)
+    np.testing.assert_array_equal(feb["E"], E_cell)
+    k = read_k(tmp_path / "model.k")
+    np.testing.assert_allclose(k["points"], result.points, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(k["cells"], result.cells[0].data)
+    np.testing.assert_allclose([k["mats"][k["parts"][p]][0] for p in k["pid"]], E_cell, rtol=1e-6)
+    inp = meshio.read(tmp_path / "model.inp", file_format="abaqus")
+    np.testing.assert_allclose(inp.points, result.points, rtol=1e-11, atol=1e-12)
+    np.testing.assert_array_equal(inp.cells[0].data, result.cells[0].data)
+    np.testing.assert_allclose(inp_moduli(tmp_path / "model.inp", len(E_cell)), E_cell, rtol=1e-9)
+
+
+def inp_moduli(path, n_elements: int) -> np.ndarray:
+    """Each element's E from an Abaqus deck's *ELSET, *SOLID SECTION and *MATERIAL/*ELASTIC cards."""
+    elsets: dict[str, list[int]] = {}
+    moduli: dict[str, float] = {}
+    sections: dict[str, str] = {}
+    current, material, expect_elastic = None, None, False
+    for line in Path(path).read_text().splitlines():
+        upper = line.strip().upper()
+        if upper.startswith("*"):
+            opts = dict(o.split("=", 1) for o in (x.strip() for x in upper.split(",")[1:]) if "=" in o)
+            current = opts.get("ELSET") if upper.startswith("*ELSET") else None
+            if upper.startswith("*MATERIAL"):
+                material = opts["NAME"]
+            if upper.startswith("*SOLID SECTION"):
+                sections[opts["ELSET"]] = opts["MATERIAL"]
+            expect_elastic = upper.startswith("*ELASTIC")
+            continue
+        if current is not None and upper:
+            elsets.setdefault(current, []).extend(int(v) - 1 for v in upper.split(",") if v.strip())
+        elif expect_elastic and upper:
+            moduli[material] = float(upper.split(",")[0])
+            expect_elastic = False
+    E = np.full(n_elements, np.nan)
+    for elset, mat in sections.items():
+        E[elsets[elset]] = moduli[mat]
+    assert not np.isnan(E).any(), "an element has no section"
+    return E
