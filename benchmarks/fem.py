@@ -209,4 +209,7 @@ def _print(rows: list[dict], args) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from _report import recording  # writes docs/benchmarks/fem.md from what main() prints
+
+    with recording("fem", "The FE solver: the built-in solver against CalculiX"):
+        main()

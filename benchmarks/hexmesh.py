@@ -259,7 +259,11 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--volume", action="store_true", help="only the template's volume table")
+    from _report import recording  # writes its docs/benchmarks page from what it prints
+
     if ap.parse_args().volume:
-        volume()
+        with recording("hexmesh-template-volume", "The template mesh's volume against the voxels'"):
+            volume()
     else:
-        main()
+        with recording("hexmesh", "Hex meshing: the voxel mesher against automesh"):
+            main()

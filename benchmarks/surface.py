@@ -321,4 +321,13 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    from _report import recording  # writes its docs/benchmarks page from what it prints
+
+    if "--anisotropic" in sys.argv:
+        with recording("surface-anisotropic", "Surfaces of thick-slice labels: contours against marching cubes"):
+            main()
+    else:
+        with recording("surface", "Surfaces: chunked marching cubes and decimation against their peers"):
+            main()
