@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .femodel import G_PER_CM3_TO_T_PER_MM3, FEModel, FEModelError
+from .materials import material_groups
 
 JOB = "fem"
 ELEMENTS = ("C3D8", "C3D8I")
@@ -79,9 +80,7 @@ def write_deck(model: FEModel, path: Path, *, analysis: str = "static", modes: i
     for name, nodes in model.node_sets.items():
         out.append(f"*NSET, NSET={_set_name('N', name)}\n" + _id_lines(nodes))
     # one material per distinct (E, nu, rho)
-    props = np.stack([model.E, model.nu, model.rho], axis=1)
-    uniq, group = np.unique(props, axis=0, return_inverse=True)
-    group = group.ravel()
+    group, uniq = material_groups(model.E, model.nu, model.rho)
     for k, (E, nu, rho) in enumerate(uniq):
         elems = np.flatnonzero(group == k)
         out.append(f"*ELSET, ELSET=M{k + 1}\n" + _id_lines(elems))

@@ -35,6 +35,7 @@ from typing import Literal
 
 import numpy as np
 
+from . import materials
 from .femodel import G_PER_CM3_TO_T_PER_MM3, FEModel, FEModelError
 
 MATERIALS = ("isotropic elastic", "neo-Hookean")
@@ -65,10 +66,9 @@ def material_groups(model: FEModel, *, max_materials: int = MAX_MATERIALS) -> tu
     ``max_materials`` domains, elements are grouped by ν alone (``mapped``: E and
     ρ then vary within a domain, and the returned E, ρ are NaN).
     """
-    props = np.stack([model.E, model.nu, model.rho], axis=1)
-    uniq, group = np.unique(props, axis=0, return_inverse=True)
+    group, uniq = materials.material_groups(model.E, model.nu, model.rho)
     if len(uniq) <= max_materials:
-        return group.ravel(), uniq, False
+        return group, uniq, False
     nus, group = np.unique(model.nu, return_inverse=True)
     uniq = np.stack([np.full(len(nus), np.nan), nus, np.full(len(nus), np.nan)], axis=1)
     return group.ravel(), uniq, True

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .femodel import G_PER_CM3_TO_T_PER_MM3, FEModel, FEModelError
+from .materials import material_groups
 
 ELFORMS = {2: "fully integrated selectively reduced", -1: "fully integrated, poor aspect ratio (efficient)",
            -2: "fully integrated, poor aspect ratio (accurate)", 1: "constant stress, one point"}
@@ -109,9 +110,7 @@ def write_k(model: FEModel, path: str | Path, *, elform: int = 2) -> Path:
     out += [fixed_int(i + 1, 8) + "".join(fixed_float(c, 16) for c in p) + "\n"
             for i, p in enumerate(model.points)]
 
-    props = np.stack([model.E, model.nu, model.rho], axis=1)
-    uniq, part = np.unique(props, axis=0, return_inverse=True)
-    part = part.ravel()
+    part, uniq = material_groups(model.E, model.nu, model.rho)
     out += ["*SECTION_SOLID\n", _comment(10, "secid", "elform"), _card(i10(1), i10(elform))]
     for k, (E, nu, rho) in enumerate(uniq):
         heading = f"MAT{k + 1}: E = {E:.6g} MPa, nu = {nu:.6g}, rho = {rho:.6g} g/cm3"

@@ -95,6 +95,12 @@ def power_law_modulus(rho: np.ndarray, *, a: float, b: float, E_min: float = 1.0
     return np.maximum(a * np.power(rho, b), E_min)
 
 
+def material_groups(E: np.ndarray, nu: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One material per distinct (E, ν, ρ), as every deck writes them: ((C,) group, (M, 3) its E, ν, ρ)."""
+    uniq, group = np.unique(np.stack([E, nu, rho], axis=1), axis=0, return_inverse=True)
+    return group.ravel(), uniq
+
+
 def bin_index(E: np.ndarray, *, bins: int) -> np.ndarray | None:
     """Each modulus's level among ``bins`` equal-width levels from E.min() to E.max() (None: no binning)."""
     if bins <= 0 or E.size == 0 or np.ptp(E) == 0:
