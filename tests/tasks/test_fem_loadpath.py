@@ -171,15 +171,15 @@ def test_element_choice_reaches_both_solvers(ccx):
         assert r.differences["displacement_L2"] < 1e-5  # ccx writes 6 significant digits
 
 
-def test_a_solver_without_the_element_keyword_refuses_c3d8i_only():
-    def plain(model, *, rtol=1e-10):  # a solver function that offers C3D8 alone
-        return model
-
-    refusal = "element = 'C3D8I': the built-in solver offers C3D8; use solver = 'calculix'"
-    assert fesolve._element_keyword(plain, "C3D8", refusal) == {}
-    with pytest.raises(fem.FEModelError, match="^element = 'C3D8I': the built-in solver offers C3D8; use solver"):
-        fesolve._element_keyword(plain, "C3D8I", refusal)
-    assert fesolve._element_keyword(fesolve.write_deck, "C3D8I", refusal) == {"element": "C3D8I"}
+def test_an_unknown_element_is_refused_before_any_solve_naming_its_key():
+    """Both solvers and the deck writer take C3D8 and C3D8I; anything else is one line on ``element``."""
+    mesh = _mesh(np.ones((4, 2, 2), np.int32))
+    load = {"fix": "zmin", "displace": {"set": "zmax", "axis": "z", "value": -0.01}}
+    for solver in ("skfem", "calculix"):
+        with pytest.raises(fem.FEModelError, match="^element = 'C3D8R': pick one of 'C3D8', 'C3D8I'") as e:
+            fem.solve(mesh, materials={"default": {"E": 1000.0, "nu": 0.3}}, load=load, solver=solver,
+                      element="C3D8R")
+        assert e.value.key == "element"
 
 
 # ---------------------------------------------------------------- the stage in workflows

@@ -11,7 +11,6 @@ that is not finite, not positive or at round-off is an :class:`FEModelError`, ne
 
 from __future__ import annotations
 
-import inspect
 import shutil
 import tempfile
 import time
@@ -200,12 +199,6 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
         raise FEModelError(f"analysis = {analysis!r}: pick 'static' or 'modal'")
     if element not in ELEMENTS:
         raise FEModelError(f"element = {element!r}: pick one of {', '.join(map(repr, ELEMENTS))}", key="element")
-    if solver in ("skfem", "both"):
-        _element_keyword(skfem_solver.solve_modal if analysis == "modal" else skfem_solver.solve_static, element,
-                         f"element = {element!r}: the built-in solver offers C3D8; use solver = 'calculix'")
-    if solver in ("calculix", "both"):
-        _element_keyword(calculix.write_deck, element,
-                         f"element = {element!r}: this CalculiX deck writer offers C3D8 only")
     points, cells, cell_sets = hexahedra(mesh)
     per_set, density = parse_materials(materials)
     E_map = rho_map = None
@@ -240,21 +233,10 @@ def solve(mesh, *, materials: Mapping[str, Any], load: Mapping[str, Any] | Load,
     return first
 
 
-def _element_keyword(fn, element: str, refusal: str) -> dict[str, str]:
-    """``{"element": element}`` when ``fn`` takes the keyword; {} for C3D8 when it does not; else refuse."""
-    if "element" in inspect.signature(fn).parameters:
-        return {"element": element}
-    if element == "C3D8":
-        return {}
-    raise FEModelError(refusal, key="element")
-
-
 def write_deck(model: FEModel, path: str | Path, *, analysis: str = "static", modes: int = 6,
                element: str = "C3D8") -> Path:
     """The CalculiX deck of ``model`` (:func:`.calculix.write_deck`) with the element asked for."""
-    kw = _element_keyword(calculix.write_deck, element,
-                          f"element = {element!r}: this CalculiX deck writer offers C3D8 only")
-    return calculix.write_deck(model, Path(path), analysis=analysis, modes=modes, **kw)
+    return calculix.write_deck(model, Path(path), analysis=analysis, modes=modes, element=element)
 
 
 def check_stiffness(model: FEModel, reaction: float, stiffness: float, *, solver: str) -> None:
@@ -299,14 +281,11 @@ def _on_mesh(result: FEResult, model: FEModel) -> None:
 
 def _solve_skfem(model, geometry, *, analysis, modes, rtol, element="C3D8") -> FEResult:
     t0 = time.perf_counter()
-    refusal = f"element = {element!r}: the built-in solver offers C3D8; use solver = 'calculix'"
     if analysis == "modal":
-        kw = _element_keyword(skfem_solver.solve_modal, element, refusal)
-        sol = skfem_solver.solve_modal(model, modes=modes, geometry=geometry, rtol=rtol, **kw)
+        sol = skfem_solver.solve_modal(model, modes=modes, geometry=geometry, rtol=rtol, element=element)
         return FEResult(solver="skfem", analysis=analysis, frequencies=sol.frequencies, modes=sol.modes,
                         seconds=time.perf_counter() - t0, model=model, element=element)
-    kw = _element_keyword(skfem_solver.solve_static, element, refusal)
-    sol = skfem_solver.solve_static(model, rtol=rtol, geometry=geometry, **kw)
+    sol = skfem_solver.solve_static(model, rtol=rtol, geometry=geometry, element=element)
     total = float(sol.reaction[model.loaded_dofs()].sum()) if model.loaded_set else None
     reaction, stiffness = reaction_and_stiffness(model, sol.displacement, total)
     check_stiffness(model, reaction, stiffness, solver="skfem")
