@@ -24,7 +24,8 @@ dask) so that the stage's result equals
   boxes; look-ups read a few times are read by the tasks from the chunk
   labels (:class:`.labelling.LabelSource`) instead of being stored, and
   halo'd passes run on merged blocks read straight from zarr
-  (:func:`.local.map_grown`);
+  (:func:`.local.map_grown`); thin objects (:mod:`.thin`) are joined by a
+  look-up made from per-chunk tables of the dense mask's components: exact;
 * the 3D markers (:mod:`.markers`) are found on slabs of whole slices and
   linked with tables summed over slabs and slab faces: exact;
 * connected components (:mod:`.labelling`) label each chunk in one pass that

@@ -32,6 +32,7 @@ from .local import map_grown
 from .markers import markers_3d
 from .reconstruction import closing_by_reconstruction
 from .reductions import _histogram_sum, histogram, sizes
+from .thin import join_thin
 
 
 def _surround_histogram(grey: da.Array, edges: np.ndarray, ex: Executor, *, t_dense: float) -> np.ndarray:
@@ -219,6 +220,9 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
                 obj, ex, h=opts.marker_h, cap=opts.distance_halo, merge=opts.markers == "auto",
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
                 ridge_tolerance=opts.ridge_tolerance, spacing=opts.spacing, core=core, parts=obj_parts)
+            if opts.markers == "auto":  # thin objects: the dense mask's components decide
+                regions = join_thin(regions, obj & (volume > t_obj), ex, n=k, ridge_tolerance=opts.ridge_tolerance,
+                                    spacing=opts.spacing)
         elif ws.method_uses_watershed(opts):
             markers, info.n_markers, k = markers_3d(obj, ex, opts)
             regions = watershed(volume, markers, obj, ex, mode=mode, halo=watershed_halo)

@@ -127,11 +127,28 @@ def test_each_bone_of_the_real_head_that_a_threshold_separates_has_an_object_of_
     assert all(f >= 0.5 for _, _, f in pieces), pieces
 
 
-@pytest.mark.xfail(strict=True, reason="the cranium and the jaw are 1-3 voxels thick at 3.2 mm: their ridges "
-                   "have necks of one in-plane voxel below peaks of two, which the markers cut (0.57-0.59 of "
-                   "each bone in its largest object)")
 def test_each_bone_of_the_real_head_is_one_object_covering_80_percent():
-    assert all(f >= 0.8 for _, _, f in _head_pieces())
+    """The issue's bar. The cranium and the jaw are 1-3 voxels thick at 3.2 mm, so their distance ridges are
+    the lattice's: the thin components' rule (:mod:`.kernels.segment.thin`) keeps each one object (0.974 and
+    0.967 of them; 0.59 and 0.57 without the rule)."""
+    pieces = _head_pieces()
+    assert all(f >= 0.8 for _, _, f in pieces), pieces
+
+
+def test_the_chunked_stage_segments_the_real_head_as_one_array_does(ex):
+    """VTK's head in 32-voxel chunks: the thin components' tables, the distance markers and the peel equal the
+    single array's."""
+    import dask.array as da
+    from ctflow.tasks import chunked
+
+    vol, ref, _ = _segmented_head()
+    from real_data import load_real_volume
+
+    opts = ws.SegmentOptions(spacing=load_real_volume()["spacing_mm"])
+    lab, _ = chunked.segment(da.from_array(vol, chunks=32), ex, opts)
+    got = np.asarray(lab.compute())
+    assert matching.match_objects(ref, got)["matched_fraction"] == 1.0
+    assert (got == ref).mean() >= 0.999
 
 
 @pytest.mark.xfail(strict=True, reason="the bones' threshold (1901, the upper of three classes inside the "

@@ -91,7 +91,7 @@ from scipy import ndimage as ndi
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from . import distance, morphology, thresholds
+from . import distance, morphology, thin, thresholds
 from .peel import drop_fragments, histogram_quantile, interior, label_histograms, peel, peel_levels
 from .slicelinks import (
     FULL_2D,
@@ -424,6 +424,9 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
                 neck_ratio=opts.neck_ratio, separation=opts.bulge_separation, relative_h=opts.relative_h,
                 ridge_tolerance=opts.ridge_tolerance,
                 spacing=opts.spacing, core=core)
+            if opts.markers == "auto":  # thin objects: the dense mask's components decide (:mod:`.thin`)
+                regions = thin.join_thin(regions, obj & (v > t_obj), ridge_tolerance=opts.ridge_tolerance,
+                                         spacing=opts.spacing)
         else:
             if mode == "2d":
                 markers, _ = markers_from_mask(obj, mode=mode, erosion=opts.marker_erosion,
