@@ -90,3 +90,9 @@ def test_the_limit_is_two_voxels_of_the_coarsest_axis():
     assert thin.thin_limit(1.0) == 2.0
     assert thin.thin_limit(1.0, (1.5, 3.2, 3.2)) == pytest.approx(2 * 3.2 / 1.5)
     assert thin.thin_limit(0.5, (2.0, 1.0, 1.0)) == pytest.approx(2.0)
+
+
+def test_the_examples_in_the_thin_kernel_hold():
+    import doctest
+
+    assert doctest.testmod(thin).failed == 0
