@@ -245,10 +245,6 @@ def flood(dist: da.Array, markers: LabelSource, parts: tuple[Labelled, np.ndarra
     return ex.adopt(out, chunks)
 
 
-def _distance_block(mask, *, cap, spacing):
-    return kd.distance_map(mask, cap=cap, spacing=spacing)
-
-
 def _and_block(obj, core):
     return obj & core
 

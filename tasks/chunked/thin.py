@@ -22,10 +22,6 @@ from .local import map_grown
 from .reductions import _lookup
 
 
-def _distance_block(mask, *, cap, spacing):
-    return kd.distance_map(mask, cap=cap, spacing=spacing)
-
-
 def _table_block(regions, parts, dist, *, k):
     out = np.empty((1, 1, 1), dtype=object)
     out[0, 0, 0] = kt.part_table(regions, parts, dist, k=k)
@@ -44,7 +40,7 @@ def join_thin(regions: da.Array, dense: da.Array, ex: Executor, *, n: int, ridge
     if k == 0:
         return regions
     cap = limit + 1.0
-    dist = map_grown(ex, "dense-distance", functools.partial(_distance_block, cap=cap, spacing=spacing), [dense],
+    dist = map_grown(ex, "dense-distance", functools.partial(kd.distance_map, cap=cap, spacing=spacing), [dense],
                      depth=kd.halo(cap, spacing), dtype=np.float32)
     tables = da.map_blocks(_table_block, regions, lab.lookup(lut), dist, k=k, dtype=object, chunks=(1, 1, 1))
     (arr,) = ex.compute([tables])
