@@ -9,6 +9,13 @@ merged up to :data:`RECON_BLOCK_VOXELS` (at least one block per worker,
 changed border run again, on the worker that keeps their state in memory
 (:class:`_States`, at most :data:`STATE_BYTES` a process), and they only
 propagate from the halo voxels that fell (read from their neighbours' faces).
+
+After the first round (every block at once) the rounds are sweeps along the
+grid's longest axis, forward and back in turn: a block runs after its
+neighbours on the side the sweep comes from and reads what they changed in the
+same round, so a value carried along the axis (the darkest level of a
+background that spans the volume) crosses the whole grid in one round instead
+of one block per round. The blocks of one slab of the sweep still run at once.
 """
 
 from __future__ import annotations
@@ -177,7 +184,7 @@ def _initial_box(mask_path, lo, hi, shape, *, radius, raise_by, negate, mode):
 
 
 def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, shape, depth, mode, first,
-                radius, raise_by=None, negate=False):
+                radius, raise_by=None, negate=False, deps=(), woken=True):
     """One block, one round: reconstruct it against its latest halo; write it and its faces if it changed.
 
     In the first round the box (block and halo) is read, or with ``radius``
@@ -190,12 +197,26 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
     the buffer that its neighbours do not read this round (by version parity),
     so no read sees a half-written chunk.
 
+    In a sweep, ``deps`` are the results of the neighbours that ran before
+    this block in the same round: their changes count in ``versions``, and a
+    block not ``woken`` at the round's start runs only if one of them changed
+    a border it reads.
+
     Returns
     -------
     (chunk, changed, sides, worker): the border regions (-1, 0, 1 per axis)
     that changed, and the address of the worker holding the state (or None)
     """
     import zarr
+
+    if deps:
+        versions = dict(versions)
+        for q, moved_, sides_, _ in deps:
+            if moved_:
+                versions[q] = versions.get(q, 0) + 1
+                woken = woken or tuple(x - y for x, y in zip(loc, q, strict=True)) in sides_
+    if not woken:
+        return loc, False, (), None
 
     lo, hi = _box(loc, starts, chunks, depth, shape)
     c0 = [starts[a][loc[a]] - lo[a] for a in range(3)]
@@ -356,9 +377,13 @@ def _reconstruct(marker, mask, ex, *, mode, radius, raise_by=None, negate=False,
     two zarr buffers (and, between rounds, in the memory of the worker that ran
     each block, :class:`_States`). Each round is one compute: every active
     block reconstructs itself against its halo (its neighbours' latest faces),
-    and writes itself and its faces only if it changed. A round without changes
-    is the fixed point; only the neighbours of blocks whose border changed run
-    again, on the worker that holds their state. Every value read lies between
+    and writes itself and its faces only if it changed. The first round runs
+    every block at once; the later ones sweep along the grid's longest axis,
+    forward and back in turn, each block after its neighbours on the side the
+    sweep comes from (it reads their changes of the same round, and runs if
+    they changed its halo). Only the neighbours of blocks whose border changed
+    after they read it run again, on the worker that holds their state; when
+    there are none, that is the fixed point. Every value read lies between
     the result and the start, whatever the order of the tasks, so the result
     equals the single-array one exactly.
 
@@ -390,37 +415,47 @@ def _reconstruct(marker, mask, ex, *, mode, radius, raise_by=None, negate=False,
                   raise_by=raise_by, negate=negate)
     versions: dict[tuple[int, ...], int] = {}
     homes: dict[tuple[int, ...], str] = {}
-    active = list(np.ndindex(*grid))
+    blocks = list(np.ndindex(*grid))
+    active = set(blocks)
+    axis = max((a for a in range(3) if common["depth"][a]), key=lambda a: (grid[a], -a))  # the sweeps' axis
     try:
         for rounds in range(1, max_rounds + 1):
-            tasks = []
-            for loc in active:
+            sweep = 0 if rounds == 1 else (1 if rounds % 2 == 0 else -1)
+            if sweep:  # every block from the first active slab on, in the sweep's order
+                start = min(sweep * q[axis] for q in active)
+                order = sorted((q for q in blocks if sweep * q[axis] >= start), key=lambda q: sweep * q[axis])
+            else:
+                order = blocks
+            tasks: dict = {}
+            before: dict = {}
+            for loc in order:
                 home = homes.get(loc)
+                before[loc] = [q for q in _neighbours(loc, grid, mode) if q in tasks
+                               and sweep * (q[axis] - loc[axis]) < 0] if sweep else []
                 with dask.annotate(workers=[home], allow_other_workers=True) if home else nullcontext():
-                    tasks.append(dask.delayed(_recon_task)(
-                        loc, versions=dict(versions), first=rounds == 1, **common,
-                        dask_key_name=f"reconstruct-{rounds}-{'-'.join(map(str, loc))}-{run[:8]}"))
-            results = ex.compute(tasks)
+                    tasks[loc] = dask.delayed(_recon_task)(
+                        loc, versions=dict(versions), first=rounds == 1, deps=[tasks[q] for q in before[loc]],
+                        woken=loc in active, **common,
+                        dask_key_name=f"reconstruct-{rounds}-{'-'.join(map(str, loc))}-{run[:8]}")
+            results = ex.compute(list(tasks.values()))
             for loc, changed, _, where in results:
                 if where:
                     homes[loc] = where
                 if changed:
                     versions[loc] = versions.get(loc, 0) + 1
-            results = [r for r in results if r[1]]
-            if not results:
+            # only the neighbours facing a changed border that they have not read yet run again (a block's
+            # own interior is at its fixed point for the halo it has seen)
+            active = set()
+            for loc, changed, sides, _ in results:
+                for d in sides if changed else ():
+                    q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
+                    if all(0 <= q[a] < grid[a] for a in range(3)) and loc not in before.get(q, ()):
+                        active.add(q)
+            if not active:  # the fixed point
                 latest = {q: v % 2 for q, v in versions.items()}
                 out = da.map_blocks(_latest_block, paths=paths, latest=latest, factors=factors, chunks=mask.chunks,
                                     dtype=mask.dtype, name=f"reconstructed-{uuid.uuid4().hex}")
                 return out, rounds
-            # only the neighbours facing a changed border run again (a block's own
-            # interior is at its fixed point for the halo it has seen)
-            nxt = set()
-            for loc, _, sides, _ in results:
-                for d in sides:
-                    q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
-                    if all(0 <= q[a] < grid[a] for a in range(3)):
-                        nxt.add(q)
-            active = sorted(nxt)
         raise RuntimeError(f"grey-scale reconstruction did not converge in {max_rounds} rounds")
     finally:
         releases = []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dask.array as da
 import numpy as np
+import pytest
 from ctflow.tasks import chunked
 from ctflow.tasks.chunked import distance as cd
 from ctflow.tasks.chunked import local, reconstruction
@@ -107,3 +108,26 @@ def test_a_reconstruction_over_its_state_budget_equals_the_kernel(hand, ex, monk
                                                     mode="3d", block_voxels=0)
     np.testing.assert_array_equal(out.compute(), ref)
     assert rounds >= 3
+
+
+@pytest.mark.parametrize("end", ["first", "last"])
+@pytest.mark.parametrize("mode", ["3d", "2d"])
+def test_a_sweep_carries_a_value_across_the_whole_grid_in_one_round(ex, end, mode):
+    """A low value at one end of a row of eight blocks reaches the other end: one block per round would take
+    nine rounds; the sweeps (forward, then back) take at most four, and the result is the kernel's."""
+    from ctflow.tasks.kernels.segment import morphology
+
+    axis = 0 if mode == "3d" else 2  # in 2D the slices stay apart: the row lies along x
+    shape = [8, 8, 8]
+    shape[axis] = 64
+    mask = np.zeros(shape, dtype=np.float32)  # flat: no path winds back across a border
+    marker = np.ones(shape, dtype=np.float32)
+    seed = [slice(None)] * 3
+    seed[axis] = slice(0, 1) if end == "first" else slice(63, 64)
+    marker[tuple(seed)] = 0
+    ref = morphology.reconstruct_by_erosion(marker, mask, mode=mode)
+    assert ref.max() == 0  # the low value reached every voxel
+    out, rounds = chunked.reconstruct_by_erosion(da.from_array(marker, chunks=8), da.from_array(mask, chunks=8), ex,
+                                                 mode=mode, block_voxels=0)
+    np.testing.assert_array_equal(out.compute(), ref)
+    assert rounds <= 4, rounds
