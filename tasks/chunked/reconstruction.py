@@ -78,10 +78,11 @@ class _States:
     sent there), so a round reads only the neighbours' changed faces, not the
     box. Beyond the budget the least recently used blocks drop their
     :class:`.morphology.ErosionState` (None) and keep ``halo``, their halo's
-    values as their state held them: a task then reads the box back from the
-    buffers (which always hold every block's latest version, its own centre
-    included), puts the halo back as it was, and lowers it to what the
-    neighbours hold now: the state it dropped, updated. A task that finds no
+    values and mask as the state held them (a few percent of the box): a task
+    then reads back only its centre, from the buffers (which always hold every
+    block's latest version) and from the mask, puts the halo back as it was
+    and lowers it from the neighbours' faces that changed since: the state it
+    dropped, updated, without reading the neighbours' chunks. A task that finds no
     entry, or an older version, reads the box and propagates from its whole halo.
     """
 
@@ -247,17 +248,18 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
         seen = {q: versions.get(q, 0) for q in around}
     else:
         _, seen, state, kept = item
-        if state is None:  # dropped for the budget: the box read back, its halo as the state had it
-            latest = {q: v % 2 for q, v in versions.items()}
-            now = _read_box(paths, latest, lo, hi, starts, chunks)
-            current = now.copy()
-            current[_halo_mask(now.shape, centre)] = kept
-            state = morphology.ErosionState(
-                current, _read_mask(mask_path, tuple(slice(x, y) for x, y in zip(lo, hi, strict=True)), negate),
-                mode=mode)
+        if state is None:  # dropped for the budget: its centre read back, its halo (and the mask's) as kept
+            region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + n[a]) for a in range(3))
+            current = np.empty(tuple(h - x for x, h in zip(lo, hi, strict=True)), dtype=kept[0].dtype)
+            mask = np.empty_like(current)
+            halo = _halo_mask(current.shape, centre)
+            current[halo], mask[halo] = kept
+            current[centre] = _read_box(paths, {loc: version % 2}, [r.start for r in region],
+                                        [r.stop for r in region], starts, chunks)
+            mask[centre] = _read_mask(mask_path, region, negate)
+            state = morphology.ErosionState(current, mask, mode=mode)
             before = current[centre]
-            fell = state.lower(tuple(slice(None) for _ in now.shape), now)  # the halo's voxels that fell since
-            seen = {q: versions.get(q, 0) for q in around}
+            fell = 0  # the halo voxels that fell since: from the neighbours' faces, below
         else:
             before = state.result(centre)
             fell = 0
@@ -281,7 +283,7 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
         zarr.open_array(paths[version % 2], mode="r+")[region] = after
     if changed:
         _write_faces(faces_arr, version, loc, after)
-    _STATES.put((run, loc), (version, seen, state, state.result()[_halo_mask(state.shape, centre)]))
+    _STATES.put((run, loc), (version, seen, state, state.outside(centre)))
     return loc, changed, _moved_sides(moved, depth) if changed else (), _worker_address()
 
 
