@@ -37,8 +37,8 @@ RECON_BLOCK_VOXELS = 1 << 22
 
 #: bytes of reconstruction state (blocks with their halos, marker and mask, float32) that one process
 #: keeps between rounds: about two blocks, so that it does not grow with the volume; beyond it the
-#: least recently used blocks keep only their halo's values (a few percent of the box) and are read back
-#: from zarr when they run again, propagating only from the halo voxels that fell since
+#: least recently used blocks keep only their halo's values and mask (a few percent of the box) and read their
+#: centre back from zarr when they run again, propagating only from the halo voxels that fell since
 STATE_BYTES = 20 * RECON_BLOCK_VOXELS
 
 
@@ -77,7 +77,7 @@ class _States:
     A block's state stays on the worker that ran it (the next round's task is
     sent there), so a round reads only the neighbours' changed faces, not the
     box. Beyond the budget the least recently used blocks drop their
-    :class:`.morphology.ErosionState` (None) and keep ``halo``, their halo's
+    :class:`.morphology.ErosionState` (None) and keep ``halo``: their halo's
     values and mask as the state held them (a few percent of the box): a task
     then reads back only its centre, from the buffers (which always hold every
     block's latest version) and from the mask, puts the halo back as it was
@@ -226,6 +226,7 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
     grid = [len(c) for c in chunks]
     around = [q for q in _neighbours(loc, grid, "2d" if not depth[0] else "3d") if q != loc]
     version = versions.get(loc, 0)
+    halo = _halo_mask(tuple(h - x for x, h in zip(lo, hi, strict=True)), centre)
     faces_arr = zarr.open_array(faces, mode="r+")
     item = None if first else _STATES.get((run, loc), version)
     if item is None:
@@ -237,23 +238,21 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
             current = _read_box(paths, latest, lo, hi, starts, chunks)
             mask = _read_mask(mask_path, tuple(slice(x, y) for x, y in zip(lo, hi, strict=True)), negate)
         state = morphology.ErosionState(current, mask, mode=mode)
+        mask_halo = mask[halo]  # the mask never changes: kept with the state, never taken from it again
         before = current[centre]
         if first:
             state.reconstruct()
         else:
-            halo = np.ones(current.shape, dtype=bool)
-            halo[centre] = False
             state.seed(halo)
             state.propagate()
         seen = {q: versions.get(q, 0) for q in around}
     else:
-        _, seen, state, kept = item
+        _, seen, state, (kept, mask_halo) = item
         if state is None:  # dropped for the budget: its centre read back, its halo (and the mask's) as kept
             region = tuple(slice(starts[a][loc[a]], starts[a][loc[a]] + n[a]) for a in range(3))
-            current = np.empty(tuple(h - x for x, h in zip(lo, hi, strict=True)), dtype=kept[0].dtype)
+            current = np.empty(halo.shape, dtype=kept.dtype)
             mask = np.empty_like(current)
-            halo = _halo_mask(current.shape, centre)
-            current[halo], mask[halo] = kept
+            current[halo], mask[halo] = kept, mask_halo
             current[centre] = _read_box(paths, {loc: version % 2}, [r.start for r in region],
                                         [r.stop for r in region], starts, chunks)
             mask[centre] = _read_mask(mask_path, region, negate)
@@ -283,7 +282,7 @@ def _recon_task(loc, *, run, paths, faces, mask_path, versions, starts, chunks, 
         zarr.open_array(paths[version % 2], mode="r+")[region] = after
     if changed:
         _write_faces(faces_arr, version, loc, after)
-    _STATES.put((run, loc), (version, seen, state, state.outside(centre)))
+    _STATES.put((run, loc), (version, seen, state, (state.values(halo), mask_halo)))
     return loc, changed, _moved_sides(moved, depth) if changed else (), _worker_address()
 
 
@@ -448,8 +447,8 @@ def _reconstruct(marker, mask, ex, *, mode, radius, raise_by=None, negate=False,
             # only the neighbours facing a changed border that they have not read yet run again (a block's
             # own interior is at its fixed point for the halo it has seen)
             active = set()
-            for loc, changed, sides, _ in results:
-                for d in sides if changed else ():
+            for loc, _, sides, _ in results:  # (no sides where nothing changed)
+                for d in sides:
                     q = tuple(int(x + dx) for x, dx in zip(loc, d, strict=True))
                     if all(0 <= q[a] < grid[a] for a in range(3)) and loc not in before.get(q, ()):
                         active.add(q)

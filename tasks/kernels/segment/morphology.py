@@ -290,13 +290,9 @@ class ErosionState:
         region = tuple(slice(None) for _ in self.shape) if region is None else region
         return np.ascontiguousarray(-self._J[self._padded(region)])
 
-    def outside(self, centre: tuple[slice, ...]) -> tuple[np.ndarray, np.ndarray]:
-        """The current values and the mask of the voxels outside ``centre`` (step-1 slices of the box): what a
-        box of the same shape needs, besides its centre, to take this state up again."""
-        keep = np.ones(self.shape, dtype=bool)
-        keep[centre] = False
-        inner = tuple(slice(1, n + 1) for n in self.shape)
-        return -self._J[inner][keep], -self._I[inner][keep]
+    def values(self, where: np.ndarray) -> np.ndarray:
+        """The current values of the voxels ``where`` ((Z, Y, X) bool over the box), in raster order."""
+        return -self._J[tuple(slice(1, n + 1) for n in self.shape)][where]
 
     def seed(self, seeds: np.ndarray) -> None:
         """Mark the voxels ``seeds`` ((Z, Y, X) bool) as changed: the next :meth:`propagate` starts from them."""
