@@ -29,6 +29,32 @@ def sparse_bone_phantom(n: int = 64, *, noise_hu: float = 40.0, seed: int = 0):
     return vol.astype(np.float32), truth
 
 
+def faint_rod_phantom(n: int = 64, *, seed: int = 0):
+    """A tissue body holding a dense bone (0.05 /mm, radius 8) and a thin faint one (0.031, radius 2.5): the
+    faint one lies under the three classes' upper threshold (about 0.0335). (volume float32, truth)."""
+    z, y, x = np.indices((n, n, n)) - (n - 1) / 2
+    mu = np.zeros((n, n, n))
+    truth = np.zeros((n, n, n), np.uint32)
+    body = (np.hypot(y, x) < 26) & (np.abs(z) < 28)
+    dense = (np.hypot(y + 8, x) < 8) & (np.abs(z) < 20)
+    faint = (np.hypot(y - 12, x - 4) < 2.5) & (np.abs(z) < 20)
+    for mask, value, label in ((body, 0.02, 1), (dense, 0.05, 2), (faint, 0.031, 3)):
+        mu[mask], truth[mask] = value, label
+    vol = ndi.gaussian_filter(mu, 1.0) + np.random.default_rng(seed).normal(0, 0.0008, mu.shape)
+    return vol.astype(np.float32), truth
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_faint_bone_beside_a_dense_one_is_peeled_at_its_own_half_height(seed):
+    """Peeled at the dense class's threshold the faint rod went to the envelope (matched 0.5); it is faint
+    (:func:`.peel.faint_objects`), so its own top sets its level: Dice 0.948-0.954 over these seeds."""
+    vol, truth = faint_rod_phantom(seed=seed)
+    labels, info = ws.segment_array(vol)
+    assert np.mean(vol[truth == 3] > info.t_objects) < 0.25
+    s = matching.match_objects(truth, labels, truth_ids=[2, 3], label_ids=2)
+    assert s["matched_fraction"] == 1.0 and min(s["dice"].values()) >= 0.93, s
+
+
 def test_hounsfield_bands_check_and_place():
     assert thresholds.hounsfield("envelope", -480.0) == (-480.0, "histogram")
     assert thresholds.hounsfield("envelope", -37.0) == (-500.0, "HU scale")
@@ -151,11 +177,15 @@ def test_the_chunked_stage_segments_the_real_head_as_one_array_does(ex):
     assert (got == ref).mean() >= 0.999
 
 
-@pytest.mark.xfail(strict=True, reason="the bones' threshold (1901, the upper of three classes inside the "
-                   "envelope) falls in the middle of the head's flat bone tail (1200-2500), above most of the "
-                   "cervical spine's voxels: 94 % of those above 1500 are envelope")
-def test_the_real_heads_cervical_spine_is_found():
-    vol, labels, _ = _segmented_head()
+def test_the_real_heads_cervical_spine_is_an_object_of_its_own():
+    """The spine lies mostly under the bones' threshold (1901, the dense class's half height: 0.09 of its
+    voxels reach it) and, 1-3 voxels thick, within the peel's reach: peeled at 1901 it was lost to the
+    envelope (0.06 of its voxels above 1500 found). A faint object is peeled at the half height of its own
+    top (:func:`.peel.faint_objects`): 0.93 of them now, in an object that is neither the skull's nor the jaw's."""
+    vol, labels, info = _segmented_head()
     spine = (slice(45, 93), slice(38, 60), slice(20, 42))  # behind the airway, below the skull base
-    bone = vol[spine] > 1500
-    assert (labels[spine][bone] >= 2).mean() >= 0.8
+    found = labels[spine][vol[spine] > 1500]
+    assert (found >= 2).mean() >= 0.8
+    own = int(np.bincount(found[found >= 2]).argmax())
+    assert own not in {b for _, b, _ in _head_pieces()}  # the cranium's and the jaw's objects
+    assert (labels == own).sum() >= 1000

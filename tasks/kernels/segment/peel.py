@@ -5,7 +5,8 @@ takes in the cavities that the reconstruction filled) and so also holds the
 blurred rim outside their surfaces. :func:`peel` drops the rim's voxels near
 the envelope that stay under a level: the objects' threshold, or per object
 (:func:`peel_levels`) half way to its own plateau (:func:`local_levels`),
-for the objects that :func:`solid_objects` finds solid (``"auto"``).
+for the objects that :func:`solid_objects` finds solid, or half way to its own
+top for those that :func:`faint_objects` finds faint (``"auto"``).
 """
 
 from __future__ import annotations
@@ -88,12 +89,47 @@ def solid_objects(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist:
     return out
 
 
+#: an object is faint when fewer than this fraction of its voxels reach the objects' threshold
+FAINT_DENSE = 0.25
+#: a faint object's top: this quantile of its voxels
+FAINT_QUANTILE = 0.95
+
+
+def faint_objects(label_hist: np.ndarray, edges: np.ndarray, t_obj: float) -> np.ndarray:
+    """(n + 1,) bool: the objects of their own lower density, which the objects' threshold would peel away.
+
+    The threshold ``t_obj`` is the half height of the dense class (a skull,
+    a jaw). A bone of lower density beside them (a vertebra's cancellous
+    body at a few mm per voxel) is found by the extent, but lies mostly
+    under ``t_obj``, and being thin, within the peel's reach: peeled at
+    ``t_obj`` it would be lost to the envelope. An object is faint when
+    fewer than ``FAINT_DENSE`` of its voxels reach ``t_obj``; the blurred
+    rim of a dense object (a cortex round marrow, a thin tube) holds
+    0.38-0.55 of them above it. Row 0 and empty labels are False.
+    """
+    h = np.asarray(label_hist)
+    total = h.sum(axis=1)
+    dense = h[:, np.searchsorted(edges, t_obj, side="right") - 1:].sum(axis=1)
+    out = (total > 0) & (dense < FAINT_DENSE * np.maximum(total, 1))
+    out[0] = False
+    return out
+
+
+def faint_levels(label_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Each object's half height of its own top: half way between the ``FAINT_QUANTILE`` of its voxels and
+    the envelope's material (``-inf`` for row 0 and empty labels)."""
+    return local_levels(label_hist, outside_hist, edges, quantile=FAINT_QUANTILE)
+
+
 def auto_levels(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray,
                 t_obj: float) -> np.ndarray:
     """Each object's surface level for ``peel_level = "auto"``: :func:`local_levels` for the
-    :func:`solid_objects`, ``t_obj`` for the others (row 0 and empty labels: ``-inf``)."""
+    :func:`solid_objects`, at most ``t_obj`` at the half height of its own top for the
+    :func:`faint_objects`, ``t_obj`` for the others (row 0 and empty labels: ``-inf``)."""
     solid = solid_objects(label_hist, inside_hist, outside_hist, edges)
-    out = np.where(solid, local_levels(label_hist, outside_hist, edges), t_obj)
+    faint = faint_objects(label_hist, edges, t_obj) & ~solid
+    out = np.where(solid, local_levels(label_hist, outside_hist, edges),
+                   np.where(faint, np.minimum(faint_levels(label_hist, outside_hist, edges), t_obj), t_obj))
     out[0] = -np.inf
     out[np.asarray(label_hist).sum(axis=1) == 0] = -np.inf
     return out

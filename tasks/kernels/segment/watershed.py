@@ -70,7 +70,10 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    least ``.peel.SOLID_INSIDE`` of its voxels lie beyond the peel's reach
    (its inside), and the inside's median lies at least
    ``.peel.SOLID_FRACTION`` of the way from the envelope's material to the
-   inside's upper decile (:func:`.peel.solid_objects`);
+   inside's upper decile (:func:`.peel.solid_objects`). A **faint** object
+   (fewer than ``.peel.FAINT_DENSE`` of its voxels reach ``t_obj``: a bone of
+   lower density beside denser ones, :func:`.peel.faint_objects`) is peeled
+   at the half height of its own top, at most ``t_obj``;
 8. objects under ``min_size`` voxels go; the rest are numbered 2, 3, … by
    decreasing size; the envelope outside them is 1, air 0.
 
