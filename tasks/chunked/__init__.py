@@ -58,6 +58,7 @@ from .labelling import (
     fill_holes,
     fill_slices,
     label_chunks,
+    lifted_holes,
     union_lut,
 )
 from .local import erosion, gradient, grey_dilation
@@ -69,6 +70,6 @@ from .reductions import histogram, histograms, sizes
 __all__ = [
     "CROSS_3D", "Executor", "Labelled", "chunk_pairs", "closing_by_reconstruction", "components",
     "distinct_pairs", "drop_fragments", "erosion", "fill_holes", "fill_slices", "gradient", "grey_dilation",
-    "histogram", "histograms", "label_chunks", "markers_3d", "peel_levels", "recon_factors",
+    "histogram", "histograms", "label_chunks", "lifted_holes", "markers_3d", "peel_levels", "recon_factors",
     "reconstruct_by_erosion", "segment", "sizes", "slabs_of", "union_lut", "watershed",
 ]

@@ -263,6 +263,33 @@ def fill_holes(mask: da.Array, ex: Executor, *, mode: str) -> da.Array:
     return mask | bg.lookup(~outside[lut])
 
 
+def _hole_block(codes, *, structure):
+    return _label_block(codes > 0, structure=structure)
+
+
+def _lifted_summary(codes, lab):
+    return np.bincount(lab[codes == 2], minlength=int(lab.max(initial=0)) + 1)
+
+
+def lifted_holes(mask: da.Array, filled: da.Array, grey: da.Array, volume: da.Array, ex: Executor, *,
+                 radius: int) -> da.Array:
+    """Chunked :func:`.morphology.lifted_holes`: exact. The holes are labelled over the array in one pass that
+    also counts, per chunk label, the voxels that the closing lifted."""
+    codes = (filled & ~mask).astype(np.uint8) * (1 + (grey > volume)).astype(np.uint8)
+    lab = label_chunks(codes, ex, label=functools.partial(_hole_block, structure=CROSS_3D), name="holes",
+                       summary=_lifted_summary)
+    pairs, _ = chunk_pairs(lab, ex, shifts=False)
+    lut, k = union_lut(lab.n, pairs)
+    lifted = np.zeros(lab.n + 1)
+    for off, counts in zip(lab.offsets.ravel(), lab.summaries, strict=True):
+        lifted[np.arange(1, len(counts)) + int(off)] = counts[1:]
+    total = np.bincount(lut, weights=lab.sizes, minlength=k + 1)
+    lifted = np.bincount(lut, weights=lifted, minlength=k + 1)
+    keep = (2 * lifted > total) | (total < int(morphology.footprint(radius, "3d").sum()))
+    keep[0] = False
+    return mask | lab.lookup(keep[lut])
+
+
 def fill_slices(extent: da.Array, envelope: da.Array, ex: Executor) -> da.Array:
     """Chunked :func:`.kernels.segment.watershed.fill_slices` on slabs of whole slices (both arrays persisted by ``ex``).
 

@@ -26,6 +26,7 @@ from .labelling import (
     fill_holes,
     fill_slices,
     label_chunks,
+    lifted_holes,
     union_lut,
 )
 from .local import map_grown
@@ -191,16 +192,22 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
         info.extra["objects_voxels"] = int(lab.sizes[1:].sum())
     else:
         info.extra["t_extent"] = t_ext
+        unfilled = None
         if same_mask:
             obj = filled_env
         else:
-            obj = env_raw & (grey > (t_obj if t_ext is None else t_ext))
+            obj = unfilled = env_raw & (grey > (t_obj if t_ext is None else t_ext))
             if opts.fill_holes:
                 obj = fill_holes(obj, ex, mode=mode)
+        lifted = opts.fill_holes and unfilled is not None and grey is not volume  # plain envelope's holes stay
         if t_ext is not None and opts.fill_holes:  # then the cavities that the slices' rings close
             filled = fill_holes(fill_slices(ex.persist("objects", obj), env, ex), ex, mode=mode)
+            if lifted:
+                filled = lifted_holes(unfilled, filled, grey, volume, ex, radius=opts.texture_radius)
             obj, _, (count,) = ex.store("extent-filled", filled, also=[(filled & (grey > t_obj)).sum()])
         else:  # the count from the same compute as the mask's write
+            if lifted:
+                obj = lifted_holes(unfilled, obj, grey, volume, ex, radius=opts.texture_radius)
             obj, _, (count,) = ex.store("objects", obj, also=[(obj & (grey > t_obj)).sum()])
         info.extra["objects_voxels"] = int(count)
         if ws.method_uses_watershed(opts) and opts.markers != "study":

@@ -178,8 +178,25 @@ def test_the_chunked_phase_test_equals_the_single_array(ex):
     assert (np.asarray(lab.compute()) == ref).mean() >= 0.999
 
 
-@pytest.mark.xfail(strict=True, reason="the per-slice hole filling (fill_slices) takes a holed shell's inside "
-                   "(a brain inside a skull) for marrow behind a thin end cap and fills it")
-def test_a_holed_shell_is_one_object_without_its_inside():
-    s, info = _thin("shell", 0)
-    assert s["matched_fraction"] == 1.0, (info, s)
+@pytest.mark.parametrize("seed", range(5))
+def test_a_holed_shell_is_one_object_without_its_inside(seed):
+    """A skull's cavity holds plain tissue (a brain), which the closing by reconstruction does not lift: the
+    fills that close it are undone (:func:`.morphology.lifted_holes`); a tube's marrow, which holds the
+    trabeculae that the closing bridged, was lifted for 0.75-0.98 of its voxels and stays filled."""
+    s, info = _thin("shell", seed)
+    assert s["matched_fraction"] == 1.0 and s["splits"] == 0, (info, s)
+
+
+def test_the_chunked_fills_keep_the_same_holes_as_the_single_array(ex):
+    """The lifted holes are counted per chunk label in the labelling pass and joined over the chunks: a holed
+    shell (its cavity undone) and a pair of tubes (their marrow kept) in 32-voxel chunks give the single
+    array's labels."""
+    import dask.array as da
+    from ctflow.tasks import chunked
+    from ctflow.tasks.kernels.segment import watershed as ws
+    from segment_families import THIN_FAMILIES, textured_tubes
+
+    for volume in (THIN_FAMILIES["shell"](64, 0)[0], textured_tubes(64, count=2, gap=1.5, seed=0)[0]):
+        ref, _ = ws.segment_array(volume)
+        lab, _ = chunked.segment(da.from_array(volume, chunks=32), ex, ws.SegmentOptions())
+        assert (np.asarray(lab.compute()) == ref).mean() >= 0.999

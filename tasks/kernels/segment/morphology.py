@@ -378,3 +378,33 @@ def fill_holes(mask: np.ndarray, *, mode: str = "3d") -> np.ndarray:
             out[z] = ndi.binary_fill_holes(mask[z])
         return out
     return ndi.binary_fill_holes(mask)
+
+
+def lifted_holes(mask: np.ndarray, filled: np.ndarray, grey: np.ndarray, volume: np.ndarray, *,
+                 radius: int) -> np.ndarray:
+    """``mask`` with those of the holes that ``filled`` closed which the closing by reconstruction lifted.
+
+    A hole is a connected piece (6-connected) of ``filled & ~mask``; it is
+    kept when more than half of its voxels stand higher in ``grey`` (the
+    closing by reconstruction, over a ball of ``radius``) than in
+    ``volume``, or when it has fewer voxels than that ball (a pit of the
+    noise or of the texture itself, inside the object). Marrow holds a texture
+    (trabeculae) that the closing bridged, so it was lifted; a cavity of
+    plain tissue (a brain in a skull) has no pits for the closing to fill,
+    and stays what it is: envelope. Marrow and tissue can have one density;
+    they differ in what they hold.
+
+    Parameters
+    ----------
+    mask, filled : (Z, Y, X) bool, ``filled`` a superset of ``mask``
+    grey, volume : (Z, Y, X) float, the closed volume and the volume
+    """
+    holes = np.asarray(filled) & ~np.asarray(mask)
+    if not holes.any():
+        return np.asarray(filled)
+    lab, n = ndi.label(holes)
+    total = np.bincount(lab.ravel(), minlength=n + 1)
+    lifted = np.bincount(lab[np.asarray(grey) > np.asarray(volume)], minlength=n + 1)
+    keep = (2 * lifted > total) | (total < int(footprint(radius, "3d").sum()))
+    keep[0] = False
+    return np.asarray(mask) | keep[lab]

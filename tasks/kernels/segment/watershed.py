@@ -18,6 +18,12 @@ The pipeline (``method="morphological"``), on a volume ``v`` in 1/mm:
    step 7 peels those. With ``extent_threshold=None`` the extent is
    ``E & (R > t_obj)`` and nothing is peeled;
 3. ``fill_holes`` on both masks; envelope components under ``min_size`` go;
+   with an extent, also the holes of each slice that hold envelope only
+   (:func:`fill_slices`). Where the closing ran (3D, three phases), a hole
+   the fills closed stays filled only if the closing lifted more than half
+   of its voxels, or if it is smaller than the closing's ball
+   (:func:`.morphology.lifted_holes`): marrow holds a texture the closing
+   bridged; a cavity of plain tissue (a brain in a skull) stays envelope;
 4. markers, one per object even where two objects touch (a blurred 1.5-voxel
    gap leaves no dip in ``v``, only a neck in ``O``), chosen by ``markers``:
 
@@ -393,7 +399,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
     after = thresholds.histogram(grey, edges, where=env)
     t_obj = objects_level(opts, n_phases, t_env, after, edges)
     t_ext = extent_level(opts, after, edges, t_obj)
-    obj = env & (grey > (t_obj if t_ext is None else t_ext))
+    obj = unfilled = env & (grey > (t_obj if t_ext is None else t_ext))
     if opts.fill_holes:
         env = morphology.fill_holes(env, mode=mode)
         obj = morphology.fill_holes(obj, mode=mode)
@@ -405,6 +411,8 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         if filled is not obj:  # a slice's filled ring can close a cavity in 3D
             filled = morphology.fill_holes(filled, mode=mode)
         obj = filled
+    if opts.fill_holes and grey is not v and mode == "3d":  # holes of plain envelope material stay envelope
+        obj = morphology.lifted_holes(unfilled, obj, grey, v, radius=opts.texture_radius)
     info = SegmentInfo(edges=edges, before=before, after=closed,
                        t_envelope=t_env, t_objects=t_obj)
     info.extra["t_extent"] = t_ext
