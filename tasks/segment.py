@@ -10,7 +10,7 @@
     texture_radius = 3          # voxels
     threshold = "multi-otsu"    # "multi-otsu" (upper of three classes) | "otsu" | "valley" | a number in 1/mm
     min_size = 100              # voxels
-    fill_holes = true
+    fill_holes = true           # the objects' cavities that the closing lifted (marrow); "all": every one; false: none
     phases = "auto"             # 3: air, an envelope (tissue, a part), objects; 2: grains in air; "auto": read it
     markers = "auto"            # 3d: "auto" (3D distance peaks, an elongated object's bulges joined) | "distance" | "study"
     marker_h = 0.1              # voxels ("distance", "auto"): a peak this high above its saddle seeds a region
@@ -98,7 +98,10 @@ class SegmentParams(Params):
     envelope_threshold: Literal["multi-otsu", "otsu", "valley", "none"] | float = Field(
         "multi-otsu", description="air against material: 'multi-otsu', 'otsu', 'valley', 'none' or a number in 1/mm")
     min_size: int = Field(100, ge=1, description="voxels: smaller components are dropped")
-    fill_holes: bool = Field(True, description="fill enclosed cavities of the envelope and of the objects")
+    fill_holes: bool | Literal["all"] = Field(
+        True, description="fill enclosed cavities of the envelope and of the objects: true keeps those of the "
+        "objects' holes that the closing by reconstruction lifted (marrow round trabeculae; a cavity of plain tissue, "
+        "a brain in a skull, stays envelope), 'all' fills every enclosed cavity, false none")
     marker_erosion: int = Field(1, ge=0, le=8, description="voxels: erosion of the objects' mask for markers")
     marker_min_size: int = Field(8, ge=1, description="voxels: smaller markers are dropped")
     markers: Literal["auto", "distance", "study"] = Field(

@@ -187,6 +187,17 @@ def test_a_holed_shell_is_one_object_without_its_inside(seed):
     assert s["matched_fraction"] == 1.0 and s["splits"] == 0, (info, s)
 
 
+def test_fill_holes_all_fills_every_cavity_as_before():
+    """``fill_holes = "all"``: every enclosed cavity, lifted or not (the skull's brain comes back as object)."""
+    from ctflow.tasks.kernels.segment import watershed as ws
+    from segment_families import THIN_FAMILIES
+
+    volume, truth, _ = THIN_FAMILIES["shell"](64, 0)
+    for fill, matched in ((True, 1.0), ("all", 0.0)):
+        labels, _ = ws.segment_array(volume, ws.SegmentOptions(fill_holes=fill))
+        assert matching.match_objects(truth, labels, truth_ids=2, label_ids=2)["matched_fraction"] == matched, fill
+
+
 def test_the_chunked_fills_keep_the_same_holes_as_the_single_array(ex):
     """The lifted holes are counted per chunk label in the labelling pass and joined over the chunks: a holed
     shell (its cavity undone) and a pair of tubes (their marrow kept) in 32-voxel chunks give the single

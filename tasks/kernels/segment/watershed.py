@@ -127,7 +127,7 @@ class SegmentOptions:
     threshold: str | float = "multi-otsu"
     envelope_threshold: str | float | None = "multi-otsu"
     min_size: int = 100
-    fill_holes: bool = True
+    fill_holes: bool | str = True  # "all": every enclosed cavity, lifted or not
     marker_erosion: int = 1
     marker_min_size: int = 8
     neck_depth: float = 1.0
@@ -411,7 +411,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         if filled is not obj:  # a slice's filled ring can close a cavity in 3D
             filled = morphology.fill_holes(filled, mode=mode)
         obj = filled
-    if opts.fill_holes and grey is not v and mode == "3d":  # holes of plain envelope material stay envelope
+    if opts.fill_holes is True and grey is not v and mode == "3d":  # plain envelope material's holes stay
         obj = morphology.lifted_holes(unfilled, obj, grey, v, radius=opts.texture_radius)
     info = SegmentInfo(edges=edges, before=before, after=closed,
                        t_envelope=t_env, t_objects=t_obj)
