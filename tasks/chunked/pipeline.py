@@ -199,7 +199,7 @@ def segment(volume: da.Array, ex: Executor, opts: ws.SegmentOptions, *, watershe
             obj = unfilled = env_raw & (grey > (t_obj if t_ext is None else t_ext))
             if opts.fill_holes:
                 obj = fill_holes(obj, ex, mode=mode)
-        lifted = opts.fill_holes is True and unfilled is not None and grey is not volume  # plain envelope's stay
+        lifted = opts.fill_holes not in (False, "all") and unfilled is not None and grey is not volume  # plain envelope's stay
         if t_ext is not None and opts.fill_holes:  # then the cavities that the slices' rings close
             filled = fill_holes(fill_slices(ex.persist("objects", obj), env, ex), ex, mode=mode)
             if lifted:

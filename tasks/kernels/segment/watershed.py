@@ -411,7 +411,7 @@ def segment_array(volume: np.ndarray, opts: SegmentOptions = SegmentOptions()) -
         if filled is not obj:  # a slice's filled ring can close a cavity in 3D
             filled = morphology.fill_holes(filled, mode=mode)
         obj = filled
-    if opts.fill_holes is True and grey is not v and mode == "3d":  # plain envelope material's holes stay
+    if opts.fill_holes not in (False, "all") and grey is not v and mode == "3d":  # plain envelope material's holes stay
         obj = morphology.lifted_holes(unfilled, obj, grey, v, radius=opts.texture_radius)
     info = SegmentInfo(edges=edges, before=before, after=closed,
                        t_envelope=t_env, t_objects=t_obj)
