@@ -280,13 +280,11 @@ def lifted_holes(mask: da.Array, filled: da.Array, grey: da.Array, volume: da.Ar
                        summary=_lifted_summary)
     pairs, _ = chunk_pairs(lab, ex, shifts=False)
     lut, k = union_lut(lab.n, pairs)
-    lifted = np.zeros(lab.n + 1)
+    lifted_of = np.zeros(lab.n + 1)  # per chunk label
     for off, counts in zip(lab.offsets.ravel(), lab.summaries, strict=True):
-        lifted[np.arange(1, len(counts)) + int(off)] = counts[1:]
-    total = np.bincount(lut, weights=lab.sizes, minlength=k + 1)
-    lifted = np.bincount(lut, weights=lifted, minlength=k + 1)
-    keep = (2 * lifted > total) | (total < int(morphology.footprint(radius, "3d").sum()))
-    keep[0] = False
+        lifted_of[np.arange(1, len(counts)) + int(off)] = counts[1:]
+    keep = morphology.kept_holes(np.bincount(lut, weights=lab.sizes, minlength=k + 1),
+                                 np.bincount(lut, weights=lifted_of, minlength=k + 1), radius=radius)
     return mask | lab.lookup(keep[lut])
 
 

@@ -182,7 +182,7 @@ def test_the_real_heads_cervical_spine_is_an_object_of_its_own():
     voxels reach it) and, 1-3 voxels thick, within the peel's reach: peeled at 1901 it was lost to the
     envelope (0.06 of its voxels above 1500 found). A faint object is peeled at the half height of its own
     top (:func:`.peel.faint_objects`): 0.93 of them now, in an object that is neither the skull's nor the jaw's."""
-    vol, labels, info = _segmented_head()
+    vol, labels, _ = _segmented_head()
     spine = (slice(45, 93), slice(38, 60), slice(20, 42))  # behind the airway, below the skull base
     found = labels[spine][vol[spine] > 1500]
     assert (found >= 2).mean() >= 0.8

@@ -405,6 +405,12 @@ def lifted_holes(mask: np.ndarray, filled: np.ndarray, grey: np.ndarray, volume:
     lab, n = ndi.label(holes)
     total = np.bincount(lab.ravel(), minlength=n + 1)
     lifted = np.bincount(lab[np.asarray(grey) > np.asarray(volume)], minlength=n + 1)
-    keep = (2 * lifted > total) | (total < int(footprint(radius, "3d").sum()))
+    return np.asarray(mask) | kept_holes(total, lifted, radius=radius)[lab]
+
+
+def kept_holes(total: np.ndarray, lifted: np.ndarray, *, radius: int) -> np.ndarray:
+    """(n + 1,) bool: the holes 0..n (voxels ``total``, of which ``lifted`` lifted) that :func:`lifted_holes`
+    keeps filled; row 0 (no hole) is False."""
+    keep = (2 * np.asarray(lifted) > total) | (np.asarray(total) < int(footprint(radius, "3d").sum()))
     keep[0] = False
-    return np.asarray(mask) | keep[lab]
+    return keep

@@ -115,12 +115,6 @@ def faint_objects(label_hist: np.ndarray, edges: np.ndarray, t_obj: float) -> np
     return out
 
 
-def faint_levels(label_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Each object's half height of its own top: half way between the ``FAINT_QUANTILE`` of its voxels and
-    the envelope's material (``-inf`` for row 0 and empty labels)."""
-    return local_levels(label_hist, outside_hist, edges, quantile=FAINT_QUANTILE)
-
-
 def auto_levels(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: np.ndarray, edges: np.ndarray,
                 t_obj: float) -> np.ndarray:
     """Each object's surface level for ``peel_level = "auto"``: :func:`local_levels` for the
@@ -128,8 +122,9 @@ def auto_levels(label_hist: np.ndarray, inside_hist: np.ndarray, outside_hist: n
     :func:`faint_objects`, ``t_obj`` for the others (row 0 and empty labels: ``-inf``)."""
     solid = solid_objects(label_hist, inside_hist, outside_hist, edges)
     faint = faint_objects(label_hist, edges, t_obj) & ~solid
+    top = local_levels(label_hist, outside_hist, edges, quantile=FAINT_QUANTILE)  # half way to its upper 5 %
     out = np.where(solid, local_levels(label_hist, outside_hist, edges),
-                   np.where(faint, np.minimum(faint_levels(label_hist, outside_hist, edges), t_obj), t_obj))
+                   np.where(faint, np.minimum(top, t_obj), t_obj))
     out[0] = -np.inf
     out[np.asarray(label_hist).sum(axis=1) == 0] = -np.inf
     return out
